@@ -1,0 +1,351 @@
+"""Phase 3 of ACA: online fine-tuning (Algorithm 3, A.2, A.3) from align.py's aligned.pt.
+
+Plain SAC on the critic Q^{k,beta}(s,a) = k CLIP_beta(log pi0(a|s)) + R(s,a)       (Eq. 28)
+  CLIP_beta(x) = softplus(x - C_beta(s)) + C_beta(s)                                 (Eq. 21)
+  C_beta(s)    = min(log pi0(tanh(mu0 - beta sigma0)|s), log pi0(tanh(mu0 + beta sigma0)|s))  (Eq. 22)
+  critic: sum_i mean((R_i(s,a) + k CLIP(log pi0(a|s)) - y)^2),                       (Eq. 30)
+          y = r + gamma (1-d) (min_i Rbar_i(s',a') + k CLIP(log pi0(a'|s')) - alpha log pi(a'|s'))  (Eq. 31)
+  actor:  mean(alpha log pi(a|s) - Q^{k,beta}(s,a)), a ~ pi(s), gradient through log pi0(a|s)  (Eq. 29)
+          with grad-norm clip 0.25 (B.3)
+  k <- max(k - k0/(K*1000), k_min) after every update (critic interpolation, A.2.2)
+One update per environment step; the buffer is prefilled with the top-N dataset episodes.
+
+    python aca_online.py --ckpt runs/hopper-medium__sac_ml__1/aligned.pt
+
+The env, dataset and level come from the checkpoint; flags override. Per-level defaults (Table 8):
+  level          beta  (k0, K, k_min)   top-N
+  random           7   (1, 10, 0)         0
+  medium           7   (1, 40, 0.5)       0
+  medium-replay    7   (1, 40, 0.5)      50
+  medium-expert   15   (1, 100, 1)       50
+  expert          15   (1, 100, 1)       50
+--no-offline-data: no prefill, beta x 1.5 for medium-replay, medium-expert and expert (App. F).
+--ablation bc-only | r-init-by-q: the paper's section 6.5 ablations (R initialised from the offline
+Q; bc-only also trains R with a plain SAC critic, Eqs. 32-33; r-init-by-q keeps Eqs. 34-35).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+import aca_common as C
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+LEVEL_SETTINGS = {  # beta, (k0, K, k_min), top-N episodes prefilled (the authors' configs)
+    "random": (7.0, (1.0, 10.0, 0.0), 0),
+    "medium": (7.0, (1.0, 40.0, 0.5), 0),
+    "medium-replay": (7.0, (1.0, 40.0, 0.5), 50),
+    "medium-expert": (15.0, (1.0, 100.0, 1.0), 50),
+    "expert": (15.0, (1.0, 100.0, 1.0), 50),
+}
+
+
+@dataclass
+class Args:
+    ckpt: str
+    """aligned checkpoint (aligned.pt from align.py)"""
+    env: Optional[str] = None
+    """override the checkpoint's env"""
+    level: Optional[str] = None
+    """override the checkpoint's level (and so the per-level defaults)"""
+    dataset: Optional[str] = None
+    """override the dataset whose top-N episodes prefill the buffer"""
+    seed: int = 1
+    """random seed"""
+    total_steps: int = 100_000
+    """environment steps (one update each)"""
+    eval_every: int = 1000
+    """evaluate every N steps (0 = only at the end)"""
+    eval_episodes: int = 10
+    """evaluation episodes"""
+    beta: Optional[float] = None
+    """beta of CLIP_beta (default: the level's, x1.5 with --no-offline-data where App. F says)"""
+    k0: Optional[float] = None
+    """initial k (default: the level's)"""
+    k_decay_k: Optional[float] = None
+    """K: k falls by k0/(K*1000) per update (default: the level's)"""
+    k_min: Optional[float] = None
+    """floor of k (default: the level's)"""
+    top_n: Optional[int] = None
+    """dataset episodes (highest return) prefilled into the buffer (default: the level's)"""
+    no_offline_data: bool = False
+    """start with an empty buffer (section 6.4)"""
+    rho: float = 1.0
+    """ensemble reduction rho*min + (1-rho)*max (1 = plain min, the default; Table 7 lists 0.75)"""
+    actor_grad_clip: float = 0.25
+    """max grad norm of the actor update (Table 7)"""
+    ablation: Literal["none", "bc-only", "r-init-by-q"] = "none"
+    """section 6.5: none (ACA), bc-only (Eqs. 32-33), r-init-by-q (Eqs. 34-35)"""
+    batch_size: int = 256
+    """minibatch size"""
+    buffer_size: int = 1_000_000
+    """replay buffer capacity"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """Polyak step for the target critics"""
+    actor_lr: float = 3e-4
+    """policy learning rate"""
+    critic_lr: float = 3e-4
+    """R learning rate"""
+    alpha_lr: float = 3e-4
+    """temperature learning rate"""
+    ckpt_every: int = 10_000
+    """steps between resumable checkpoints, replay buffer included (0 = only at the end)"""
+    run_dir: Optional[str] = None
+    """run directory (default runs/<env>-<level>__aca_online__<seed>)"""
+    resume: bool = False
+    """continue the run in --run-dir from its last checkpoint"""
+    overwrite: bool = False
+    """replace a run already in --run-dir"""
+    device: str = "cpu"
+    """torch device (cpu, cuda, ...)"""
+    threads: int = 1
+    """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
+    track: bool = False
+    """log to Weights & Biases (needs wandb)"""
+
+
+class Twin(nn.Module):
+    """Twin MLPs [obs+act, 256, 256, 1] as one batched ensemble (the R_i); `detach=True` uses
+    detached weights (the actor's view of the critic)."""
+
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+        super().__init__()
+        dims = [in_dim, hidden, hidden, 1]
+        self.n, self.hidden = n, hidden
+        self.w = nn.ParameterList()
+        self.b = nn.ParameterList()
+        for fan_in, fan_out in zip(dims[:-1], dims[1:]):
+            bound = 1.0 / fan_in ** 0.5
+            self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
+            self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """x: (B, in) -> (n, B)."""
+        w = [p.detach() for p in self.w] if detach else list(self.w)
+        b = [p.detach() for p in self.b] if detach else list(self.b)
+        w0 = w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)
+        h = torch.relu((x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + b[0])
+        h = torch.relu(torch.baddbmm(b[1], h, w[1]))
+        return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
+
+
+def c_beta(actor0, obs: torch.Tensor, beta: float) -> torch.Tensor:
+    """Eq. 22, no grad: the full log-density at the raw pre-tanh vectors mu0 -/+ beta sigma0."""
+    with torch.no_grad():
+        mu, log_std = actor0(obs)
+        sd = log_std.exp()
+        return torch.minimum(C.squashed_log_prob(mu, log_std, mu - beta * sd),
+                             C.squashed_log_prob(mu, log_std, mu + beta * sd))
+
+
+def clip_beta(logp0: torch.Tensor, cb: torch.Tensor) -> torch.Tensor:
+    """Eq. 21: CLIP_beta(x) = softplus(x - C_beta(s)) + C_beta(s) (a soft floor at C_beta)."""
+    return F.softplus(logp0 - cb) + cb
+
+
+def k_schedule(k: float, k0: float, K: float, k_min: float) -> float:
+    """One step of critic interpolation (A.2.2): k <- max(k - k0 / (K * 1000), k_min)."""
+    return max(k - k0 / (K * 1000.0), k_min)
+
+
+def main():
+    args = C.cli(Args, description=__doc__)
+    device = C.setup_torch(args.seed, args.threads, args.device)
+    blob = C.load_checkpoint(args.ckpt, phases=("aligned",),
+                             instead="run align.py --ckpt <offline.pt> first and pass the aligned.pt it writes")
+    meta = dict(blob["meta"])
+    env_name = args.env or meta["env"]
+    level = args.level or meta["level"]
+    info = C.check_env_level(env_name, level)
+    env_id = meta.get("env_id", info.env_id) if args.env is None else info.env_id
+
+    beta, (k0, K, k_min), top_n = LEVEL_SETTINGS[level]
+    if args.no_offline_data:
+        top_n = 0
+        if level in ("medium-replay", "medium-expert", "expert"):
+            beta *= 1.5
+    beta = args.beta if args.beta is not None else beta
+    k0 = args.k0 if args.k0 is not None else k0
+    K = args.k_decay_k if args.k_decay_k is not None else K
+    k_min = args.k_min if args.k_min is not None else k_min
+    if args.top_n is not None:
+        if args.no_offline_data and args.top_n > 0:
+            raise C.UserError("--top-n > 0 contradicts --no-offline-data; drop one of them")
+        top_n = args.top_n
+
+    env = C.make_env(env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    C.check_ckpt_dims(blob, args.ckpt, obs_dim, act_dim, env_id)
+    ds = None
+    if top_n > 0:
+        dataset = args.dataset or (meta.get("dataset") if args.env is None and args.level is None else None)
+        ds = C.resolve_dataset(env_name, level, dataset)
+        C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
+    script = "aca_online" if args.ablation == "none" else f"aca_{args.ablation.replace('-', '_')}"
+    run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
+    run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track)
+
+    actor = C.actor_from_state(blob["actor_config"], blob["actor"], device)
+    actor0 = C.actor_from_state(blob["actor_config"], blob["actor0"], device).requires_grad_(False)  # theta_0
+    rf = Twin(obs_dim + act_dim).to(device)
+    if args.ablation == "none":
+        rf.load_state_dict(blob["rf"])  # R_i(s,a) == Z_i(s) (Algorithm 2)
+    else:
+        if "qf_offline" not in blob:
+            raise C.UserError(f"--ablation {args.ablation} needs the offline Q, which {args.ckpt} does not keep; "
+                              "align a checkpoint that has one (sac_ml.py or baselines/cql.py)")
+        rf.load_state_dict(blob["qf_offline"])  # R_i initialised from the offline Q_mu_i
+    rf_target = copy.deepcopy(rf).requires_grad_(False)
+    log_alpha = torch.zeros(1, device=device, requires_grad=True)  # alpha reset to 1
+    adam = dict(fused=True) if device.type in ("cpu", "cuda") else {}
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **adam),
+                rf=torch.optim.Adam(rf.parameters(), lr=args.critic_lr, **adam),
+                alpha=torch.optim.Adam([log_alpha], lr=args.alpha_lr, **adam))
+    carried = blob.get("optimizers", {})  # only with align.py --carry-optimizers (the authors' code)
+    if "actor" in carried:
+        opts["actor"].load_state_dict(carried["actor"])
+    if "qf" in carried:
+        opts["rf"].load_state_dict(carried["qf"])
+    target_entropy = -float(act_dim)
+    rb = C.ReplayBuffer(obs_dim, act_dim, args.buffer_size, device)
+    if ds is not None:
+        rb.add_dataset(ds, ds.top_episodes(top_n))
+
+    offline_evals = blob.get("offline_evals", [])
+    offline_score = offline_evals[-1]["normalized_score"] if offline_evals else None
+    ckpt_path = run.dir / "online.pt"
+    k, step0, n_updates = k0, 0, 0
+    if args.resume:
+        st = C.load_checkpoint(ckpt_path, phases=("online",), algos=(script,))
+        C.check_ckpt_dims(st, ckpt_path, obs_dim, act_dim, env_id)
+        for mod, key in ((actor, "actor"), (rf, "rf"), (rf_target, "rf_target")):
+            mod.load_state_dict(st[key])
+        log_alpha.data.copy_(st["log_alpha"])
+        for key, opt in opts.items():
+            opt.load_state_dict(st["optimizers"][key])
+        rb.load_state_dict(st["buffer"])
+        torch.set_rng_state(st["rng"]["torch"])
+        k, step0, n_updates = st["k"], st["step"], st["updates"]
+        run.truncate_evals("online", step0)
+        print(f"resumed {ckpt_path} at step {step0} (k = {k:.4f})", flush=True)
+    settings = dict(beta=beta, k0=k0, K=K, k_min=k_min, top_n=top_n, prefilled=rb.size if step0 == 0 else None)
+    print(f"ACA online on {env_id}: beta {beta}, k {k0} -> {k_min} over {K}k updates, "
+          f"top-{top_n} episodes prefilled ({rb.size} transitions)", flush=True)
+    meta.update(env=env_name, level=level, env_id=env_id, seed=args.seed, script="aca_online.py",
+                aligned_ckpt=str(args.ckpt), settings=settings, ablation=args.ablation)
+
+    def save(step):
+        C.save_checkpoint(ckpt_path, "online", script, meta, actor_config=actor.config, actor=actor.state_dict(),
+                          actor0=blob["actor0"], rf=rf.state_dict(), rf_target=rf_target.state_dict(),
+                          log_alpha=log_alpha.detach().cpu(), optimizers={k_: o.state_dict() for k_, o in opts.items()},
+                          buffer=rb.state_dict(), rng=dict(torch=torch.get_rng_state()), k=k, step=step,
+                          updates=n_updates, evals=run.evals, offline_evals=offline_evals)
+
+    def do_eval(step):
+        rets, _ = C.evaluate(actor, env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
+        row = run.log_eval("online", step, rets, C.normalized_score(rets.mean(), info.ref_min, info.ref_max))
+        run.log("charts/k", k, step)
+        return row
+
+    def reduce(q):  # ensemble reduction over the twin axis
+        return q.min(0).values if args.rho == 1.0 else args.rho * q.min(0).values + (1 - args.rho) * q.max(0).values
+
+    if step0 == 0:
+        do_eval(0)
+    obs, _ = env.reset(seed=args.seed + step0)
+    ep_ret, ep_len = 0.0, 0
+    timer = C.Timer()
+    t0 = time.time()
+    bar = C.progress(args.total_steps, step0, desc=script)
+    for step in range(step0, args.total_steps):
+        action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None],
+                           deterministic=False)[0].cpu().numpy()
+        next_obs, reward, term, trunc, _ = env.step(action)
+        rb.add(obs, action, reward, next_obs, term)  # a time-limit truncation is not terminal
+        ep_ret, ep_len, obs = ep_ret + reward, ep_len + 1, next_obs
+        if term or trunc:
+            run.log("charts/train_episodic_return", ep_ret, step)
+            run.log("charts/episodic_length", ep_len, step)
+            obs, _ = env.reset()
+            ep_ret, ep_len = 0.0, 0
+
+        if rb.size > args.batch_size:
+            with timer:
+                s, a, r, s2, d = rb.sample(args.batch_size)
+                # temperature (11)
+                with torch.no_grad():
+                    _, logp_t = actor.sample(s)
+                alpha_loss = -(log_alpha * (logp_t + target_entropy)).mean()
+                opts["alpha"].zero_grad(set_to_none=True)
+                alpha_loss.backward()
+                opts["alpha"].step()
+                alpha = log_alpha.detach().exp()
+                cb_s = c_beta(actor0, s, beta)
+                # critic (30)-(31); bc-only: (32)-(33), the plain SAC critic on R alone
+                with torch.no_grad():
+                    a2, logp2, u2 = actor.sample(s2, with_u=True)
+                    v2 = reduce(rf_target(torch.cat([s2, a2], -1))) - alpha * logp2
+                    if args.ablation != "bc-only":
+                        v2 = v2 + k * clip_beta(actor0.log_prob_u(s2, u2), c_beta(actor0, s2, beta))
+                    y = r + args.gamma * (1.0 - d) * v2
+                    prior = k * clip_beta(actor0.log_prob(s, a), cb_s) if args.ablation != "bc-only" else 0.0
+                r_sa = rf(torch.cat([s, a], -1))
+                q_loss = (r_sa + prior - y).pow(2).mean(1).sum()
+                opts["rf"].zero_grad(set_to_none=True)
+                q_loss.backward()
+                opts["rf"].step()
+                # actor (29): the gradient flows through log pi0(a|s) via a; R's weights detached
+                pa, logp, u = actor.sample(s, with_u=True)
+                q_pi = k * clip_beta(actor0.log_prob_u(s, u), cb_s) + reduce(rf(torch.cat([s, pa], -1), detach=True))
+                actor_loss = (alpha * logp - q_pi).mean()
+                opts["actor"].zero_grad(set_to_none=True)
+                actor_loss.backward()
+                grad_norm = nn.utils.clip_grad_norm_(actor.parameters(), args.actor_grad_clip)
+                opts["actor"].step()
+                with torch.no_grad():
+                    torch._foreach_lerp_(list(rf_target.parameters()), list(rf.parameters()), args.tau)
+                k = k_schedule(k, k0, K, k_min)
+                n_updates += 1
+            if n_updates % 1000 == 0:
+                logs = {"losses/qf_loss": q_loss.item() / 2, "losses/qf_values": (r_sa + prior).mean().item(),
+                        "losses/actor_loss": actor_loss.item(), "losses/alpha": alpha.item(),
+                        "losses/alpha_loss": alpha_loss.item(), "losses/actor_grad_norm": grad_norm.item(),
+                        "losses/C_beta": cb_s.mean().item(), "charts/k": k, "charts/SPS": timer.rate()}
+                for name, v in logs.items():
+                    if not np.isfinite(v):
+                        raise C.UserError(f"non-finite {name.split('/')[1]} ({v}) at step {step + 1}; the last "
+                                          f"good checkpoint is {ckpt_path if ckpt_path.exists() else 'none yet'}")
+                    run.log(name, v, step + 1)
+        done = step + 1
+        if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
+            row = do_eval(done)
+            bar.set_postfix(score=f"{row['normalized_score']:.1f}", k=f"{k:.2f}")
+        if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
+            save(done)
+        bar.update(1)
+    bar.close()
+    save(args.total_steps)
+    final = run.evals[-1]
+    run.write_summary(script="aca_online.py", method="SAC->ACA" if args.ablation == "none" else args.ablation,
+                      env_id=env_id, dataset=meta.get("dataset"), seed=args.seed, steps=args.total_steps,
+                      final_return=final["return_mean"], final_normalized_score=final["normalized_score"],
+                      offline_normalized_score=offline_score,
+                      delta=None if offline_score is None else final["normalized_score"] - offline_score,
+                      offline_run_dir=meta.get("offline_run_dir"), settings=settings,
+                      updates_per_s=timer.rate(), wall_s=time.time() - t0, checkpoint=str(ckpt_path))
+    run.close()
+    print(f"online: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}"
+          + ("" if offline_score is None else f" (offline {offline_score:.1f})") + f"; {run.dir}", flush=True)
+
+
+if __name__ == "__main__":
+    C.run_main(main)

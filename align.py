@@ -1,0 +1,327 @@
+"""Phase 2 of ACA: actor-critic alignment (Algorithm 2), with the diagnostics to trust it.
+
+Throws the offline critic away and rebuilds it from the offline policy pi0:
+    Q_i(s,a) = log pi0(a|s) + R_i(s,a),  R_i initialised from Z_i exactly     (Eqs. 12, 16)
+R_i has Z_i's hidden layers; its first layer's state columns copy Z_i's and its action columns are
+zero, so R_i(s,a) == Z_i(s) for every (s,a) (checked). pi0 = frozen copy of the policy; alpha = 1.
+
+Accepts any offline checkpoint with a squashed-Gaussian policy: sac_ml.py's (which carries Z) or
+baselines/cql.py's (Z is then fitted here with pi0 frozen, using max(log pi0, 0) in place of
+log pi0 in Eqs. 13-14: section 6.3).
+
+Writes, into the offline run's directory (or --run-dir):
+  aligned.pt         the online phase's starting point (python aca_online.py --ckpt .../aligned.pt)
+  align_report.json  max_abs_R_minus_Z; bellman_residual_t0 (the t=0 online critic on dataset
+                     transitions); C_beta_abs_median beside Z_abs_median (Appendix G/H: choose beta
+                     offline: |C_beta| comparable to or slightly above |Z|) and a suggested beta
+  align_figure1.png  Figure 1's layout: offline Q vs aligned Q as one action dim is swept over
+                     [-1, 1], for an in-distribution state (top) and an out-of-distribution one
+                     (bottom: a state from the 98-100th percentile of the L1 norm, Appendix D)
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import aca_common as C
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+# beta per level (Table 8 / the authors' configs); the report compares it with the suggestion
+LEVEL_BETA = {"random": 7.0, "medium": 7.0, "medium-replay": 7.0, "medium-expert": 15.0, "expert": 15.0}
+
+
+@dataclass
+class Args:
+    ckpt: str
+    """offline checkpoint (offline.pt of sac_ml.py or baselines/cql.py)"""
+    env: Optional[str] = None
+    """override the checkpoint's env"""
+    level: Optional[str] = None
+    """override the checkpoint's dataset level"""
+    dataset: Optional[str] = None
+    """override the checkpoint's dataset (a .hdf5 path, d4rl:..., minari:..., builtin:...)"""
+    seed: int = 1
+    """random seed"""
+    z_steps: int = 100_000
+    """steps to fit Z from scratch when the checkpoint has none (CQL, section 6.3)"""
+    refine_steps: int = 0
+    """extra standalone steps of Eq. 13 on a checkpoint that has Z (A.1: 0 by default)"""
+    z_target: Literal["paper", "code"] = "paper"
+    """Z target when fitting here: paper (Eq. 14) or code (also subtracts alpha log pi0(a'|s'))"""
+    z_lr: float = 3e-4
+    """Z learning rate when fitting here"""
+    batch_size: int = 256
+    """minibatch size when fitting Z"""
+    gamma: float = 0.99
+    """discount"""
+    beta: Optional[float] = None
+    """beta for the diagnostics (default: the level's beta of Table 8)"""
+    carry_optimizers: bool = False
+    """carry the offline Adam states into the online phase, as the authors' code did (default: fresh)"""
+    diag_samples: int = 10_000
+    """dataset transitions used for the report's statistics"""
+    ood_dataset: Optional[str] = None
+    """dataset whose high-norm states are the out-of-distribution ones (default: this dataset)"""
+    figure: bool = True
+    """write align_figure1.png"""
+    run_dir: Optional[str] = None
+    """where aligned.pt goes (default: the offline checkpoint's directory)"""
+    overwrite: bool = False
+    """replace an existing aligned.pt"""
+    device: str = "cpu"
+    """torch device (cpu, cuda, ...)"""
+    threads: int = 1
+    """torch CPU threads"""
+
+
+class Twin(nn.Module):
+    """Twin MLPs [in, 256, 256, 1] as one batched ensemble (same layout as sac_ml.py's Q and Z)."""
+
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+        super().__init__()
+        dims = [in_dim, hidden, hidden, 1]
+        self.n, self.hidden = n, hidden
+        self.w = nn.ParameterList()
+        self.b = nn.ParameterList()
+        for fan_in, fan_out in zip(dims[:-1], dims[1:]):
+            bound = 1.0 / fan_in ** 0.5
+            self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
+            self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, in) -> (n, B)."""
+        w0 = self.w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)
+        h = torch.relu((x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + self.b[0])
+        h = torch.relu(torch.baddbmm(self.b[1], h, self.w[1]))
+        return torch.baddbmm(self.b[2], h, self.w[2]).squeeze(-1)
+
+
+def r_from_z(zf: Twin, act_dim: int) -> Twin:
+    """Algorithm 2: R_i(s,a) := Z_i(s). Same hidden layers; the first layer's state rows copy Z's,
+    its action rows are zero (inputs are cat([s, a]))."""
+    obs_dim = zf.w[0].shape[1]
+    rf = Twin(obs_dim + act_dim, zf.hidden, zf.n)
+    with torch.no_grad():
+        rf.w[0].zero_()
+        rf.w[0][:, :obs_dim].copy_(zf.w[0])
+        for i in range(3):
+            rf.b[i].copy_(zf.b[i])
+            if i > 0:
+                rf.w[i].copy_(zf.w[i])
+    return rf.to(zf.w[0].device)
+
+
+def c_beta(actor0, obs: torch.Tensor, beta: float) -> torch.Tensor:
+    """Eq. 22: C_beta(s) = min over +/- of log pi0(tanh(mu0 +/- beta sigma0)|s), from the raw
+    pre-tanh vectors mu0 +/- beta sigma0 (no grad)."""
+    with torch.no_grad():
+        mu, log_std = actor0(obs)
+        sd = log_std.exp()
+        lo = C.squashed_log_prob(mu, log_std, mu - beta * sd)
+        hi = C.squashed_log_prob(mu, log_std, mu + beta * sd)
+        return torch.minimum(lo, hi)
+
+
+def clip_beta(logp0: torch.Tensor, cb: torch.Tensor) -> torch.Tensor:
+    """Eq. 21: CLIP_beta(x) = softplus(x - C_beta(s)) + C_beta(s)."""
+    return F.softplus(logp0 - cb) + cb
+
+
+def main():
+    args = C.cli(Args, description=__doc__)
+    device = C.setup_torch(args.seed, args.threads, args.device)
+    blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
+                             instead="align.py takes an offline.pt from sac_ml.py or baselines/cql.py")
+    meta = dict(blob["meta"])
+    env = args.env or meta["env"]
+    level = args.level or meta["level"]
+    dataset = args.dataset or (meta.get("dataset") if args.env is None and args.level is None else None)
+    ds = C.resolve_dataset(env, level, dataset)
+    C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
+    obs_dim, act_dim = ds.obs_dim, ds.act_dim
+    out_dir = Path(args.run_dir) if args.run_dir else Path(args.ckpt).resolve().parent
+    out = out_dir / "aligned.pt"
+    if out.exists() and not args.overwrite:
+        raise C.UserError(f"{out} already exists; pass --overwrite to replace it, or --run-dir elsewhere")
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    actor0 = C.actor_from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)  # theta_0
+    alpha_off = float(blob["log_alpha"].exp().item()) if "log_alpha" in blob else 1.0
+    obs_t = torch.as_tensor(ds.observations, device=device)
+    act_t = torch.as_tensor(ds.actions, device=device)
+    rew_t = torch.as_tensor(ds.rewards, device=device)
+    nxt_t = torch.as_tensor(ds.next_observations, device=device)
+    done_t = torch.as_tensor(ds.terminals.astype(np.float32), device=device)
+
+    # ---- Z: from the checkpoint, or fitted here with pi0 frozen (Eqs. 13-15) -----------------
+    from_scratch = "zf" not in blob
+    zf = Twin(obs_dim).to(device)
+    if not from_scratch:
+        zf.load_state_dict(blob["zf"])
+    steps = args.z_steps if from_scratch else args.refine_steps
+    # section 6.3: a CQL policy's log-density is clipped at 0 from below when Z is fitted here
+    lp = (lambda x: x.clamp_min(0.0)) if from_scratch else (lambda x: x)
+    t0 = time.time()
+    if steps > 0:
+        opt = torch.optim.Adam(zf.parameters(), lr=args.z_lr)
+        gen = torch.Generator(device=device).manual_seed(args.seed)
+        bar = C.progress(steps, desc="fit Z")
+        for it in range(steps):
+            idx = torch.randint(0, len(ds), (args.batch_size,), device=device, generator=gen)
+            s, a, r, s2, d = obs_t[idx], act_t[idx], rew_t[idx], nxt_t[idx], done_t[idx]
+            with torch.no_grad():
+                a2, logp2 = actor0.sample(s2)
+                v2 = lp(logp2) + zf(s2).min(0).values
+                if args.z_target == "code":
+                    v2 = v2 - alpha_off * logp2
+                y = r + args.gamma * (1.0 - d) * v2
+                logp0 = lp(actor0.log_prob(s, a))
+            loss = (logp0 + zf(s) - y).pow(2).mean(1).sum()  # Eq. 13, semi-gradient
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            if (it + 1) % 1000 == 0:
+                if not np.isfinite(loss.item()):
+                    raise C.UserError(f"non-finite z_loss at step {it + 1} while fitting Z; nothing was written")
+                bar.set_postfix(z_loss=f"{loss.item() / 2:.3g}")
+            bar.update(1)
+        bar.close()
+
+    # ---- Algorithm 2 ------------------------------------------------------------------------
+    rf = r_from_z(zf, act_dim)
+    rf_target = copy.deepcopy(rf)
+    g = torch.Generator(device="cpu").manual_seed(args.seed)
+    m = min(4096, len(ds))
+    s_test = torch.cat([obs_t[:m], torch.randn(m, obs_dim, generator=g).to(device) * obs_t.std(0) * 3 + obs_t.mean(0)])
+    a_test = (torch.rand(2 * m, act_dim, generator=g) * 2 - 1).to(device)
+    with torch.no_grad():  # R(s,a) == Z(s) for dataset and random states, random actions
+        z_test = zf(s_test)
+        max_diff = (rf(torch.cat([s_test, a_test], -1)) - z_test).abs().max().item()
+    # exact up to float rounding (a matmul over obs+act columns may sum in another order)
+    if not max_diff <= 1e-5 * (1.0 + z_test.abs().max().item()):
+        raise RuntimeError(f"alignment failed: max |R - Z| = {max_diff}")
+
+    # ---- diagnostics ---------------------------------------------------------------------------
+    beta = args.beta if args.beta is not None else LEVEL_BETA.get(level, 7.0)
+    n = min(args.diag_samples, len(ds))
+    idx = torch.randperm(len(ds), generator=g)[:n].to(device)
+    s, a, r, s2, d = obs_t[idx], act_t[idx], rew_t[idx], nxt_t[idx], done_t[idx]
+    with torch.no_grad():
+        cb_s, cb_s2 = c_beta(actor0, s, beta), c_beta(actor0, s2, beta)
+        logp_a = actor0.log_prob(s, a)
+        a2, logp2 = actor0.sample(s2)
+        logp0_a2 = actor0.log_prob(s2, a2)
+        r_sa = rf(torch.cat([s, a], -1))  # (2, n)
+        r_next = rf_target(torch.cat([s2, a2], -1)).min(0).values
+        z_s = zf(s).min(0).values
+        # t=0 online critic (k = 1, alpha = 1, pi = pi0), Eqs. 30-31 with CLIP_beta (Eq. 21)
+        q_clip = clip_beta(logp_a, cb_s) + r_sa
+        y_clip = r + args.gamma * (1 - d) * (r_next + clip_beta(logp0_a2, cb_s2) - logp2)
+        res_clip = (q_clip - y_clip).pow(2).mean().item()
+        # the same without clipping (Eqs. 17-18)
+        res_raw = ((logp_a + r_sa) - (r + args.gamma * (1 - d) * (r_next + logp0_a2 - logp2))).pow(2).mean().item()
+        y_var = y_clip.var().item()
+        grid = [1.0, 2.0, 3.0, 5.0, 7.0, 10.0, 15.0, 20.0, 30.0]
+        z_med = z_s.abs().median().item()
+        cmeds = {b: c_beta(actor0, s, b).abs().median().item() for b in grid}
+        suggested = next((b for b in grid if cmeds[b] >= z_med), grid[-1])
+    report = dict(
+        checkpoint=str(Path(args.ckpt)), offline_algo=blob["algo"], dataset=ds.source, level=level,
+        z_source="fitted here (section 6.3, log pi0 clipped at 0)" if from_scratch else "offline checkpoint",
+        z_fit_steps=steps, max_abs_R_minus_Z=max_diff, beta=beta,
+        bellman_residual_t0=res_clip, bellman_residual_t0_unclipped=res_raw,
+        bellman_residual_t0_relative=res_clip / max(y_var, 1e-12),
+        C_beta_abs_median=c_beta(actor0, s, beta).abs().median().item(),
+        C_beta_abs_quartiles=[torch.quantile(cb_s.abs(), q).item() for q in (0.25, 0.75)],
+        Z_abs_median=z_med, Z_abs_quartiles=[torch.quantile(z_s.abs(), q).item() for q in (0.25, 0.75)],
+        log_pi0_data_median=logp_a.median().item(),
+        C_beta_abs_median_by_beta=cmeds, beta_suggested=suggested,
+        offline_alpha=alpha_off, diag_samples=n, seconds=time.time() - t0,
+    )
+    (out_dir / "align_report.json").write_text(json.dumps(report, indent=2))
+
+    if args.figure:
+        ood_ds = C.resolve_dataset(env, level, args.ood_dataset, quiet=True) if args.ood_dataset else ds
+        figure1(out_dir / "align_figure1.png", blob, actor0, rf, ds, ood_ds, beta, device, args.seed)
+
+    # ---- the aligned checkpoint -----------------------------------------------------------------
+    optimizers = {}
+    if args.carry_optimizers and "optimizers" in blob:  # the authors' code: offline Adam states carried
+        optimizers = {k: v for k, v in blob["optimizers"].items() if k in ("actor", "qf")}
+    payload = dict(actor_config=blob["actor_config"], actor=blob["actor"], actor0=blob["actor"],
+                   rf=rf.state_dict(), rf_target=rf_target.state_dict(), zf=zf.state_dict(),
+                   log_alpha=torch.zeros(1), optimizers=optimizers, offline_evals=blob.get("evals", []),
+                   report=report)
+    if "qf" in blob:  # kept aside for the ablations (R init by Q, BC only) and Figure 1
+        payload.update(qf_offline=blob["qf"], qf_offline_target=blob.get("qf_target", blob["qf"]))
+    meta.update(env=env, level=level, dataset=ds.source if dataset is None else dataset, offline_ckpt=str(args.ckpt),
+                offline_algo=blob["algo"], offline_run_dir=str(Path(args.ckpt).resolve().parent))
+    C.save_checkpoint(out, "aligned", "align", meta, **payload)
+    print(f"aligned: max|R-Z| = {max_diff:.2e}, Bellman residual at t=0 = {res_clip:.4g} "
+          f"(unclipped {res_raw:.4g}), median |C_beta| = {report['C_beta_abs_median']:.3g} vs median |Z| = "
+          f"{z_med:.3g} (beta {beta}; suggested {suggested})", flush=True)
+    print(f"wrote {out} and {out_dir / 'align_report.json'}; next: python aca_online.py --ckpt {out}", flush=True)
+
+
+def figure1(path, blob, actor0, rf, ds, ood_ds, beta, device, seed):
+    """Figure 1's layout: per action dim, sweep it over [-1, 1] with the others at the dataset
+    action; offline Q on the left axis, aligned Q = CLIP_beta(log pi0) + min R on the right."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rng = np.random.default_rng(seed)
+    i_in = int(rng.integers(len(ds)))
+    norms = np.abs(ood_ds.observations).sum(1)
+    hi = np.flatnonzero(norms >= np.quantile(norms, 0.98))
+    i_ood = int(rng.choice(hi))
+    rows = [("in-distribution", ds.observations[i_in], ds.actions[i_in]),
+            ("out-of-distribution (top 2% L1 norm)", ood_ds.observations[i_ood], ood_ds.actions[i_ood])]
+    act_dim = ds.act_dim
+    qf_off = None
+    if "qf" in blob:
+        qf_off = Twin(ds.obs_dim + act_dim).to(device)
+        qf_off.load_state_dict(blob["qf"])
+    sweep = torch.linspace(-0.99, 0.99, 101, device=device)  # [-1, 1] less the tanh poles
+    fig, axes = plt.subplots(2, act_dim, figsize=(3.0 * act_dim, 5.2), squeeze=False)
+    for r, (name, s_np, a_np) in enumerate(rows):
+        s = torch.as_tensor(s_np, device=device).expand(len(sweep), -1)
+        for j in range(act_dim):
+            a = torch.as_tensor(a_np, device=device).repeat(len(sweep), 1)
+            a[:, j] = sweep
+            with torch.no_grad():
+                q_al = clip_beta(actor0.log_prob(s, a), c_beta(actor0, s, beta)) + rf(torch.cat([s, a], -1)).min(0).values
+                q_of = qf_off(torch.cat([s, a], -1)).min(0).values if qf_off is not None else None
+            ax = axes[r, j]
+            x = sweep.cpu().numpy()
+            if q_of is not None:
+                ax.plot(x, q_of.cpu().numpy(), color="tab:blue", label="offline Q")
+            ax.set_yticks([])
+            ax2 = ax.twinx()
+            ax2.plot(x, q_al.cpu().numpy(), color="tab:red", label="aligned Q")
+            ax2.set_yticks([])
+            ax.axvline(float(a_np[j]), color="k", ls="--", lw=0.8)
+            ax.set_title(f"a[{j}] ({name.split(' ')[0]})", fontsize=8)
+            if r == 1:
+                ax.set_xlabel("action value")
+    h1 = [plt.Line2D([], [], color="tab:blue"), plt.Line2D([], [], color="tab:red"),
+          plt.Line2D([], [], color="k", ls="--")]
+    fig.legend(h1, ["offline Q (left axis)", "aligned Q (right axis)", "dataset action"], loc="lower center", ncol=3)
+    fig.suptitle("Offline Q vs aligned Q; top: in-distribution state, bottom: out-of-distribution state")
+    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+if __name__ == "__main__":
+    C.run_main(main)

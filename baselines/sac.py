@@ -1,0 +1,317 @@
+"""Online SAC: from scratch (the paper's "SAC" baseline), or from an offline checkpoint
+(--ckpt: SAC->SAC from sac_ml.py's offline.pt, CQL->SAC from baselines/cql.py's offline.pt).
+
+Standard SAC (Haarnoja et al. 2018) with twin Q, target entropy -|A|, one update per environment
+step as soon as the buffer holds more than one batch. From a checkpoint: load the policy, twin Q
+(+targets), temperature and optimiser states (as d3rlpy's load_model did), prefill the buffer with
+ALL dataset transitions, then plain SAC.
+
+With --snapshot-dir it also keeps policy snapshots with their evaluation returns: these are the
+behaviour agents from which make_dataset.py builds the built-in D4RL-style datasets.
+
+    python baselines/sac.py --env hopper --total-steps 100000
+    python baselines/sac.py --ckpt runs/hopper-medium__sac_ml__1/offline.pt
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import aca_common as C  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn as nn  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+
+
+@dataclass
+class Args:
+    env: str = "hopper"
+    """environment: hopper, halfcheetah or walker2d"""
+    level: str = "medium"
+    """dataset level (with --ckpt: the dataset whose transitions prefill the buffer)"""
+    dataset: Optional[str] = None
+    """explicit dataset (.hdf5 path, d4rl:..., minari:..., builtin:...); default from the checkpoint"""
+    ckpt: Optional[str] = None
+    """offline checkpoint to start from (SAC->SAC / CQL->SAC); none = SAC from scratch"""
+    seed: int = 1
+    """random seed"""
+    total_steps: int = 100_000
+    """environment steps (one update each)"""
+    random_steps: int = 0
+    """uniform-random actions for the first N steps (0 as in the paper's SAC; behaviour agents use 5000)"""
+    eval_every: int = 1000
+    """evaluate every N steps (0 = only at the end)"""
+    eval_episodes: int = 10
+    """evaluation episodes"""
+    batch_size: int = 256
+    """minibatch size"""
+    buffer_size: int = 1_000_000
+    """replay buffer capacity"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """Polyak step for the target critics"""
+    actor_lr: float = 3e-4
+    """policy learning rate"""
+    critic_lr: float = 3e-4
+    """Q learning rate"""
+    alpha_lr: float = 3e-4
+    """temperature learning rate"""
+    init_alpha: float = 1.0
+    """initial temperature (from scratch)"""
+    load_optimizers: bool = True
+    """with --ckpt: carry the offline Adam states over (as d3rlpy's load_model did)"""
+    snapshot_dir: Optional[str] = None
+    """keep policy snapshots + eval returns here (behaviour agents for make_dataset.py)"""
+    snapshot_every: int = 10_000
+    """steps between snapshots (with --snapshot-dir)"""
+    ckpt_every: int = 10_000
+    """steps between resumable checkpoints (0 = only at the end)"""
+    run_dir: Optional[str] = None
+    """run directory (default runs/<env>-<level>__sac__<seed>, or __sac_scratch__ without --ckpt)"""
+    resume: bool = False
+    """continue the run in --run-dir from its last checkpoint"""
+    overwrite: bool = False
+    """replace a run already in --run-dir"""
+    device: str = "cpu"
+    """torch device (cpu, cuda, cuda:1, ...)"""
+    threads: int = 1
+    """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
+    track: bool = False
+    """log to Weights & Biases (needs wandb)"""
+
+
+class TwinQ(nn.Module):
+    """Twin Q networks [obs+act, 256, 256, 1] as one batched ensemble: the first layer is one wide
+    matmul shared by both members, the others batched matmuls. nn.Linear's default init per member."""
+
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+        super().__init__()
+        dims = [in_dim, hidden, hidden, 1]
+        self.n, self.hidden = n, hidden
+        self.w = nn.ParameterList()
+        self.b = nn.ParameterList()
+        for fan_in, fan_out in zip(dims[:-1], dims[1:]):
+            bound = 1.0 / fan_in ** 0.5
+            self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
+            self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, in) shared by both members -> (n, B)."""
+        w0 = self.w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)  # (in, n*hidden)
+        h = (x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + self.b[0]
+        h = torch.relu(h)
+        h = torch.relu(torch.baddbmm(self.b[1], h, self.w[1]))
+        return torch.baddbmm(self.b[2], h, self.w[2]).squeeze(-1)
+
+
+def main():
+    args = C.cli(Args, description=__doc__)
+    device = C.setup_torch(args.seed, args.threads, args.device)
+    blob = None
+    if args.ckpt is not None:
+        blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
+                                 instead="SAC->SAC needs sac_ml.py's offline.pt, CQL->SAC baselines/cql.py's")
+        meta = blob["meta"]
+        env_name = meta["env"] if args.env == Args.env else args.env
+        level = meta["level"] if args.level == Args.level else args.level
+        dataset = args.dataset or meta.get("dataset")
+        ds = C.resolve_dataset(env_name, level, dataset)
+        C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
+        env_id, ref_min, ref_max = ds.env_id, ds.ref_min, ds.ref_max
+        script = "sac_from_" + blob["algo"]
+    else:
+        info = C.check_env_level(args.env, args.level)
+        env_name, level, ds = args.env, args.level, None
+        env_id, ref_min, ref_max = info.env_id, info.ref_min, info.ref_max
+        script = "sac_scratch"
+    run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
+    run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track)
+
+    env = C.make_env(env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    if ds is not None and (ds.obs_dim, ds.act_dim) != (obs_dim, act_dim):
+        raise C.UserError(f"dataset {ds.source} dims {ds.obs_dim}/{ds.act_dim} do not match {env_id}")
+
+    actor = C.SquashedGaussianActor(obs_dim, act_dim).to(device)
+    qf = TwinQ(obs_dim + act_dim).to(device)
+    log_alpha = torch.tensor([float(np.log(args.init_alpha))], device=device, requires_grad=True)
+    if blob is not None:
+        actor = C.actor_from_state(blob["actor_config"], blob["actor"], device)
+        qf.load_state_dict(blob["qf"])
+        log_alpha.data.copy_(blob["log_alpha"].to(device))
+    qf_target = copy.deepcopy(qf).requires_grad_(False)
+    if blob is not None and "qf_target" in blob:
+        qf_target.load_state_dict(blob["qf_target"])
+    adam = dict(fused=True) if device.type in ("cpu", "cuda") else {}
+    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **adam)
+    q_opt = torch.optim.Adam(qf.parameters(), lr=args.critic_lr, **adam)
+    alpha_opt = torch.optim.Adam([log_alpha], lr=args.alpha_lr, **adam)
+    if blob is not None and args.load_optimizers and "optimizers" in blob:
+        for opt, key in ((actor_opt, "actor"), (q_opt, "qf"), (alpha_opt, "alpha")):
+            if key in blob["optimizers"]:
+                opt.load_state_dict(blob["optimizers"][key])
+    target_entropy = -float(act_dim)
+
+    rb = C.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) if ds is not None else 0), device)
+    if ds is not None:
+        rb.add_dataset(ds)  # SAC->SAC / CQL->SAC: prefill with ALL dataset transitions
+
+    snap_dir = Path(args.snapshot_dir) if args.snapshot_dir else None
+    manifest = None
+    if snap_dir is not None:
+        snap_dir.mkdir(parents=True, exist_ok=True)
+        mf = snap_dir / "manifest.json"
+        if mf.is_file() and not args.resume:
+            raise C.UserError(f"snapshot dir {snap_dir} already holds a manifest; use another --snapshot-dir or --resume")
+        manifest = json.loads(mf.read_text()) if mf.is_file() else dict(
+            env=env_name, env_id=env_id, seed=args.seed, trainer="baselines/sac.py", snapshots=[],
+            random_return=float(C.evaluate(None, env_id, args.eval_episodes, 10_000, random_actions=True)[0].mean()))
+
+    ckpt_path = run.dir / "online.pt"
+    start_step, global_update = 0, 0
+    if args.resume:
+        st = C.load_checkpoint(ckpt_path, phases=("online",), algos=(script,))
+        actor.load_state_dict(st["actor"])
+        qf.load_state_dict(st["qf"])
+        qf_target.load_state_dict(st["qf_target"])
+        log_alpha.data.copy_(st["log_alpha"])
+        for opt, key in ((actor_opt, "actor"), (q_opt, "qf"), (alpha_opt, "alpha")):
+            opt.load_state_dict(st["optimizers"][key])
+        rb.load_state_dict(st["buffer"])
+        torch.set_rng_state(st["rng"]["torch"])
+        start_step, global_update = st["step"], st["updates"]
+        run.truncate_evals("online", start_step)
+        print(f"resumed {ckpt_path} at step {start_step}", flush=True)
+
+    meta = dict(env=env_name, env_id=env_id, level=level, dataset=ds.source if ds is not None else None,
+                seed=args.seed, script="baselines/sac.py")
+
+    def save(step):
+        C.save_checkpoint(
+            ckpt_path, "online", script, meta, actor_config=actor.config, actor=actor.state_dict(),
+            qf=qf.state_dict(), qf_target=qf_target.state_dict(), log_alpha=log_alpha.detach().cpu(),
+            optimizers=dict(actor=actor_opt.state_dict(), qf=q_opt.state_dict(), alpha=alpha_opt.state_dict()),
+            buffer=rb.state_dict(), rng=dict(torch=torch.get_rng_state()), step=step, updates=global_update,
+            evals=run.evals)
+
+    def do_eval(step):
+        rets, _ = C.evaluate(actor, env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
+        score = C.normalized_score(rets.mean(), ref_min, ref_max)
+        run.log_eval("online", step, rets, score)
+        return rets, score
+
+    def snapshot(step, rets):
+        name = f"policy_{step:07d}.pt"
+        torch.save(dict(actor_config=actor.config, actor={k: v.cpu() for k, v in actor.state_dict().items()}),
+                   snap_dir / name)
+        manifest["snapshots"] = [s for s in manifest["snapshots"] if s["step"] != step]
+        manifest["snapshots"].append(dict(file=name, step=step, eval_return=float(rets.mean()),
+                                          eval_return_std=float(rets.std())))
+        tmp = snap_dir / ".manifest.json.tmp"
+        tmp.write_text(json.dumps(manifest, indent=1))
+        tmp.replace(snap_dir / "manifest.json")
+
+    if start_step == 0:
+        rets, score = do_eval(0)
+        if snap_dir is not None:
+            snapshot(0, rets)
+
+    obs, _ = env.reset(seed=args.seed + start_step)
+    ep_ret, ep_len, last_score = 0.0, 0, (run.evals[-1]["normalized_score"] if run.evals else float("nan"))
+    timer = C.Timer()
+    t_start = time.time()
+    bar = C.progress(args.total_steps, start_step, desc=script)
+    for step in range(start_step, args.total_steps):
+        if step < args.random_steps:
+            action = np.random.uniform(-1, 1, act_dim).astype(np.float32)
+        else:
+            action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None],
+                               deterministic=False)[0].cpu().numpy()
+        next_obs, reward, term, trunc, _ = env.step(action)
+        rb.add(obs, action, reward, next_obs, term)  # a time-limit truncation is not terminal
+        ep_ret += reward
+        ep_len += 1
+        obs = next_obs
+        if term or trunc:
+            run.log("charts/train_episodic_return", ep_ret, step)
+            run.log("charts/episodic_length", ep_len, step)
+            obs, _ = env.reset()
+            ep_ret, ep_len = 0.0, 0
+
+        if rb.size > args.batch_size:
+            with timer:
+                b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size)
+                # temperature (11): minimise -log_alpha * (log pi(a~|s) - H_bar), H_bar = -|A|
+                with torch.no_grad():
+                    _, logp_t = actor.sample(b_obs)
+                alpha_loss = -(log_alpha * (logp_t + target_entropy)).mean()
+                alpha_opt.zero_grad(set_to_none=True)
+                alpha_loss.backward()
+                alpha_opt.step()
+                alpha = log_alpha.detach().exp()
+                # critic: y = r + gamma (1-d) (min_i Qbar_i(s',a') - alpha log pi(a'|s')), a' ~ pi(s')
+                with torch.no_grad():
+                    next_a, next_logp = actor.sample(b_next)
+                    q_next = qf_target(torch.cat([b_next, next_a], -1)).min(0).values - alpha * next_logp
+                    y = b_rew + args.gamma * (1.0 - b_done) * q_next
+                q = qf(torch.cat([b_obs, b_act], -1))
+                q_loss = F.mse_loss(q, y.expand_as(q), reduction="none").mean(1).sum()
+                q_opt.zero_grad(set_to_none=True)
+                q_loss.backward()
+                q_opt.step()
+                # actor: mean(alpha log pi(a|s) - min_i Q_i(s,a)), a ~ pi(s) reparameterised
+                pi_a, logp = actor.sample(b_obs)
+                q_pi = qf(torch.cat([b_obs, pi_a], -1)).min(0).values
+                actor_loss = (alpha * logp - q_pi).mean()
+                actor_opt.zero_grad(set_to_none=True)
+                actor_loss.backward()
+                actor_opt.step()
+                with torch.no_grad():
+                    torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
+                global_update += 1
+            if global_update % 1000 == 0:
+                run.log("losses/qf_loss", q_loss.item() / 2, step)
+                run.log("losses/qf_values", q.mean().item(), step)
+                run.log("losses/actor_loss", actor_loss.item(), step)
+                run.log("losses/alpha", alpha.item(), step)
+                run.log("losses/alpha_loss", alpha_loss.item(), step)
+                run.log("charts/SPS", timer.rate(), step)
+                if not (np.isfinite(q_loss.item()) and np.isfinite(actor_loss.item())):
+                    raise C.UserError(f"non-finite loss at step {step} (qf_loss={q_loss.item()}, "
+                                      f"actor_loss={actor_loss.item()}); last good checkpoint: {ckpt_path}")
+
+        done_steps = step + 1
+        if args.eval_every and done_steps % args.eval_every == 0 or done_steps == args.total_steps:
+            rets, last_score = do_eval(done_steps)
+            bar.set_postfix(score=f"{last_score:.1f}", ret=f"{rets.mean():.0f}")
+        if snap_dir is not None and (done_steps % args.snapshot_every == 0 or done_steps == args.total_steps):
+            srets = rets if (args.eval_every and done_steps % args.eval_every == 0) or done_steps == args.total_steps \
+                else do_eval(done_steps)[0]
+            snapshot(done_steps, srets)
+        if args.ckpt_every and done_steps % args.ckpt_every == 0 and done_steps != args.total_steps:
+            save(done_steps)
+        bar.update(1)
+    bar.close()
+    save(args.total_steps)
+    final = run.evals[-1]
+    run.write_summary(script=f"baselines/sac.py ({script})", env_id=env_id, dataset=meta["dataset"], seed=args.seed,
+                      steps=args.total_steps, final_return=final["return_mean"],
+                      final_normalized_score=final["normalized_score"],
+                      updates_per_s=timer.rate(), wall_s=time.time() - t_start)
+    run.close()
+    print(f"final return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
+          f"{run.dir}", flush=True)
+
+
+if __name__ == "__main__":
+    C.run_main(main)

@@ -1,0 +1,279 @@
+"""Phase 1 of ACA: offline SAC+ML with the twin state baseline Z(s) (Algorithm 1).
+
+SAC on a fixed dataset, with a maximum-likelihood regulariser on the dataset actions (Eq. 7) and
+Z_1, Z_2 fitted in the same loop by the Bellman residual of Q(s,a) = log pi(a|s) + Z(s) (Eqs. 13-15).
+Z has no influence on SAC+ML itself (A.1); it prepares the alignment (align.py).
+
+    python sac_ml.py --env hopper --level medium
+    python align.py --ckpt runs/hopper-medium__sac_ml__1/offline.pt
+
+Where the paper and the authors' code differ (see --help of each flag):
+  --lambda-form code   lambda = omega / mean|min Q(s,b)| at sampled b (authors' code, default)
+             paper     lambda = omega / mean min Q(s,a) at dataset a (Eq. 8)
+  --z-target   paper   y_Z = r + g(1-d)(log pi(a'|s') + min Z(s'))  (Eq. 14, default)
+               code    ... - alpha log pi(a'|s') as well (authors' code)
+  --update-order authors  temperature, critics, Z, actor, each seeing the last one's step (default)
+                 paper    temperature, critics, actor, Z (Algorithm 1)
+                 joint    every loss on one parameter snapshot, one optimiser step (rlkit's order)
+Transitions: the dataset's next_observations; timeouts are not terminals (we bootstrap).
+"""
+
+from __future__ import annotations
+
+import copy
+import time
+from dataclasses import dataclass
+from typing import Literal, Optional
+
+import aca_common as C
+
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+
+@dataclass
+class Args:
+    env: str = "hopper"
+    """environment: hopper, halfcheetah or walker2d"""
+    level: str = "medium"
+    """dataset level: random, medium, medium-replay, medium-expert, expert"""
+    dataset: Optional[str] = None
+    """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
+    download: bool = False
+    """let minari download a minari: dataset (needs a network)"""
+    seed: int = 1
+    """random seed"""
+    total_steps: int = 500_000
+    """offline iterations (one minibatch each)"""
+    eval_every: int = 1000
+    """evaluate every N iterations (0 = only at the end)"""
+    eval_episodes: int = 10
+    """evaluation episodes"""
+    batch_size: int = 256
+    """minibatch size"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """Polyak step for the target critics"""
+    actor_lr: float = 3e-4
+    """policy learning rate (Table 9)"""
+    critic_lr: float = 3e-4
+    """Q learning rate"""
+    z_lr: float = 3e-4
+    """Z learning rate"""
+    alpha_lr: float = 3e-4
+    """temperature learning rate"""
+    init_alpha: float = 1.0
+    """initial temperature"""
+    omega: float = 30.0
+    """omega of Eq. 8 (Table 7)"""
+    lambda_form: Literal["code", "paper"] = "code"
+    """code: omega/mean|min Q(s,b)|, b~pi (authors); paper: omega/mean min Q(s,a_data) (Eq. 8)"""
+    z_target: Literal["paper", "code"] = "paper"
+    """paper: Eq. 14; code: the authors' target, which also subtracts alpha log pi(a'|s')"""
+    update_order: Literal["authors", "paper", "joint"] = "authors"
+    """authors: alpha, Q, Z, actor; paper: alpha, Q, actor, Z (Alg. 1); joint: one snapshot, one step"""
+    log_std_min: float = -20.0
+    """policy log_std lower clamp (authors: -20; CleanRL: -5)"""
+    ckpt_every: int = 50_000
+    """iterations between resumable checkpoints (0 = only at the end)"""
+    run_dir: Optional[str] = None
+    """run directory (default runs/<env>-<level>__sac_ml__<seed>)"""
+    resume: bool = False
+    """continue the run in --run-dir from its last checkpoint"""
+    overwrite: bool = False
+    """replace a run already in --run-dir"""
+    device: str = "cpu"
+    """torch device (cpu, cuda, cuda:1, ...)"""
+    threads: int = 1
+    """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
+    track: bool = False
+    """log to Weights & Biases (needs wandb)"""
+
+
+class Twin(nn.Module):
+    """Twin MLPs [in, 256, 256, 1] as one batched ensemble (Q: in = obs+act; Z: in = obs): the first
+    layer is one wide matmul shared by both members, the others batched matmuls. nn.Linear's default
+    init per member. `detach=True` uses detached weights (the actor's view of the critic)."""
+
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+        super().__init__()
+        dims = [in_dim, hidden, hidden, 1]
+        self.n, self.hidden = n, hidden
+        self.w = nn.ParameterList()
+        self.b = nn.ParameterList()
+        for fan_in, fan_out in zip(dims[:-1], dims[1:]):
+            bound = 1.0 / fan_in ** 0.5
+            self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
+            self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """x: (B, in) -> (n, B)."""
+        w = [p.detach() for p in self.w] if detach else list(self.w)
+        b = [p.detach() for p in self.b] if detach else list(self.b)
+        w0 = w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)  # (in, n*hidden): one wide matmul
+        h = torch.relu((x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + b[0])
+        h = torch.relu(torch.baddbmm(b[1], h, w[1]))
+        return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
+
+
+def main():
+    args = C.cli(Args, description=__doc__)
+    device = C.setup_torch(args.seed, args.threads, args.device)
+    ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
+    run_dir = args.run_dir or C.default_run_dir(args.env, args.level, "sac_ml", args.seed, args.dataset)
+    run = C.Run(run_dir, args, "sac_ml", resume=args.resume, overwrite=args.overwrite, track=args.track)
+    obs_dim, act_dim = ds.obs_dim, ds.act_dim
+
+    actor = C.SquashedGaussianActor(obs_dim, act_dim, log_std_min=args.log_std_min).to(device)
+    qf = Twin(obs_dim + act_dim).to(device)
+    qf_target = copy.deepcopy(qf).requires_grad_(False)
+    zf = Twin(obs_dim).to(device)  # Z_1, Z_2 (no target network: semi-gradient, Eq. 14)
+    log_alpha = torch.tensor([float(np.log(args.init_alpha))], device=device, requires_grad=True)
+    adam = dict(fused=True) if device.type in ("cpu", "cuda") else {}
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **adam),
+                qf=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, **adam),
+                zf=torch.optim.Adam(zf.parameters(), lr=args.z_lr, **adam),
+                alpha=torch.optim.Adam([log_alpha], lr=args.alpha_lr, **adam))
+    target_entropy = -float(act_dim)  # H_bar = |A| (Table 9), standard SAC target entropy -|A|
+
+    rb = C.ReplayBuffer(obs_dim, act_dim, len(ds), device)
+    rb.add_dataset(ds)
+    ckpt_path = run.dir / "offline.pt"
+    meta = dict(env=ds.env_name or args.env, env_id=ds.env_id, level=ds.level or args.level,
+                dataset=args.dataset or ds.source, dataset_info=ds.describe(), seed=args.seed,
+                script="sac_ml.py", args=vars(args))
+    start = 0
+    if args.resume:
+        st = C.load_checkpoint(ckpt_path, phases=("offline",), algos=("sac_ml",))
+        C.check_ckpt_dims(st, ckpt_path, obs_dim, act_dim, f"dataset {ds.source}")
+        for mod, key in ((actor, "actor"), (qf, "qf"), (qf_target, "qf_target"), (zf, "zf")):
+            mod.load_state_dict(st[key])
+        log_alpha.data.copy_(st["log_alpha"])
+        for key, opt in opts.items():
+            opt.load_state_dict(st["optimizers"][key])
+        torch.set_rng_state(st["rng"]["torch"])
+        start = st["step"]
+        run.truncate_evals("offline", start)
+        print(f"resumed {ckpt_path} at iteration {start}", flush=True)
+
+    def save(step):
+        C.save_checkpoint(ckpt_path, "offline", "sac_ml", meta, actor_config=actor.config, actor=actor.state_dict(),
+                          qf=qf.state_dict(), qf_target=qf_target.state_dict(), zf=zf.state_dict(),
+                          log_alpha=log_alpha.detach().cpu(), optimizers={k: o.state_dict() for k, o in opts.items()},
+                          rng=dict(torch=torch.get_rng_state()), step=step, total_steps=args.total_steps,
+                          evals=run.evals)
+
+    def do_eval(step):
+        rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
+        return run.log_eval("offline", step, rets, ds.score(rets.mean()))
+
+    def alpha_loss_fn(b_obs):  # temperature (11)
+        with torch.no_grad():
+            _, logp = actor.sample(b_obs)
+        return -(log_alpha * (logp + target_entropy)).mean()
+
+    def critic_loss_fn(b_obs, b_act, b_rew, b_next, b_done, alpha):  # critics (9)-(10)
+        with torch.no_grad():
+            next_a, next_logp = actor.sample(b_next)
+            q_next = qf_target(torch.cat([b_next, next_a], -1)).min(0).values - alpha * next_logp
+            y = b_rew + args.gamma * (1.0 - b_done) * q_next
+        q = qf(torch.cat([b_obs, b_act], -1))
+        return (q - y).pow(2).mean(1).sum(), q
+
+    def z_loss_fn(b_obs, b_act, b_rew, b_next, b_done, alpha):  # baselines (13)-(15), semi-gradient
+        with torch.no_grad():
+            logp_data = actor.log_prob(b_obs, b_act)
+            next_a, next_logp = actor.sample(b_next)
+            v_next = next_logp + zf(b_next).min(0).values
+            if args.z_target == "code":
+                v_next = v_next - alpha * next_logp
+            y_z = b_rew + args.gamma * (1.0 - b_done) * v_next
+        z = zf(b_obs)
+        return (logp_data + z - y_z).pow(2).mean(1).sum()
+
+    def actor_loss_fn(b_obs, b_act, alpha):  # actor (7)-(8); Q's weights detached (no grad into Q)
+        b, logp_b = actor.sample(b_obs)
+        q_b = qf(torch.cat([b_obs, b], -1), detach=True).min(0).values
+        if args.lambda_form == "code":
+            lam = args.omega / q_b.abs().mean().detach()
+        else:
+            with torch.no_grad():
+                lam = args.omega / qf(torch.cat([b_obs, b_act], -1)).min(0).values.mean()
+        ml = actor.log_prob(b_obs, b_act).mean()
+        return lam * (alpha * logp_b - q_b).mean() - ml, ml
+
+    def step_(loss, key):
+        opts[key].zero_grad(set_to_none=True)
+        loss.backward()
+        opts[key].step()
+
+    if start == 0 and args.eval_every:
+        do_eval(0)
+    timer = C.Timer()
+    t0 = time.time()
+    bar = C.progress(args.total_steps, start, desc="sac_ml")
+    logs = {}
+    for it in range(start, args.total_steps):
+        with timer:
+            batch = rb.sample(args.batch_size)
+            b_obs, b_act = batch[0], batch[1]
+            if args.update_order == "joint":
+                alpha = log_alpha.detach().exp()
+                a_loss = alpha_loss_fn(b_obs)
+                q_loss, q = critic_loss_fn(*batch, alpha)
+                z_loss = z_loss_fn(*batch, alpha)
+                pi_loss, ml = actor_loss_fn(b_obs, b_act, alpha)
+                for o in opts.values():
+                    o.zero_grad(set_to_none=True)
+                (a_loss + q_loss + z_loss + pi_loss).backward()
+                for o in opts.values():
+                    o.step()
+            else:
+                a_loss = alpha_loss_fn(b_obs)
+                step_(a_loss, "alpha")
+                alpha = log_alpha.detach().exp()
+                q_loss, q = critic_loss_fn(*batch, alpha)
+                step_(q_loss, "qf")
+                if args.update_order == "authors":
+                    z_loss = z_loss_fn(*batch, alpha)
+                    step_(z_loss, "zf")
+                pi_loss, ml = actor_loss_fn(b_obs, b_act, alpha)
+                step_(pi_loss, "actor")
+                if args.update_order == "paper":
+                    z_loss = z_loss_fn(*batch, alpha)
+                    step_(z_loss, "zf")
+            with torch.no_grad():  # Polyak on the Q targets
+                torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
+        done = it + 1
+        if done % 1000 == 0 or done == args.total_steps:
+            logs = {"losses/qf_loss": q_loss.item() / 2, "losses/qf_values": q.mean().item(),
+                    "losses/z_loss": z_loss.item() / 2, "losses/actor_loss": pi_loss.item(),
+                    "losses/ml_logp": ml.item(), "losses/alpha": alpha.item(), "losses/alpha_loss": a_loss.item()}
+            for k, v in logs.items():
+                if not np.isfinite(v):
+                    raise C.UserError(f"non-finite {k.split('/')[1]} ({v}) at iteration {done}; the last good "
+                                      f"checkpoint is {ckpt_path if ckpt_path.exists() else 'none yet'}")
+                run.log(k, v, done)
+            run.log("charts/SPS", timer.rate(), done)
+        if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
+            row = do_eval(done)
+            bar.set_postfix(score=f"{row['normalized_score']:.1f}")
+        if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
+            save(done)
+        bar.update(1)
+    bar.close()
+    save(args.total_steps)
+    final = run.evals[-1]
+    run.write_summary(script="sac_ml.py", env_id=ds.env_id, dataset=ds.source, seed=args.seed, steps=args.total_steps,
+                      final_return=final["return_mean"], final_normalized_score=final["normalized_score"],
+                      updates_per_s=timer.rate(), wall_s=time.time() - t0, checkpoint=str(ckpt_path))
+    run.close()
+    print(f"offline: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
+          f"next: python align.py --ckpt {ckpt_path}", flush=True)
+
+
+if __name__ == "__main__":
+    C.run_main(main)

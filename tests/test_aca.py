@@ -1,0 +1,157 @@
+"""Issue 3: the ACA pipeline's pieces against their formulas, and the three scripts chained."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from torch.distributions import Normal, TransformedDistribution
+from torch.distributions.transforms import TanhTransform
+
+from conftest import C, assert_user_error, run_script
+
+import align
+import aca_online
+
+
+def test_squashed_log_prob_matches_torch_distributions():
+    torch.manual_seed(0)
+    actor = C.SquashedGaussianActor(11, 3)
+    s = torch.randn(64, 11)
+    a = torch.rand(64, 3) * 1.9 - 0.95
+    mu, log_std = actor(s)
+    ref = TransformedDistribution(Normal(mu, log_std.exp()), [TanhTransform()]).log_prob(a).sum(-1)
+    torch.testing.assert_close(actor.log_prob(s, a), ref, rtol=1e-4, atol=1e-4)
+    # sampled actions: log-prob from the raw u equals the given-action form
+    a2, logp2, u2 = actor.sample(s, with_u=True)
+    torch.testing.assert_close(actor.log_prob_u(s, u2), logp2)
+    inside = a2.abs().max(-1).values < 0.99
+    torch.testing.assert_close(actor.log_prob(s, a2)[inside], logp2[inside], rtol=1e-4, atol=1e-3)
+
+
+def test_r_equals_z_exactly_for_random_states_and_actions():
+    torch.manual_seed(1)
+    zf = align.Twin(11)
+    for p in zf.parameters():  # a Z that is not at its init
+        p.data.normal_()
+    rf = align.r_from_z(zf, 3)
+    s = torch.randn(1000, 11) * 5
+    a = torch.rand(1000, 3) * 2 - 1
+    z = zf(s)
+    r = rf(torch.cat([s, a], -1))
+    assert r.shape == (2, 1000)
+    assert (r - z).abs().max().item() <= 1e-5 * z.abs().max().item()
+    # and R depends on the action once trained: the action columns are real parameters
+    assert rf.w[0].shape == (2, 14, 256) and rf.w[0].requires_grad
+
+
+def test_r_of_aca_online_loads_r_of_align():
+    rf = align.r_from_z(align.Twin(11), 3)
+    twin = aca_online.Twin(14)
+    twin.load_state_dict(rf.state_dict())
+    x = torch.randn(5, 14)
+    torch.testing.assert_close(twin(x), rf(x))
+
+
+def test_c_beta_and_clip_beta_formulas():
+    torch.manual_seed(2)
+    actor0 = C.SquashedGaussianActor(11, 3)
+    s = torch.randn(32, 11)
+    beta = 7.0
+    cb = aca_online.c_beta(actor0, s, beta)
+    mu, log_std = actor0(s)
+    sd = log_std.exp()
+    # by hand from the raw pre-tanh values (tanh saturates at beta sigma; use the stable form)
+    def by_hand(u):
+        gauss = Normal(mu, sd).log_prob(u).sum(-1)
+        return gauss - (2 * (math.log(2) - u - torch.nn.functional.softplus(-2 * u))).sum(-1)
+    expect = torch.minimum(by_hand(mu - beta * sd), by_hand(mu + beta * sd))
+    torch.testing.assert_close(cb, expect)
+    x = torch.linspace(-500, 50, 200).unsqueeze(1).expand(200, 32)
+    clipped = aca_online.clip_beta(x, cb)
+    ok = (x - cb) < 40  # where the textbook form does not overflow
+    torch.testing.assert_close(clipped[ok], (torch.log1p(torch.exp(x - cb)) + cb)[ok])
+    assert (clipped >= cb - 1e-5).all()  # lower bound C_beta
+    assert (clipped >= x - 1e-4).all()  # never below the input
+    far = x[-1] - cb > 30
+    torch.testing.assert_close(clipped[-1][far], x[-1][far])  # identity well above C_beta
+    torch.testing.assert_close(align.clip_beta(x, cb), clipped)
+    torch.testing.assert_close(align.c_beta(actor0, s, beta), cb)
+
+
+@pytest.mark.parametrize("level,steps,expect", [
+    ("medium", 0, 1.0), ("medium", 10_000, 0.75), ("medium", 20_000, 0.5), ("medium", 60_000, 0.5),
+    ("random", 5_000, 0.5), ("random", 10_000, 0.0), ("expert", 50_000, 1.0),
+])
+def test_k_schedule(level, steps, expect):
+    _, (k0, K, k_min), _ = aca_online.LEVEL_SETTINGS[level]
+    k = k0
+    for _ in range(steps):
+        k = aca_online.k_schedule(k, k0, K, k_min)
+    assert k == pytest.approx(expect, abs=1e-6)
+
+
+def test_actor_gradient_flows_through_log_pi0():
+    """Eq. 29: with R constant, the actor's gradient comes from k CLIP(log pi0(a|s)) through a."""
+    torch.manual_seed(3)
+    actor = C.SquashedGaussianActor(11, 3)
+    actor0 = C.SquashedGaussianActor(11, 3).requires_grad_(False)
+    s = torch.randn(16, 11)
+    _, _, u = actor.sample(s, with_u=True)
+    q = aca_online.clip_beta(actor0.log_prob_u(s, u), aca_online.c_beta(actor0, s, 7.0))
+    (-q.mean()).backward()
+    g = torch.cat([p.grad.flatten() for p in actor.parameters() if p.grad is not None])
+    assert g.abs().sum() > 0
+    assert all(p.grad is None for p in actor0.parameters())
+
+
+def test_chain_sac_ml_align_online(tiny_data, tmp_path):
+    d = tiny_data / "hopper-medium-replay.hdf5"
+    off = tmp_path / "off"
+    p = run_script("sac_ml.py", "--dataset", d, "--env", "hopper", "--level", "medium-replay", "--total-steps", 300,
+                   "--eval-every", 150, "--eval-episodes", 2, "--run-dir", off)
+    assert p.returncode == 0, p.stderr[-3000:]
+    blob = C.load_checkpoint(off / "offline.pt", phases=("offline",))
+    assert blob["step"] == 300 and "zf" in blob and "qf" in blob
+    assert (off / "summary.json").is_file() and (off / "evals.csv").read_text().count("offline,") == 3
+    assert list(off.glob("events.out.tfevents.*"))
+    p = run_script("align.py", "--ckpt", off / "offline.pt", "--diag-samples", 500)
+    assert p.returncode == 0, p.stderr[-3000:]
+    import json
+    rep = json.loads((off / "align_report.json").read_text())
+    for key in ("max_abs_R_minus_Z", "bellman_residual_t0", "C_beta_abs_median", "Z_abs_median"):
+        assert np.isfinite(rep[key])
+    assert rep["max_abs_R_minus_Z"] <= 1e-4 and (off / "align_figure1.png").stat().st_size > 10_000
+    al = C.load_checkpoint(off / "aligned.pt", phases=("aligned",))
+    assert float(al["log_alpha"]) == 0.0 and "qf_offline" in al
+    on = tmp_path / "on"
+    p = run_script("aca_online.py", "--ckpt", off / "aligned.pt", "--total-steps", 300, "--eval-every", 150,
+                   "--eval-episodes", 2, "--run-dir", on, "--top-n", 2)
+    assert p.returncode == 0, p.stderr[-3000:]
+    ob = C.load_checkpoint(on / "online.pt", phases=("online",))
+    assert ob["step"] == 300 and ob["buffer"]["size"] > 300
+    summ = json.loads((on / "summary.json").read_text())
+    assert summ["updates_per_s"] > 0 and summ["offline_normalized_score"] is not None
+    # align refuses to overwrite, online refuses a run dir that holds a run
+    assert_user_error(run_script("align.py", "--ckpt", off / "offline.pt"), "already exists")
+    assert_user_error(run_script("aca_online.py", "--ckpt", off / "aligned.pt", "--run-dir", on), "already holds")
+
+
+def test_wrong_phase_and_wrong_dims(tiny_data, tmp_path):
+    off = tmp_path / "off"
+    p = run_script("sac_ml.py", "--dataset", tiny_data / "hopper-medium.hdf5", "--env", "hopper", "--total-steps", 20,
+                   "--eval-every", 0, "--eval-episodes", 1, "--run-dir", off)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert_user_error(run_script("aca_online.py", "--ckpt", off / "offline.pt", "--run-dir", tmp_path / "x"),
+                      "align.py")
+    # a hopper checkpoint on walker2d data
+    from conftest import write_d4rl
+    w = write_d4rl(tmp_path / "walker2d_medium-v2.hdf5", obs_dim=17, act_dim=6)
+    assert_user_error(run_script("align.py", "--ckpt", off / "offline.pt", "--dataset", w, "--run-dir", tmp_path / "y"),
+                      "dims")
+    assert not (tmp_path / "y").exists()
+    # missing and corrupt checkpoints
+    assert_user_error(run_script("align.py", "--ckpt", tmp_path / "nope.pt"), "does not exist")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes((off / "offline.pt").read_bytes()[:5000])
+    assert_user_error(run_script("align.py", "--ckpt", bad), "corrupt")

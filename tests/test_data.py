@@ -1,0 +1,170 @@
+"""Issue 2: reading D4RL / Minari / built-in data, validation, and one-line errors."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from conftest import C, assert_user_error, run_script, write_d4rl
+
+
+def test_d4rl_float32_roundtrip(tmp_path):
+    p = write_d4rl(tmp_path / "hopper_medium-v2.hdf5")
+    ds = C.read_d4rl_hdf5(p, "hopper", "medium")
+    assert len(ds) == 600 and ds.observations.dtype == np.float32
+    assert ds.env_id == "Hopper-v4"
+    # timeouts are not terminals, and episodes split at both
+    assert ds.terminals.sum() == 1 and ds.timeouts.sum() == 6
+    bounds = ds.episode_bounds()
+    assert bounds[0] == (0, 51) and bounds[-1][1] == 600 and len(bounds) == 7
+
+
+def test_d4rl_float64_medium_replay(tmp_path):
+    p = write_d4rl(tmp_path / "hopper_medium_replay-v2.hdf5", dtype=np.float64)
+    ds = C.read_d4rl_hdf5(p, "hopper", "medium-replay")
+    assert ds.observations.dtype == np.float32 and ds.rewards.dtype == np.float32
+    with h5py.File(p) as f:
+        np.testing.assert_allclose(ds.rewards, f["rewards"][()].astype(np.float32))
+
+
+def test_d4rl_without_next_observations_uses_next_row(tmp_path):
+    p = write_d4rl(tmp_path / "hopper_medium-v2.hdf5", drop=("next_observations",))
+    with h5py.File(p) as f:
+        obs, tout = f["observations"][()], f["timeouts"][()]
+    ds = C.read_d4rl_hdf5(p, "hopper", "medium")
+    assert len(ds) == 600 - tout.sum()  # timeout rows dropped (d4rl.qlearning_dataset), last row too
+    np.testing.assert_array_equal(ds.next_observations[0], obs[1])
+
+
+def test_d4rl_dir_lookup_and_default_resolution(tmp_path, monkeypatch, capsys):
+    write_d4rl(tmp_path / "hopper_medium-v2.hdf5")
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path))
+    ds = C.resolve_dataset(dataset="d4rl:hopper-medium-v2")
+    assert ds.source == "d4rl:hopper-medium-v2" and len(ds) == 600
+    ds2 = C.resolve_dataset("hopper", "medium")  # a local D4RL file wins over built-in
+    assert ds2.source == "d4rl:hopper-medium-v2"
+    assert "dataset: d4rl:hopper-medium-v2" in capsys.readouterr().out
+
+
+def test_top_episodes_by_return(tmp_path):
+    ds = C.read_d4rl_hdf5(write_d4rl(tmp_path / "hopper_medium-v2.hdf5"), "hopper", "medium")
+    rets = ds.episode_returns()
+    rows = ds.top_episodes(2)
+    best = np.argsort(-rets)[:2]
+    bounds = ds.episode_bounds()
+    assert len(rows) == sum(bounds[i][1] - bounds[i][0] for i in best)
+    assert ds.rewards[rows].sum() == pytest.approx(rets[best].sum(), rel=1e-5)
+
+
+def test_minari_dataset_made_with_minari_api(tmp_path, monkeypatch):
+    minari = pytest.importorskip("minari")
+    from minari.data_collector import EpisodeBuffer
+
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "minari"))
+    rng = np.random.default_rng(0)
+    buffers = []
+    for ep, (t, term) in enumerate([(30, True), (40, False)]):
+        buffers.append(EpisodeBuffer(
+            id=ep, observations=list(rng.normal(size=(t + 1, 11))), actions=list(rng.uniform(-1, 1, (t, 3))),
+            rewards=list(rng.normal(size=t)), terminations=[False] * (t - 1) + [term],
+            truncations=[False] * (t - 1) + [not term]))
+    env = C.gym_module().make("Hopper-v4")
+    minari.create_dataset_from_buffers("mujoco/hopper/test-v0", buffers, env=env, ref_min_score=-1.0,
+                                       ref_max_score=99.0, algorithm_name="test")
+    ds = C.resolve_dataset(dataset="minari:mujoco/hopper/test-v0")
+    assert len(ds) == 70 and ds.env_id == "Hopper-v4" and ds.env_name == "hopper"
+    assert ds.terminals.sum() == 1 and ds.timeouts.sum() == 1
+    assert (ds.own_ref_min, ds.own_ref_max) == (-1.0, 99.0)
+    assert ds.episode_bounds() == [(0, 30), (30, 70)]
+
+
+def test_missing_minari_dataset_is_one_line_error(tmp_path):
+    p = run_script("sac_ml.py", "--dataset", "minari:mujoco/hopper/absent-v0", "--run-dir", tmp_path / "r",
+                   env={"MINARI_DATASETS_PATH": str(tmp_path)})
+    assert_user_error(p, "absent-v0", "--download")
+
+
+def test_builtin_build_all_levels(tiny_data, tiny_agent):
+    for level in C.LEVELS:
+        ds = C.read_d4rl_hdf5(tiny_data / f"hopper-{level}.hdf5", "hopper", level)
+        assert len(ds) == (1600 if level == "medium-expert" else 800)
+        assert (ds.own_ref_min, ds.own_ref_max) == (18.0, 2700.0)
+        with h5py.File(tiny_data / f"hopper-{level}.hdf5") as f:
+            assert f["terminals"].dtype == bool and f["timeouts"].dtype == bool
+            assert f["infos/qpos"].shape == (len(ds), 6) and f["infos/qvel"].shape == (len(ds), 6)
+            assert f["metadata"].attrs["env_id"] == "Hopper-v4"
+            prov = json.loads(f["metadata"].attrs["provenance"])
+            assert prov
+    # actions were sampled from the stochastic policy: log-probs recorded, not all equal
+    with h5py.File(tiny_data / "hopper-medium.hdf5") as f:
+        lp = f["infos/action_log_probs"][()]
+    assert np.isfinite(lp).all() and lp.std() > 0
+    # medium-expert is medium followed by expert
+    mx = C.read_d4rl_hdf5(tiny_data / "hopper-medium-expert.hdf5", "hopper", "medium-expert")
+    med = C.read_d4rl_hdf5(tiny_data / "hopper-medium.hdf5", "hopper", "medium")
+    np.testing.assert_array_equal(mx.observations[:800], med.observations)
+
+
+def test_pick_snapshots(tiny_agent):
+    picks = C.pick_snapshots(json.loads((tiny_agent / "manifest.json").read_text()))
+    assert picks["expert"]["step"] == 3000
+    assert picks["medium"]["step"] == 2000  # 900 is closest to 18 + (2700 - 18) / 3
+    assert [s["step"] for s in picks["replay"]] == [0, 1000, 2000]
+
+
+def test_builtin_source_builds_once_and_caches(tmp_path, tiny_agent, monkeypatch):
+    monkeypatch.setattr(C, "AGENTS_DIR", tiny_agent.parent)
+    monkeypatch.setattr(C, "D4RL_SIZES", {**C.D4RL_SIZES, "medium": 500})
+    monkeypatch.setenv("ACA_DATA_DIR", str(tmp_path / "cache"))
+    ds = C.resolve_dataset(dataset="builtin:hopper-medium")
+    assert len(ds) == 500 and ds.source == "builtin:hopper-medium"
+    files = list((tmp_path / "cache").glob("hopper-medium-*.hdf5"))
+    assert len(files) == 1
+    mtime = files[0].stat().st_mtime
+    C.resolve_dataset(dataset="builtin:hopper-medium")
+    assert files[0].stat().st_mtime == mtime
+
+
+def test_builtin_without_agent_names_the_command(tmp_path):
+    p = run_script("sac_ml.py", "--env", "walker2d", "--run-dir", tmp_path / "r",
+                   env={"ACA_AGENTS_DIR": str(tmp_path / "none"), "ACA_DATA_DIR": str(tmp_path)})
+    assert_user_error(p, "baselines/sac.py --env walker2d")
+
+
+@pytest.mark.parametrize("kind,needle", [
+    ("missing_key", "lacks key"), ("wrong_dims", "dims"), ("nan", "not finite"),
+])
+def test_bad_dataset_files(tmp_path, kind, needle):
+    p = tmp_path / "hopper_medium-v2.hdf5"
+    if kind == "missing_key":
+        write_d4rl(p, drop=("rewards",))
+    elif kind == "wrong_dims":
+        write_d4rl(p, obs_dim_override=17)
+    else:
+        write_d4rl(p, nan_row=123)
+    proc = run_script("sac_ml.py", "--dataset", p, "--env", "hopper", "--run-dir", tmp_path / "r")
+    assert_user_error(proc, needle)
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (("--env", "ant"), "unknown env"), (("--level", "hard"), "unknown level"),
+    (("--dataset", "foo:bar"), "unknown dataset"),
+])
+def test_unknown_env_level_dataset(tmp_path, args, needle):
+    assert_user_error(run_script("sac_ml.py", *args, "--run-dir", tmp_path / "r"), needle)
+
+
+def test_make_dataset_refuses_to_overwrite(tiny_data, tiny_agent):
+    p = run_script("make_dataset.py", "--out", tiny_data, "--levels", "medium", "--steps-per-level", 100,
+                   "--snapshots", tiny_agent)
+    assert_user_error(p, "already exist")
+
+
+def test_evaluate_batched_is_deterministic():
+    actor = C.SquashedGaussianActor(11, 3)
+    r1, l1 = C.evaluate(actor, "Hopper-v4", 3, seed=5)
+    r2, l2 = C.evaluate(actor, "Hopper-v4", 3, seed=5)
+    np.testing.assert_array_equal(r1, r2)
+    assert len(r1) == 3 and (l1 > 0).all()

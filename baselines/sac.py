@@ -29,7 +29,6 @@ import aca_common as C  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
-import torch.nn.functional as F  # noqa: E402
 
 
 @dataclass
@@ -90,9 +89,11 @@ class Args:
     """log to Weights & Biases (needs wandb)"""
 
 
-class TwinQ(nn.Module):
+class Twin(nn.Module):
     """Twin Q networks [obs+act, 256, 256, 1] as one batched ensemble: the first layer is one wide
-    matmul shared by both members, the others batched matmuls. nn.Linear's default init per member."""
+    matmul shared by both members, the others batched matmuls; nn.Linear's default init per member.
+    The same layout as sac_ml.py's and cql.py's, so --ckpt loads them. `detach=True` uses detached
+    weights (the actor's view of the critic)."""
 
     def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
         super().__init__()
@@ -105,13 +106,14 @@ class TwinQ(nn.Module):
             self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (B, in) shared by both members -> (n, B)."""
-        w0 = self.w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)  # (in, n*hidden)
-        h = (x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + self.b[0]
-        h = torch.relu(h)
-        h = torch.relu(torch.baddbmm(self.b[1], h, self.w[1]))
-        return torch.baddbmm(self.b[2], h, self.w[2]).squeeze(-1)
+    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """x: (B, in) -> (n, B)."""
+        w = [p.detach() for p in self.w] if detach else list(self.w)
+        b = [p.detach() for p in self.b] if detach else list(self.b)
+        w0 = w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)
+        h = torch.relu((x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + b[0])
+        h = torch.relu(torch.baddbmm(b[1], h, w[1]))
+        return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
 
 
 def main():
@@ -143,7 +145,7 @@ def main():
         raise C.UserError(f"dataset {ds.source} dims {ds.obs_dim}/{ds.act_dim} do not match {env_id}")
 
     actor = C.SquashedGaussianActor(obs_dim, act_dim).to(device)
-    qf = TwinQ(obs_dim + act_dim).to(device)
+    qf = Twin(obs_dim + act_dim).to(device)
     log_alpha = torch.tensor([float(np.log(args.init_alpha))], device=device, requires_grad=True)
     if blob is not None:
         actor = C.actor_from_state(blob["actor_config"], blob["actor"], device)
@@ -265,13 +267,13 @@ def main():
                     q_next = qf_target(torch.cat([b_next, next_a], -1)).min(0).values - alpha * next_logp
                     y = b_rew + args.gamma * (1.0 - b_done) * q_next
                 q = qf(torch.cat([b_obs, b_act], -1))
-                q_loss = F.mse_loss(q, y.expand_as(q), reduction="none").mean(1).sum()
+                q_loss = (q - y).pow(2).mean(1).sum()
                 q_opt.zero_grad(set_to_none=True)
                 q_loss.backward()
                 q_opt.step()
                 # actor: mean(alpha log pi(a|s) - min_i Q_i(s,a)), a ~ pi(s) reparameterised
                 pi_a, logp = actor.sample(b_obs)
-                q_pi = qf(torch.cat([b_obs, pi_a], -1)).min(0).values
+                q_pi = qf(torch.cat([b_obs, pi_a], -1), detach=True).min(0).values
                 actor_loss = (alpha * logp - q_pi).mean()
                 actor_opt.zero_grad(set_to_none=True)
                 actor_loss.backward()
@@ -304,9 +306,14 @@ def main():
     bar.close()
     save(args.total_steps)
     final = run.evals[-1]
-    run.write_summary(script=f"baselines/sac.py ({script})", env_id=env_id, dataset=meta["dataset"], seed=args.seed,
-                      steps=args.total_steps, final_return=final["return_mean"],
-                      final_normalized_score=final["normalized_score"],
+    offline_evals = blob.get("evals", []) if blob is not None else []
+    offline_score = offline_evals[-1]["normalized_score"] if offline_evals else None
+    method = {"sac_scratch": "SAC", "sac_from_sac_ml": "SAC->SAC", "sac_from_cql": "CQL->SAC"}[script]
+    run.write_summary(script=f"baselines/sac.py ({script})", method=method, env_id=env_id, dataset=meta["dataset"],
+                      seed=args.seed, steps=args.total_steps, final_return=final["return_mean"],
+                      final_normalized_score=final["normalized_score"], offline_normalized_score=offline_score,
+                      delta=None if offline_score is None else final["normalized_score"] - offline_score,
+                      offline_run_dir=str(Path(args.ckpt).resolve().parent) if args.ckpt else None,
                       updates_per_s=timer.rate(), wall_s=time.time() - t_start)
     run.close()
     print(f"final return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "

@@ -1,0 +1,278 @@
+"""AWAC (Nair et al. 2020) offline then online, lambda = 1, as d3rlpy 1.1 implements it.
+
+  policy: Gaussian, NOT squashed: mean tanh(mu(s)), state-independent log_std = -6 + 6 sigmoid(p)
+          (starts at -3); samples clamped to [-1, 1]
+  actor:  -sum_b w_b log pi(a_b|s_b),  w = batch_size * softmax_batch(A / lambda),
+          A = min_i Q_i(s,a) - min_i Q_i(s, a~), one a~ ~ pi(s)
+  critic: SAC's with the temperature fixed at ~0: y = r + gamma (1-d) min_i Qbar_i(s', a'), a' ~ pi(s')
+  batch 256, no weight decay (Table 9; d3rlpy's own defaults were 1024 and 1e-4)
+Offline phase on the dataset, then online with the buffer prefilled with ALL dataset transitions,
+one update per environment step. Writes offline.pt (after the offline phase) and online.pt.
+AWAC's policy is not a squashed Gaussian, so align.py does not take its checkpoint.
+
+    python baselines/awac.py --env hopper --level medium
+"""
+
+from __future__ import annotations
+
+import copy
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import aca_common as C  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn as nn  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+
+
+@dataclass
+class Args:
+    env: str = "hopper"
+    """environment: hopper, halfcheetah or walker2d"""
+    level: str = "medium"
+    """dataset level: random, medium, medium-replay, medium-expert, expert"""
+    dataset: Optional[str] = None
+    """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
+    download: bool = False
+    """let minari download a minari: dataset (needs a network)"""
+    seed: int = 1
+    """random seed"""
+    offline_steps: int = 500_000
+    """offline iterations"""
+    total_steps: int = 100_000
+    """online environment steps (one update each)"""
+    eval_every: int = 1000
+    """evaluate every N iterations / steps (0 = only at the end of each phase)"""
+    eval_episodes: int = 10
+    """evaluation episodes"""
+    batch_size: int = 256
+    """minibatch size"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """Polyak step for the target critics"""
+    actor_lr: float = 3e-4
+    """policy learning rate"""
+    critic_lr: float = 3e-4
+    """Q learning rate"""
+    lam: float = 1.0
+    """lambda of the advantage weights (Table 7)"""
+    buffer_size: int = 1_000_000
+    """online replay capacity (at least the dataset size)"""
+    ckpt_every: int = 50_000
+    """iterations / steps between resumable checkpoints (0 = only at the end of each phase)"""
+    run_dir: Optional[str] = None
+    """run directory (default runs/<env>-<level>__awac__<seed>)"""
+    resume: bool = False
+    """continue the run in --run-dir from its last checkpoint"""
+    overwrite: bool = False
+    """replace a run already in --run-dir"""
+    device: str = "cpu"
+    """torch device (cpu, cuda, ...)"""
+    threads: int = 1
+    """torch CPU threads"""
+    track: bool = False
+    """log to Weights & Biases (needs wandb)"""
+
+
+class AWACPolicy(nn.Module):
+    """d3rlpy's non-squashed Gaussian: mean tanh(mu(s)), log_std = -6 + 6 sigmoid(p) per dim."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256):
+        super().__init__()
+        self.config = dict(kind="awac_gaussian", obs_dim=obs_dim, act_dim=act_dim, hidden=hidden)
+        self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        self.mu = nn.Linear(hidden, act_dim)
+        self.log_std_param = nn.Parameter(torch.zeros(act_dim))
+
+    def forward(self, obs):
+        mean = torch.tanh(self.mu(self.trunk(obs)))
+        log_std = -6.0 + 6.0 * torch.sigmoid(self.log_std_param)
+        return mean, log_std.expand_as(mean)
+
+    def log_prob(self, obs, actions):
+        mean, log_std = self(obs)
+        return torch.distributions.Normal(mean, log_std.exp()).log_prob(actions).sum(-1)
+
+    def sample(self, obs):
+        mean, log_std = self(obs)
+        return (mean + log_std.exp() * torch.randn_like(mean)).clamp(-1.0, 1.0)
+
+    @torch.no_grad()
+    def act(self, obs, deterministic: bool = True):
+        return self(obs)[0] if deterministic else self.sample(obs)
+
+
+class Twin(nn.Module):
+    """Twin Q networks [obs+act, 256, 256, 1] as one batched ensemble."""
+
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+        super().__init__()
+        dims = [in_dim, hidden, hidden, 1]
+        self.n, self.hidden = n, hidden
+        self.w = nn.ParameterList()
+        self.b = nn.ParameterList()
+        for fan_in, fan_out in zip(dims[:-1], dims[1:]):
+            bound = 1.0 / fan_in ** 0.5
+            self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
+            self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        w0 = self.w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)
+        h = torch.relu((x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + self.b[0])
+        h = torch.relu(torch.baddbmm(self.b[1], h, self.w[1]))
+        return torch.baddbmm(self.b[2], h, self.w[2]).squeeze(-1)
+
+
+def awac_weights(q_data: torch.Tensor, v: torch.Tensor, lam: float) -> torch.Tensor:
+    """w = batch_size * softmax over the batch of (Q(s,a) - Q(s,a~)) / lambda."""
+    adv = q_data - v
+    return F.softmax(adv / lam, dim=0) * adv.numel()
+
+
+def main():
+    args = C.cli(Args, description=__doc__)
+    device = C.setup_torch(args.seed, args.threads, args.device)
+    ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
+    run_dir = args.run_dir or C.default_run_dir(args.env, args.level, "awac", args.seed, args.dataset)
+    run = C.Run(run_dir, args, "awac", resume=args.resume, overwrite=args.overwrite, track=args.track)
+    obs_dim, act_dim = ds.obs_dim, ds.act_dim
+    env = C.make_env(ds.env_id)
+
+    actor = AWACPolicy(obs_dim, act_dim).to(device)
+    qf = Twin(obs_dim + act_dim).to(device)
+    qf_target = copy.deepcopy(qf).requires_grad_(False)
+    adam = dict(fused=True) if device.type in ("cpu", "cuda") else {}
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **adam),
+                qf=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, **adam))
+    rb = C.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) + args.total_steps), device)
+    rb.add_dataset(ds)  # offline: the dataset; online: prefilled with ALL of it
+    off_path, on_path = run.dir / "offline.pt", run.dir / "online.pt"
+    meta = dict(env=ds.env_name or args.env, env_id=ds.env_id, level=ds.level or args.level,
+                dataset=args.dataset or ds.source, seed=args.seed, script="baselines/awac.py", args=vars(args))
+
+    def state(step, phase):
+        return dict(actor_config=actor.config, actor=actor.state_dict(), qf=qf.state_dict(),
+                    qf_target=qf_target.state_dict(), optimizers={k: o.state_dict() for k, o in opts.items()},
+                    rng=dict(torch=torch.get_rng_state()), step=step, evals=run.evals,
+                    **(dict(buffer_online=rb.state_dict()) if phase == "online" else {}))
+
+    off_start, on_start = 0, 0
+    if args.resume:
+        on = on_path.is_file()
+        st = C.load_checkpoint(on_path if on else off_path, phases=("online",) if on else ("offline",), algos=("awac",))
+        actor.load_state_dict(st["actor"])
+        qf.load_state_dict(st["qf"])
+        qf_target.load_state_dict(st["qf_target"])
+        for key, opt in opts.items():
+            opt.load_state_dict(st["optimizers"][key])
+        torch.set_rng_state(st["rng"]["torch"])
+        if on:
+            rb.load_state_dict(st["buffer_online"])
+            off_start, on_start = args.offline_steps, st["step"]
+            run.truncate_evals("online", on_start)
+        else:
+            off_start = st["step"]
+            run.truncate_evals("offline", off_start)
+            run.evals = [e for e in run.evals if e["phase"] == "offline"]
+        print(f"resumed at {'online step' if on else 'offline iteration'} {st['step']}", flush=True)
+
+    def do_eval(phase, step):
+        rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
+        return run.log_eval(phase, step, rets, ds.score(rets.mean()))
+
+    def update(s, a, r, s2, d):
+        with torch.no_grad():  # critic target: no entropy term (temperature ~0)
+            y = r + args.gamma * (1 - d) * qf_target(torch.cat([s2, actor.sample(s2)], -1)).min(0).values
+        q = qf(torch.cat([s, a], -1))
+        q_loss = (q - y).pow(2).mean(1).sum()
+        opts["qf"].zero_grad(set_to_none=True)
+        q_loss.backward()
+        opts["qf"].step()
+        with torch.no_grad():  # advantage weights at the updated critic
+            w = awac_weights(qf(torch.cat([s, a], -1)).min(0).values,
+                             qf(torch.cat([s, actor.sample(s)], -1)).min(0).values, args.lam)
+        actor_loss = -(w * actor.log_prob(s, a)).sum()
+        opts["actor"].zero_grad(set_to_none=True)
+        actor_loss.backward()
+        opts["actor"].step()
+        with torch.no_grad():
+            torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
+        return q_loss, actor_loss, q
+
+    def check(logs, step):
+        for name, v in logs.items():
+            if not np.isfinite(v):
+                raise C.UserError(f"non-finite {name.split('/')[1]} ({v}) at step {step}; the last good "
+                                  f"checkpoint is {on_path if on_path.exists() else off_path}")
+            run.log(name, v, step)
+
+    t0 = time.time()
+    timer = C.Timer()
+    # ---- offline ---------------------------------------------------------------------------
+    if off_start < args.offline_steps:
+        if off_start == 0 and args.eval_every:
+            do_eval("offline", 0)
+        bar = C.progress(args.offline_steps, off_start, desc="awac offline")
+        for it in range(off_start, args.offline_steps):
+            with timer:
+                q_loss, actor_loss, q = update(*rb.sample(args.batch_size))
+            done = it + 1
+            if done % 1000 == 0:
+                check({"losses/qf_loss": q_loss.item() / 2, "losses/actor_loss": actor_loss.item(),
+                       "losses/qf_values": q.mean().item(), "charts/SPS": timer.rate()}, done)
+            if (args.eval_every and done % args.eval_every == 0) or done == args.offline_steps:
+                bar.set_postfix(score=f"{do_eval('offline', done)['normalized_score']:.1f}")
+            if args.ckpt_every and done % args.ckpt_every == 0 or done == args.offline_steps:
+                C.save_checkpoint(off_path, "offline", "awac", meta, **state(done, "offline"))
+            bar.update(1)
+        bar.close()
+    offline_score = [e for e in run.evals if e["phase"] == "offline"][-1]["normalized_score"]
+    # ---- online ----------------------------------------------------------------------------
+    if on_start == 0:
+        do_eval("online", 0)
+    obs, _ = env.reset(seed=args.seed + on_start)
+    ep_ret = 0.0
+    timer_on = C.Timer()
+    bar = C.progress(args.total_steps, on_start, desc="awac online")
+    for step in range(on_start, args.total_steps):
+        action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None], False)[0].cpu().numpy()
+        next_obs, reward, term, trunc, _ = env.step(action)
+        rb.add(obs, action, reward, next_obs, term)
+        ep_ret, obs = ep_ret + reward, next_obs
+        if term or trunc:
+            run.log("charts/train_episodic_return", ep_ret, args.offline_steps + step)
+            obs, _ = env.reset()
+            ep_ret = 0.0
+        with timer_on:
+            q_loss, actor_loss, q = update(*rb.sample(args.batch_size))
+        done = step + 1
+        if done % 1000 == 0:
+            check({"losses/qf_loss": q_loss.item() / 2, "losses/actor_loss": actor_loss.item(),
+                   "charts/SPS": timer_on.rate()}, args.offline_steps + done)
+        if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
+            bar.set_postfix(score=f"{do_eval('online', done)['normalized_score']:.1f}")
+        if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
+            C.save_checkpoint(on_path, "online", "awac", meta, **state(done, "online"))
+        bar.update(1)
+    bar.close()
+    C.save_checkpoint(on_path, "online", "awac", meta, **state(args.total_steps, "online"))
+    final = run.evals[-1]
+    run.write_summary(script="baselines/awac.py", method="AWAC", env_id=ds.env_id, dataset=ds.source, seed=args.seed,
+                      steps=args.total_steps, offline_steps=args.offline_steps, final_return=final["return_mean"],
+                      final_normalized_score=final["normalized_score"], offline_normalized_score=offline_score,
+                      delta=final["normalized_score"] - offline_score, offline_run_dir=str(run.dir),
+                      updates_per_s=timer_on.rate() if timer_on.count else timer.rate(),
+                      offline_updates_per_s=timer.rate(), wall_s=time.time() - t0, checkpoint=str(on_path))
+    run.close()
+    print(f"AWAC: offline {offline_score:.1f} -> online {final['normalized_score']:.1f}; {run.dir}", flush=True)
+
+
+if __name__ == "__main__":
+    C.run_main(main)

@@ -1,0 +1,335 @@
+"""CQL->BR: online SAC from an offline CQL checkpoint with balanced replay (Lee et al. 2022),
+ported onto per-step SAC as the ACA paper did (B.3: one update per environment step; the
+original's ensemble of 5 and epoch loop are not used).
+
+  RL minibatches come from one prioritised buffer holding the dataset plus every online sample.
+  Two FIFO buffers feed only the density-ratio net w(s,a): offline (the dataset, cap 2.5e6) and
+  online (cap 2.5e5). w = ReLU(MLP [obs+act, 256, 256, 1]), last layer U(+-3e-3) with bias 1, so
+  w starts near 1; trained each update on 256 offline + 256 online samples with
+      L_w = mean(-log(2 / (w_off + 1) + 1e-10)) + mean(-log(2 w_on / (w_on + 1) + 1e-10)).
+  After each update the sampled RL indices get priority w^(1/T) / mean(w_off^(1/T)), T = 5,
+  clamped to [1e-3, 1e3]. Dataset samples start at priority 1; new online samples enter at the
+  running max priority, which never decreases and is preset to M f / ((1 - f) N) (f = 0.5,
+  N = 1000, M = dataset size) before going online.
+Balanced replay needs the offline data: --no-offline-data is refused.
+
+    python baselines/balanced_replay.py --ckpt runs/hopper-medium__cql__1/offline.pt
+"""
+
+from __future__ import annotations
+
+import copy
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import aca_common as C  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn as nn  # noqa: E402
+
+
+@dataclass
+class Args:
+    ckpt: str
+    """offline checkpoint (baselines/cql.py's offline.pt; sac_ml.py's for the paper's Figure 3)"""
+    env: Optional[str] = None
+    """override the checkpoint's env"""
+    level: Optional[str] = None
+    """override the checkpoint's level"""
+    dataset: Optional[str] = None
+    """override the checkpoint's dataset"""
+    no_offline_data: bool = False
+    """refused: balanced replay is defined by its mix of offline and online data"""
+    seed: int = 1
+    """random seed"""
+    total_steps: int = 100_000
+    """environment steps (one update each)"""
+    eval_every: int = 1000
+    """evaluate every N steps (0 = only at the end)"""
+    eval_episodes: int = 10
+    """evaluation episodes"""
+    batch_size: int = 256
+    """RL minibatch size (and each half of the density-ratio batch)"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """Polyak step for the target critics"""
+    actor_lr: float = 3e-4
+    """policy learning rate"""
+    critic_lr: float = 3e-4
+    """Q learning rate"""
+    alpha_lr: float = 3e-4
+    """temperature learning rate"""
+    density_lr: float = 3e-4
+    """density-ratio net learning rate"""
+    temperature: float = 5.0
+    """T of the priority w^(1/T)"""
+    offline_cap: int = 2_500_000
+    """offline FIFO capacity (density net)"""
+    online_cap: int = 250_000
+    """online FIFO capacity (density net)"""
+    f: float = 0.5
+    """target online fraction for the initial max priority M f / ((1-f) N)"""
+    n_prior: int = 1000
+    """N of the initial max priority"""
+    ckpt_every: int = 10_000
+    """steps between resumable checkpoints (0 = only at the end)"""
+    run_dir: Optional[str] = None
+    """run directory (default runs/<env>-<level>__br_from_<algo>__<seed>)"""
+    resume: bool = False
+    """continue the run in --run-dir from its last checkpoint"""
+    overwrite: bool = False
+    """replace a run already in --run-dir"""
+    device: str = "cpu"
+    """torch device (cpu, cuda, ...)"""
+    threads: int = 1
+    """torch CPU threads"""
+    track: bool = False
+    """log to Weights & Biases (needs wandb)"""
+
+
+class Twin(nn.Module):
+    """Twin Q networks [obs+act, 256, 256, 1] as one batched ensemble (the offline checkpoint's layout)."""
+
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+        super().__init__()
+        dims = [in_dim, hidden, hidden, 1]
+        self.n, self.hidden = n, hidden
+        self.w = nn.ParameterList()
+        self.b = nn.ParameterList()
+        for fan_in, fan_out in zip(dims[:-1], dims[1:]):
+            bound = 1.0 / fan_in ** 0.5
+            self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
+            self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        w = [p.detach() for p in self.w] if detach else list(self.w)
+        b = [p.detach() for p in self.b] if detach else list(self.b)
+        w0 = w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)
+        h = torch.relu((x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + b[0])
+        h = torch.relu(torch.baddbmm(b[1], h, w[1]))
+        return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
+
+
+class DensityRatio(nn.Module):
+    """w(s,a) = ReLU(MLP [obs+act, 256, 256, 1]); last layer U(+-3e-3), bias 1 (w starts near 1)."""
+
+    def __init__(self, in_dim: int, hidden: int = 256):
+        super().__init__()
+        self.net = nn.Sequential(nn.Linear(in_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(),
+                                 nn.Linear(hidden, 1))
+        nn.init.uniform_(self.net[-1].weight, -3e-3, 3e-3)
+        nn.init.constant_(self.net[-1].bias, 1.0)
+
+    def forward(self, s, a):
+        return torch.relu(self.net(torch.cat([s, a], -1))).squeeze(-1)
+
+
+def density_loss(w_off: torch.Tensor, w_on: torch.Tensor) -> torch.Tensor:
+    """The balanced-replay density-ratio loss (JS-style), offline vs online samples."""
+    return (-torch.log(2.0 / (w_off + 1.0) + 1e-10)).mean() + (-torch.log(2.0 * w_on / (w_on + 1.0) + 1e-10)).mean()
+
+
+def priorities(w_batch: torch.Tensor, w_off: torch.Tensor, temperature: float) -> torch.Tensor:
+    """w^(1/T) / mean(w_off^(1/T)), clamped to [1e-3, 1e3]."""
+    t = 1.0 / temperature
+    return (w_batch.pow(t) / w_off.pow(t).mean()).clamp(1e-3, 1e3)
+
+
+class FIFO:
+    """A capacity-bounded first-in-first-out store of (s, a) for the density net."""
+
+    def __init__(self, obs_dim, act_dim, cap, device):
+        self.s = torch.zeros(cap, obs_dim, device=device)
+        self.a = torch.zeros(cap, act_dim, device=device)
+        self.cap, self.ptr, self.size = cap, 0, 0
+
+    def add(self, s, a):
+        n = len(s)
+        idx = (torch.arange(n, device=self.s.device) + self.ptr) % self.cap
+        self.s[idx], self.a[idx] = s, a
+        self.ptr, self.size = (self.ptr + n) % self.cap, min(self.size + n, self.cap)
+
+    def sample(self, n):
+        idx = torch.randint(0, self.size, (n,), device=self.s.device)
+        return self.s[idx], self.a[idx]
+
+
+def main():
+    args = C.cli(Args, description=__doc__)
+    if args.no_offline_data:
+        raise C.UserError("balanced replay needs the offline dataset (it balances offline and online samples); "
+                          "drop --no-offline-data, or use baselines/sac.py --ckpt for SAC without it")
+    device = C.setup_torch(args.seed, args.threads, args.device)
+    blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("cql", "sac_ml"),
+                             instead="CQL->BR needs baselines/cql.py's offline.pt")
+    meta = dict(blob["meta"])
+    env_name, level = args.env or meta["env"], args.level or meta["level"]
+    dataset = args.dataset or (meta.get("dataset") if args.env is None and args.level is None else None)
+    ds = C.resolve_dataset(env_name, level, dataset)
+    C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
+    info = C.check_env_level(env_name, level)
+    env = C.make_env(ds.env_id)
+    obs_dim, act_dim = ds.obs_dim, ds.act_dim
+    script = f"br_from_{blob['algo']}"
+    run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
+    run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track)
+
+    actor = C.actor_from_state(blob["actor_config"], blob["actor"], device)
+    qf = Twin(obs_dim + act_dim).to(device)
+    qf.load_state_dict(blob["qf"])
+    qf_target = copy.deepcopy(qf).requires_grad_(False)
+    qf_target.load_state_dict(blob.get("qf_target", blob["qf"]))
+    log_alpha = blob["log_alpha"].clone().to(device).requires_grad_(True)
+    wnet = DensityRatio(obs_dim + act_dim).to(device)
+    adam = dict(fused=True) if device.type in ("cpu", "cuda") else {}
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **adam),
+                qf=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, **adam),
+                alpha=torch.optim.Adam([log_alpha], lr=args.alpha_lr, **adam),
+                w=torch.optim.Adam(wnet.parameters(), lr=args.density_lr, **adam))
+    target_entropy = -float(act_dim)
+
+    # the prioritised RL buffer: dataset (priority 1) followed by every online sample
+    cap = len(ds) + args.total_steps
+    rb = C.ReplayBuffer(obs_dim, act_dim, cap, device)
+    rb.add_dataset(ds)
+    prio = torch.zeros(cap, device=device)
+    prio[:len(ds)] = 1.0
+    max_prio = len(ds) * args.f / ((1.0 - args.f) * args.n_prior)
+    off_fifo = FIFO(obs_dim, act_dim, min(args.offline_cap, len(ds)), device)
+    off_fifo.add(rb.obs[:min(len(ds), args.offline_cap)], rb.act[:min(len(ds), args.offline_cap)])
+    on_fifo = FIFO(obs_dim, act_dim, args.online_cap, device)
+
+    ckpt_path = run.dir / "online.pt"
+    step0, n_updates = 0, 0
+    if args.resume:
+        st = C.load_checkpoint(ckpt_path, phases=("online",), algos=(script,))
+        for mod, key in ((actor, "actor"), (qf, "qf"), (qf_target, "qf_target"), (wnet, "wnet")):
+            mod.load_state_dict(st[key])
+        log_alpha.data.copy_(st["log_alpha"])
+        for key, opt in opts.items():
+            opt.load_state_dict(st["optimizers"][key])
+        online = st["online"]
+        rb.add_batch(*(online[k].numpy() for k in ("obs", "act", "rew", "next_obs", "done")))
+        on_fifo.add(online["obs"].to(device), online["act"].to(device))
+        prio[:rb.size] = st["priorities"].to(device)
+        max_prio, step0, n_updates = st["max_prio"], st["step"], st["updates"]
+        torch.set_rng_state(st["rng"]["torch"])
+        run.truncate_evals("online", step0)
+        print(f"resumed {ckpt_path} at step {step0}", flush=True)
+    meta.update(env=env_name, level=level, dataset=ds.source if dataset is None else dataset, seed=args.seed,
+                script="baselines/balanced_replay.py", offline_ckpt=str(args.ckpt),
+                offline_run_dir=str(Path(args.ckpt).resolve().parent))
+    offline_evals = blob.get("evals", [])
+    offline_score = offline_evals[-1]["normalized_score"] if offline_evals else None
+
+    def save(step):
+        n0 = len(ds)
+        online = dict(obs=rb.obs[n0:rb.size].cpu(), act=rb.act[n0:rb.size].cpu(), rew=rb.rew[n0:rb.size].cpu(),
+                      next_obs=rb.next_obs[n0:rb.size].cpu(), done=rb.done[n0:rb.size].cpu())
+        C.save_checkpoint(ckpt_path, "online", script, meta, actor_config=actor.config, actor=actor.state_dict(),
+                          qf=qf.state_dict(), qf_target=qf_target.state_dict(), wnet=wnet.state_dict(),
+                          log_alpha=log_alpha.detach().cpu(), optimizers={k: o.state_dict() for k, o in opts.items()},
+                          online=online, priorities=prio[:rb.size].cpu(), max_prio=max_prio,
+                          rng=dict(torch=torch.get_rng_state()), step=step, updates=n_updates, evals=run.evals,
+                          offline_evals=offline_evals)
+
+    def do_eval(step):
+        rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
+        return run.log_eval("online", step, rets, C.normalized_score(rets.mean(), info.ref_min, info.ref_max))
+
+    def step_(loss, key):
+        opts[key].zero_grad(set_to_none=True)
+        loss.backward()
+        opts[key].step()
+
+    if step0 == 0:
+        do_eval(0)
+    obs, _ = env.reset(seed=args.seed + step0)
+    ep_ret = 0.0
+    timer = C.Timer()
+    t0 = time.time()
+    bar = C.progress(args.total_steps, step0, desc=script)
+    for step in range(step0, args.total_steps):
+        action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None],
+                           deterministic=False)[0].cpu().numpy()
+        next_obs, reward, term, trunc, _ = env.step(action)
+        i_new = rb.ptr
+        rb.add(obs, action, reward, next_obs, term)
+        prio[i_new] = max_prio  # new online samples enter at the running max priority
+        on_fifo.add(rb.obs[i_new:i_new + 1], rb.act[i_new:i_new + 1])
+        ep_ret, obs = ep_ret + reward, next_obs
+        if term or trunc:
+            run.log("charts/train_episodic_return", ep_ret, step)
+            obs, _ = env.reset()
+            ep_ret = 0.0
+        with timer:
+            idx = torch.multinomial(prio[:rb.size], args.batch_size, replacement=True)
+            s, a, r, s2, d = rb.obs[idx], rb.act[idx], rb.rew[idx], rb.next_obs[idx], rb.done[idx]
+            # SAC: temperature (11), critic, actor
+            with torch.no_grad():
+                _, logp_t = actor.sample(s)
+            alpha_loss = -(log_alpha * (logp_t + target_entropy)).mean()
+            step_(alpha_loss, "alpha")
+            alpha = log_alpha.detach().exp()
+            with torch.no_grad():
+                a2, logp2 = actor.sample(s2)
+                y = r + args.gamma * (1 - d) * (qf_target(torch.cat([s2, a2], -1)).min(0).values - alpha * logp2)
+            q = qf(torch.cat([s, a], -1))
+            q_loss = (q - y).pow(2).mean(1).sum()
+            step_(q_loss, "qf")
+            pa, logp = actor.sample(s)
+            actor_loss = (alpha * logp - qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
+            step_(actor_loss, "actor")
+            with torch.no_grad():
+                torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
+            # density-ratio net on 256 offline + 256 online samples, then the new priorities
+            s_off, a_off = off_fifo.sample(args.batch_size)
+            s_on, a_on = on_fifo.sample(args.batch_size)
+            w_off, w_on = wnet(s_off, a_off), wnet(s_on, a_on)
+            w_loss = density_loss(w_off, w_on)
+            step_(w_loss, "w")
+            with torch.no_grad():
+                new_p = priorities(wnet(s, a), wnet(s_off, a_off), args.temperature)
+                prio[idx] = new_p
+                max_prio = max(max_prio, float(new_p.max()))
+            n_updates += 1
+        if n_updates % 1000 == 0:
+            logs = {"losses/qf_loss": q_loss.item() / 2, "losses/qf_values": q.mean().item(),
+                    "losses/actor_loss": actor_loss.item(), "losses/alpha": alpha.item(),
+                    "losses/density_loss": w_loss.item(), "charts/max_priority": max_prio,
+                    "charts/online_fraction": float((idx >= len(ds)).float().mean()), "charts/SPS": timer.rate()}
+            for name, v in logs.items():
+                if not np.isfinite(v):
+                    raise C.UserError(f"non-finite {name.split('/')[1]} ({v}) at step {step + 1}; the last good "
+                                      f"checkpoint is {ckpt_path if ckpt_path.exists() else 'none yet'}")
+                run.log(name, v, step + 1)
+        done = step + 1
+        if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
+            row = do_eval(done)
+            bar.set_postfix(score=f"{row['normalized_score']:.1f}")
+        if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
+            save(done)
+        bar.update(1)
+    bar.close()
+    save(args.total_steps)
+    final = run.evals[-1]
+    run.write_summary(script="baselines/balanced_replay.py", method=f"{blob['algo'].upper()}->BR", env_id=ds.env_id,
+                      dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
+                      final_return=final["return_mean"], final_normalized_score=final["normalized_score"],
+                      offline_normalized_score=offline_score,
+                      delta=None if offline_score is None else final["normalized_score"] - offline_score,
+                      offline_run_dir=meta["offline_run_dir"], updates_per_s=timer.rate(),
+                      wall_s=time.time() - t0, checkpoint=str(ckpt_path))
+    run.close()
+    print(f"online BR: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
+          f"{run.dir}", flush=True)
+
+
+if __name__ == "__main__":
+    C.run_main(main)

@@ -1,0 +1,266 @@
+"""Offline CQL (Kumar et al. 2020) as d3rlpy 1.1 implements it, the offline phase of CQL->SAC,
+CQL->BR and ACA-from-CQL (section 6.3).
+
+  actor and temperature: SAC's (target entropy -|A|), pi lr 1e-4, temperature lr 1e-4
+  critic: y = r + gamma (1-d) min_i Qbar_i(s', tanh mu(s'))   (no entropy, deterministic a')
+          loss = sum_i mean((Q_i(s,a) - y)^2) + conservative loss
+  CQL(H): 10 actions from each of uniform, pi(s) and pi(s'), all scored at Q_i(s, .) and
+          importance-corrected (minus log 0.5^|A|, minus log pi), logsumexp over the 30,
+          minus Q_i(s, a_data); summed over i, meaned over the batch; times the conservative
+          weight 10, times a learned Lagrange multiplier on (penalty - threshold 10):
+          alpha' = exp(log alpha') clamped to [0, 1e6], initial 1, lr 1e-4, maximising
+          alpha' (penalty - threshold).
+All 30 sampled actions go through both Q nets as one batched ensemble forward.
+
+    python baselines/cql.py --env hopper --level medium
+    python align.py --ckpt runs/hopper-medium__cql__1/offline.pt     # ACA from CQL
+    python baselines/sac.py --ckpt runs/hopper-medium__cql__1/offline.pt   # CQL->SAC
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Optional
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import aca_common as C  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn as nn  # noqa: E402
+
+
+@dataclass
+class Args:
+    env: str = "hopper"
+    """environment: hopper, halfcheetah or walker2d"""
+    level: str = "medium"
+    """dataset level: random, medium, medium-replay, medium-expert, expert"""
+    dataset: Optional[str] = None
+    """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
+    download: bool = False
+    """let minari download a minari: dataset (needs a network)"""
+    seed: int = 1
+    """random seed"""
+    total_steps: int = 500_000
+    """offline iterations (one minibatch each)"""
+    eval_every: int = 1000
+    """evaluate every N iterations (0 = only at the end)"""
+    eval_episodes: int = 10
+    """evaluation episodes"""
+    batch_size: int = 256
+    """minibatch size"""
+    gamma: float = 0.99
+    """discount"""
+    tau: float = 0.005
+    """Polyak step for the target critics"""
+    actor_lr: float = 1e-4
+    """policy learning rate (Table 9)"""
+    critic_lr: float = 3e-4
+    """Q learning rate"""
+    temp_lr: float = 1e-4
+    """SAC temperature learning rate"""
+    init_temperature: float = 1.0
+    """initial SAC temperature"""
+    conservative_weight: float = 10.0
+    """weight of the CQL penalty (Table 7)"""
+    n_action_samples: int = 10
+    """sampled actions per set (uniform, pi(s), pi(s'))"""
+    alpha_threshold: float = 10.0
+    """Lagrange threshold on the penalty"""
+    alpha_lr: float = 1e-4
+    """Lagrange multiplier learning rate (0 = fixed at its initial value)"""
+    init_alpha: float = 1.0
+    """initial Lagrange multiplier"""
+    ckpt_every: int = 50_000
+    """iterations between resumable checkpoints (0 = only at the end)"""
+    run_dir: Optional[str] = None
+    """run directory (default runs/<env>-<level>__cql__<seed>)"""
+    resume: bool = False
+    """continue the run in --run-dir from its last checkpoint"""
+    overwrite: bool = False
+    """replace a run already in --run-dir"""
+    device: str = "cpu"
+    """torch device (cpu, cuda, ...)"""
+    threads: int = 1
+    """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
+    track: bool = False
+    """log to Weights & Biases (needs wandb)"""
+
+
+class Twin(nn.Module):
+    """Twin Q networks [obs+act, 256, 256, 1] as one batched ensemble (same layout as sac_ml.py's,
+    so CQL->SAC loads them); `detach=True` uses detached weights (the actor's view)."""
+
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+        super().__init__()
+        dims = [in_dim, hidden, hidden, 1]
+        self.n, self.hidden = n, hidden
+        self.w = nn.ParameterList()
+        self.b = nn.ParameterList()
+        for fan_in, fan_out in zip(dims[:-1], dims[1:]):
+            bound = 1.0 / fan_in ** 0.5
+            self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
+            self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """x: (B, in) -> (n, B)."""
+        w = [p.detach() for p in self.w] if detach else list(self.w)
+        b = [p.detach() for p in self.b] if detach else list(self.b)
+        w0 = w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)
+        h = torch.relu((x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + b[0])
+        h = torch.relu(torch.baddbmm(b[1], h, w[1]))
+        return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
+
+
+def cql_penalty(qf, actor, s, a, s2, n_samples: int, act_dim: int):
+    """The CQL(H) penalty before weighting: sum_i mean_b [logsumexp_30 (Q_i(s, a~) - log q(a~)) - Q_i(s, a)].
+    Returns (penalty, q_data) with q_data = Q_i(s, a) of shape (n, B)."""
+    B = s.shape[0]
+    with torch.no_grad():  # sampled actions and their log-probs carry no gradient (d3rlpy)
+        s_rep = s.repeat_interleave(n_samples, 0)
+        pi_a, pi_logp = actor.sample(s_rep)
+        pi2_a, pi2_logp = actor.sample(s2.repeat_interleave(n_samples, 0))
+        rand_a = torch.rand(B * n_samples, act_dim, device=s.device) * 2 - 1
+        rand_logp = math.log(0.5 ** act_dim)
+    # one ensemble forward for the data actions and all 3 x n sampled actions, all at state s
+    x = torch.cat([torch.cat([s, a], -1), torch.cat([s_rep.repeat(3, 1), torch.cat([pi_a, pi2_a, rand_a])], -1)])
+    q_all = qf(x)  # (n, B + 3 B n)
+    q_data = q_all[:, :B]
+    q_s = q_all[:, B:].view(qf.n, 3, B, n_samples)
+    corr = torch.stack([pi_logp.view(B, n_samples), pi2_logp.view(B, n_samples),
+                        torch.full((B, n_samples), rand_logp, device=s.device)])  # (3, B, n_samples)
+    scored = (q_s - corr).permute(0, 2, 1, 3).reshape(qf.n, B, 3 * n_samples)
+    penalty = (torch.logsumexp(scored, -1) - q_data).mean(1).sum()
+    return penalty, q_data
+
+
+def main():
+    args = C.cli(Args, description=__doc__)
+    device = C.setup_torch(args.seed, args.threads, args.device)
+    ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
+    run_dir = args.run_dir or C.default_run_dir(args.env, args.level, "cql", args.seed, args.dataset)
+    run = C.Run(run_dir, args, "cql", resume=args.resume, overwrite=args.overwrite, track=args.track)
+    obs_dim, act_dim = ds.obs_dim, ds.act_dim
+
+    actor = C.SquashedGaussianActor(obs_dim, act_dim).to(device)
+    qf = Twin(obs_dim + act_dim).to(device)
+    qf_target = copy.deepcopy(qf).requires_grad_(False)
+    log_temp = torch.tensor([math.log(args.init_temperature)], device=device, requires_grad=True)
+    log_alpha = torch.tensor([math.log(args.init_alpha)], device=device, requires_grad=True)  # Lagrange
+    adam = dict(fused=True) if device.type in ("cpu", "cuda") else {}
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **adam),
+                qf=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, **adam),
+                temp=torch.optim.Adam([log_temp], lr=args.temp_lr, **adam),
+                alpha=torch.optim.Adam([log_alpha], lr=max(args.alpha_lr, 1e-12), **adam))
+    target_entropy = -float(act_dim)
+    rb = C.ReplayBuffer(obs_dim, act_dim, len(ds), device)
+    rb.add_dataset(ds)
+    ckpt_path = run.dir / "offline.pt"
+    meta = dict(env=ds.env_name or args.env, env_id=ds.env_id, level=ds.level or args.level,
+                dataset=args.dataset or ds.source, dataset_info=ds.describe(), seed=args.seed,
+                script="baselines/cql.py", args=vars(args))
+    start = 0
+    if args.resume:
+        st = C.load_checkpoint(ckpt_path, phases=("offline",), algos=("cql",))
+        C.check_ckpt_dims(st, ckpt_path, obs_dim, act_dim, f"dataset {ds.source}")
+        for mod, key in ((actor, "actor"), (qf, "qf"), (qf_target, "qf_target")):
+            mod.load_state_dict(st[key])
+        log_temp.data.copy_(st["log_alpha"])
+        log_alpha.data.copy_(st["log_cql_alpha"])
+        for key, opt in opts.items():
+            opt.load_state_dict(st["optimizers"][key])
+        torch.set_rng_state(st["rng"]["torch"])
+        start = st["step"]
+        run.truncate_evals("offline", start)
+        print(f"resumed {ckpt_path} at iteration {start}", flush=True)
+
+    def save(step):  # log_alpha = the SAC temperature, as in every checkpoint of this project
+        C.save_checkpoint(ckpt_path, "offline", "cql", meta, actor_config=actor.config, actor=actor.state_dict(),
+                          qf=qf.state_dict(), qf_target=qf_target.state_dict(), log_alpha=log_temp.detach().cpu(),
+                          log_cql_alpha=log_alpha.detach().cpu(),
+                          optimizers={k: o.state_dict() for k, o in opts.items()},
+                          rng=dict(torch=torch.get_rng_state()), step=step, total_steps=args.total_steps,
+                          evals=run.evals)
+
+    def do_eval(step):
+        rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
+        return run.log_eval("offline", step, rets, ds.score(rets.mean()))
+
+    def step_(loss, key):
+        opts[key].zero_grad(set_to_none=True)
+        loss.backward()
+        opts[key].step()
+
+    if start == 0 and args.eval_every:
+        do_eval(0)
+    timer = C.Timer()
+    t0 = time.time()
+    bar = C.progress(args.total_steps, start, desc="cql")
+    for it in range(start, args.total_steps):
+        with timer:
+            s, a, r, s2, d = rb.sample(args.batch_size)
+            # SAC temperature (11)
+            with torch.no_grad():
+                _, logp_t = actor.sample(s)
+            temp_loss = -(log_temp * (logp_t + target_entropy)).mean()
+            step_(temp_loss, "temp")
+            temp = log_temp.detach().exp()
+            # critic: TD to the deterministic next action, no entropy term, plus the CQL penalty
+            with torch.no_grad():
+                a2 = torch.tanh(actor(s2)[0])
+                y = r + args.gamma * (1.0 - d) * qf_target(torch.cat([s2, a2], -1)).min(0).values
+            penalty, q_data = cql_penalty(qf, actor, s, a, s2, args.n_action_samples, act_dim)
+            td = (q_data - y).pow(2).mean(1).sum()
+            # Lagrange multiplier, before the critic step as in d3rlpy: maximise alpha' (w penalty - threshold).
+            # d3rlpy recomputes the penalty with fresh samples at the same Q; we reuse this one (detached).
+            if args.alpha_lr > 0:
+                alpha_loss = -(log_alpha.exp().clamp(0.0, 1e6) *
+                               (args.conservative_weight * penalty.detach() - args.alpha_threshold))
+                step_(alpha_loss, "alpha")
+            cql_alpha = log_alpha.detach().exp().clamp(0.0, 1e6)
+            cons = cql_alpha * (args.conservative_weight * penalty - args.alpha_threshold)
+            q_loss = td + cons
+            step_(q_loss, "qf")
+            # actor: SAC's, Q weights detached
+            pa, logp = actor.sample(s)
+            actor_loss = (temp * logp - qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
+            step_(actor_loss, "actor")
+            with torch.no_grad():
+                torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
+        done = it + 1
+        if done % 1000 == 0 or done == args.total_steps:
+            logs = {"losses/qf_loss": td.item() / 2, "losses/cql_penalty": penalty.item(),
+                    "losses/qf_values": q_data.mean().item(), "losses/actor_loss": actor_loss.item(),
+                    "losses/alpha": temp.item(), "losses/cql_alpha": float(cql_alpha)}
+            for k, v in logs.items():
+                if not np.isfinite(v):
+                    raise C.UserError(f"non-finite {k.split('/')[1]} ({v}) at iteration {done}; the last good "
+                                      f"checkpoint is {ckpt_path if ckpt_path.exists() else 'none yet'}")
+                run.log(k, v, done)
+            run.log("charts/SPS", timer.rate(), done)
+        if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
+            row = do_eval(done)
+            bar.set_postfix(score=f"{row['normalized_score']:.1f}")
+        if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
+            save(done)
+        bar.update(1)
+    bar.close()
+    save(args.total_steps)
+    final = run.evals[-1]
+    run.write_summary(script="baselines/cql.py", env_id=ds.env_id, dataset=ds.source, seed=args.seed,
+                      steps=args.total_steps, final_return=final["return_mean"],
+                      final_normalized_score=final["normalized_score"], updates_per_s=timer.rate(),
+                      wall_s=time.time() - t0, checkpoint=str(ckpt_path))
+    run.close()
+    print(f"offline CQL: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
+          f"{ckpt_path}", flush=True)
+
+
+if __name__ == "__main__":
+    C.run_main(main)

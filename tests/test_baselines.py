@@ -1,0 +1,139 @@
+"""Issue 5: each baseline's loss against a direct computation of its formula; the scripts chained."""
+
+import math
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import C, ROOT, assert_user_error, run_script
+
+sys.path.insert(0, str(ROOT / "baselines"))
+import awac  # noqa: E402
+import balanced_replay as br  # noqa: E402
+import cql  # noqa: E402
+
+
+def test_cql_penalty_against_direct_formula():
+    torch.manual_seed(0)
+    B, n, od, ad = 4, 3, 5, 2
+    qf = cql.Twin(od + ad)
+    actor = C.SquashedGaussianActor(od, ad)
+    s, s2 = torch.randn(B, od), torch.randn(B, od)
+    a = torch.rand(B, ad) * 2 - 1
+    torch.manual_seed(1)
+    pen, q_data = cql.cql_penalty(qf, actor, s, a, s2, n, ad)
+    # the same samples, drawn in the same order, scored one state and one action at a time
+    torch.manual_seed(1)
+    with torch.no_grad():
+        s_rep = s.repeat_interleave(n, 0)
+        pi_a, pi_lp = actor.sample(s_rep)
+        pi2_a, pi2_lp = actor.sample(s2.repeat_interleave(n, 0))
+        rand_a = torch.rand(B * n, ad) * 2 - 1
+    total = 0.0
+    for i in range(2):
+        per_b = []
+        for b in range(B):
+            vals = []
+            for j in range(n):
+                k = b * n + j
+                for act, lp in ((pi_a[k], pi_lp[k]), (pi2_a[k], pi2_lp[k]), (rand_a[k], ad * math.log(0.5))):
+                    vals.append(qf(torch.cat([s[b], act])[None])[i, 0] - lp)
+            per_b.append(torch.logsumexp(torch.stack(vals), 0) - qf(torch.cat([s[b], a[b]])[None])[i, 0])
+        total = total + torch.stack(per_b).mean()
+    torch.testing.assert_close(pen, total, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(q_data, qf(torch.cat([s, a], -1)))
+
+
+def test_density_ratio_loss_and_priorities():
+    w_off = torch.tensor([0.5, 1.0, 2.0])
+    w_on = torch.tensor([1.0, 3.0])
+    expect = np.mean([-math.log(2 / (w + 1) + 1e-10) for w in (0.5, 1.0, 2.0)]) + \
+        np.mean([-math.log(2 * w / (w + 1) + 1e-10) for w in (1.0, 3.0)])
+    assert br.density_loss(w_off, w_on).item() == pytest.approx(expect, rel=1e-6)
+    w = torch.tensor([0.0, 1.0, 32.0, 1e30])
+    p = br.priorities(w, w_off, 5.0)
+    denom = np.mean([x ** 0.2 for x in (0.5, 1.0, 2.0)])
+    np.testing.assert_allclose(p.numpy(), np.clip([0.0, 1.0 / denom, 2.0 / denom, 1e6 / denom], 1e-3, 1e3), rtol=1e-5)
+    net = br.DensityRatio(7)
+    out = net(torch.randn(100, 5), torch.randn(100, 2))
+    assert (out >= 0).all() and (out - 1).abs().max() < 0.1  # starts near 1
+
+
+def test_awac_weights_and_policy():
+    q = torch.tensor([1.0, 2.0, 3.0, 4.0])
+    v = torch.tensor([1.0, 1.0, 1.0, 1.0])
+    w = awac.awac_weights(q, v, lam=1.0)
+    adv = (q - v).numpy()
+    np.testing.assert_allclose(w.numpy(), 4 * np.exp(adv) / np.exp(adv).sum(), rtol=1e-6)
+    assert w.sum().item() == pytest.approx(4.0)
+    pol = awac.AWACPolicy(5, 2)
+    mean, log_std = pol(torch.randn(3, 5))
+    assert torch.allclose(log_std, torch.full_like(log_std, -3.0)) and mean.abs().max() <= 1
+    a = pol.sample(torch.randn(1000, 5))
+    assert a.abs().max() <= 1.0
+
+
+def test_br_refuses_without_offline_data(tmp_path):
+    assert_user_error(run_script("baselines/balanced_replay.py", "--ckpt", tmp_path / "x.pt", "--no-offline-data"),
+                      "needs the offline dataset")
+
+
+STEPS = ("--eval-every", 0, "--eval-episodes", 1)
+
+
+def _ok(p):
+    assert p.returncode == 0, p.stderr[-3000:]
+
+
+def test_cql_chain(tiny_data, tmp_path):
+    d = tiny_data / "hopper-medium.hdf5"
+    off = tmp_path / "cql"
+    _ok(run_script("baselines/cql.py", "--dataset", d, "--env", "hopper", "--total-steps", 30, *STEPS, "--run-dir", off))
+    blob = C.load_checkpoint(off / "offline.pt", phases=("offline",), algos=("cql",))
+    assert "zf" not in blob
+    # ACA from CQL: align fits Z (section 6.3), then online ACA
+    _ok(run_script("align.py", "--ckpt", off / "offline.pt", "--z-steps", 50, "--diag-samples", 200, "--no-figure"))
+    al = C.load_checkpoint(off / "aligned.pt", phases=("aligned",))
+    assert al["report"]["z_fit_steps"] == 50 and al["report"]["max_abs_R_minus_Z"] <= 1e-4
+    _ok(run_script("aca_online.py", "--ckpt", off / "aligned.pt", "--total-steps", 30, *STEPS,
+                   "--run-dir", tmp_path / "aca"))
+    # CQL->SAC and CQL->BR
+    _ok(run_script("baselines/sac.py", "--ckpt", off / "offline.pt", "--total-steps", 30, *STEPS,
+                   "--run-dir", tmp_path / "cqlsac"))
+    C.load_checkpoint(tmp_path / "cqlsac" / "online.pt", phases=("online",), algos=("sac_from_cql",))
+    _ok(run_script("baselines/balanced_replay.py", "--ckpt", off / "offline.pt", "--total-steps", 30, *STEPS,
+                   "--run-dir", tmp_path / "br"))
+    st = C.load_checkpoint(tmp_path / "br" / "online.pt", phases=("online",), algos=("br_from_cql",))
+    assert st["priorities"].shape[0] == 800 + 30 and st["max_prio"] >= 800 * 0.5 / (0.5 * 1000)
+
+
+def test_sac_ml_to_sac_and_ablations(tiny_data, tmp_path):
+    d = tiny_data / "hopper-medium.hdf5"
+    off = tmp_path / "sacml"
+    _ok(run_script("sac_ml.py", "--dataset", d, "--env", "hopper", "--total-steps", 30, *STEPS, "--run-dir", off))
+    _ok(run_script("baselines/sac.py", "--ckpt", off / "offline.pt", "--total-steps", 30, *STEPS,
+                   "--run-dir", tmp_path / "sacsac"))
+    import json
+    summ = json.loads((tmp_path / "sacsac" / "summary.json").read_text())
+    assert summ["method"] == "SAC->SAC" and summ["offline_normalized_score"] is not None
+    st = C.load_checkpoint(tmp_path / "sacsac" / "online.pt", phases=("online",))
+    assert st["buffer"]["size"] == 800 + 30  # ALL dataset transitions prefilled
+    _ok(run_script("align.py", "--ckpt", off / "offline.pt", "--diag-samples", 200, "--no-figure"))
+    for abl in ("bc-only", "r-init-by-q"):
+        _ok(run_script("aca_online.py", "--ckpt", off / "aligned.pt", "--ablation", abl, "--total-steps", 30, *STEPS,
+                       "--run-dir", tmp_path / abl))
+        assert json.loads((tmp_path / abl / "summary.json").read_text())["method"] == abl
+    _ok(run_script("baselines/sac.py", "--env", "hopper", "--total-steps", 300, *STEPS,
+                   "--run-dir", tmp_path / "scratch"))
+
+
+def test_awac_offline_then_online(tiny_data, tmp_path):
+    run = tmp_path / "awac"
+    _ok(run_script("baselines/awac.py", "--dataset", tiny_data / "hopper-medium.hdf5", "--env", "hopper",
+                   "--offline-steps", 30, "--total-steps", 30, *STEPS, "--run-dir", run))
+    C.load_checkpoint(run / "offline.pt", phases=("offline",), algos=("awac",))
+    C.load_checkpoint(run / "online.pt", phases=("online",), algos=("awac",))
+    # its policy is not a squashed Gaussian: align.py says so
+    assert_user_error(run_script("align.py", "--ckpt", run / "offline.pt"), "sac_ml")

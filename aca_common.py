@@ -22,7 +22,7 @@ import shutil
 import sys
 import time
 import warnings
-from dataclasses import asdict, dataclass, field, is_dataclass
+from dataclasses import asdict, dataclass, is_dataclass
 from pathlib import Path
 from typing import Callable, Optional
 
@@ -49,6 +49,10 @@ class UserError(Exception):
     """Bad input from the user: printed as one line, exit status 2, no traceback."""
 
 
+class NonFiniteError(Exception):
+    """Training diverged (a non-finite loss or parameter): one line, exit status 3."""
+
+
 def cli(args_cls, description: Optional[str] = None):
     """Parse `args_cls` (a dataclass) with tyro."""
     import tyro
@@ -63,6 +67,9 @@ def run_main(main: Callable[[], None]) -> None:
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    except NonFiniteError as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(3)
 
 
 def setup_torch(seed: int, threads: int, device: str) -> torch.device:
@@ -928,6 +935,41 @@ class Run:
 
     def close(self) -> None:
         self.writer.close()
+
+
+class FiniteGuard:
+    """Stops a run on a non-finite loss or parameter, naming it and the step. Losses are
+    accumulated on the device each update (no host sync); they are read every `every` updates,
+    together with the parameters of `modules`. The last good checkpoint is left as it is."""
+
+    def __init__(self, every: int, ckpt_path, modules=()):
+        self.every, self.ckpt_path, self.modules = max(1, int(every)), Path(ckpt_path), list(modules)
+        self.ok, self.names, self.last_checked = None, None, 0
+
+    def update(self, step: int, **losses) -> None:
+        ok = torch.stack([torch.isfinite(v.detach()).all() for v in losses.values()])
+        if self.ok is None:
+            self.ok, self.names = ok, list(losses)
+        else:
+            self.ok = self.ok & ok
+        if step % self.every == 0:
+            self.check(step)
+
+    def check(self, step: int) -> None:
+        if self.ok is None:
+            return
+        bad = [n for n, good in zip(self.names, self.ok.tolist()) if not good]
+        for m in self.modules:
+            for name, p in m.named_parameters():
+                if not torch.isfinite(p.detach()).all():
+                    bad.append(f"parameter {type(m).__name__}.{name}")
+                    break
+        if bad:
+            when = f"step {step}" if step - self.last_checked <= 1 else f"steps {self.last_checked + 1}-{step}"
+            kept = self.ckpt_path if self.ckpt_path.exists() else "none written yet"
+            raise NonFiniteError(f"non-finite {', '.join(bad)} at {when}; stopped, the last good checkpoint is "
+                                 f"{kept} (lower the learning rates, or check the data's reward scale)")
+        self.last_checked = step
 
 
 def progress(total: int, initial: int = 0, desc: str = ""):

@@ -33,7 +33,6 @@ from typing import Literal, Optional
 
 import aca_common as C
 
-import numpy as np
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -99,6 +98,8 @@ class Args:
     """temperature learning rate"""
     ckpt_every: int = 10_000
     """steps between resumable checkpoints, replay buffer included (0 = only at the end)"""
+    check_every: int = 1000
+    """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__aca_online__<seed>)"""
     resume: bool = False
@@ -264,6 +265,7 @@ def main():
     obs, _ = env.reset(seed=args.seed + step0)
     ep_ret, ep_len = 0.0, 0
     timer = C.Timer()
+    guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, rf))
     t0 = time.time()
     bar = C.progress(args.total_steps, step0, desc=script)
     for step in range(step0, args.total_steps):
@@ -315,15 +317,13 @@ def main():
                     torch._foreach_lerp_(list(rf_target.parameters()), list(rf.parameters()), args.tau)
                 k = k_schedule(k, k0, K, k_min)
                 n_updates += 1
+            guard.update(n_updates, qf_loss=q_loss, actor_loss=actor_loss, alpha_loss=alpha_loss)
             if n_updates % 1000 == 0:
                 logs = {"losses/qf_loss": q_loss.item() / 2, "losses/qf_values": (r_sa + prior).mean().item(),
                         "losses/actor_loss": actor_loss.item(), "losses/alpha": alpha.item(),
                         "losses/alpha_loss": alpha_loss.item(), "losses/actor_grad_norm": grad_norm.item(),
                         "losses/C_beta": cb_s.mean().item(), "charts/k": k, "charts/SPS": timer.rate()}
                 for name, v in logs.items():
-                    if not np.isfinite(v):
-                        raise C.UserError(f"non-finite {name.split('/')[1]} ({v}) at step {step + 1}; the last "
-                                          f"good checkpoint is {ckpt_path if ckpt_path.exists() else 'none yet'}")
                     run.log(name, v, step + 1)
         done = step + 1
         if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
@@ -333,6 +333,7 @@ def main():
             save(done)
         bar.update(1)
     bar.close()
+    guard.check(n_updates)
     save(args.total_steps)
     final = run.evals[-1]
     run.write_summary(script="aca_online.py", method="SAC->ACA" if args.ablation == "none" else args.ablation,

@@ -73,6 +73,12 @@ class Args:
     """dataset whose high-norm states are the out-of-distribution ones (default: this dataset)"""
     figure: bool = True
     """write align_figure1.png"""
+    ckpt_every: int = 10_000
+    """Z-fitting steps between resumable checkpoints (align_zfit.pt; removed when aligned.pt is written)"""
+    check_every: int = 1000
+    """Z-fitting steps between non-finite checks"""
+    resume: bool = False
+    """continue an interrupted Z fit from align_zfit.pt"""
     run_dir: Optional[str] = None
     """where aligned.pt goes (default: the offline checkpoint's directory)"""
     overwrite: bool = False
@@ -171,15 +177,27 @@ def main():
     # section 6.3: a CQL policy's log-density is clipped at 0 from below when Z is fitted here
     lp = (lambda x: x.clamp_min(0.0)) if from_scratch else (lambda x: x)
     t0 = time.time()
+    zfit_path = out_dir / "align_zfit.pt"
+    if zfit_path.exists() and not args.resume:
+        raise C.UserError(f"{zfit_path} holds an interrupted Z fit; pass --resume to continue it, or delete it")
     if steps > 0:
         opt = torch.optim.Adam(zf.parameters(), lr=args.z_lr)
         gen = torch.Generator(device=device).manual_seed(args.seed)
-        bar = C.progress(steps, desc="fit Z")
-        for it in range(steps):
+        start = 0
+        if args.resume and zfit_path.exists():
+            st = C.load_checkpoint(zfit_path, phases=("zfit",))
+            zf.load_state_dict(st["zf"])
+            opt.load_state_dict(st["optimizer"])
+            gen.set_state(st["rng"])
+            start = st["step"]
+            print(f"resumed the Z fit at step {start}", flush=True)
+        guard = C.FiniteGuard(args.check_every, zfit_path, (zf,))
+        bar = C.progress(steps, start, desc="fit Z")
+        for it in range(start, steps):
             idx = torch.randint(0, len(ds), (args.batch_size,), device=device, generator=gen)
             s, a, r, s2, d = obs_t[idx], act_t[idx], rew_t[idx], nxt_t[idx], done_t[idx]
             with torch.no_grad():
-                a2, logp2 = actor0.sample(s2)
+                a2, logp2 = actor0.sample(s2, noise=torch.randn(s2.shape[0], act_dim, device=device, generator=gen))
                 v2 = lp(logp2) + zf(s2).min(0).values
                 if args.z_target == "code":
                     v2 = v2 - alpha_off * logp2
@@ -189,12 +207,16 @@ def main():
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
+            guard.update(it + 1, z_loss=loss)
             if (it + 1) % 1000 == 0:
-                if not np.isfinite(loss.item()):
-                    raise C.UserError(f"non-finite z_loss at step {it + 1} while fitting Z; nothing was written")
                 bar.set_postfix(z_loss=f"{loss.item() / 2:.3g}")
+            if args.ckpt_every and (it + 1) % args.ckpt_every == 0 and it + 1 < steps:
+                C.save_checkpoint(zfit_path, "zfit", "align", meta, actor_config=blob["actor_config"],
+                                  actor=blob["actor"], zf=zf.state_dict(), optimizer=opt.state_dict(),
+                                  rng=gen.get_state(), step=it + 1)
             bar.update(1)
         bar.close()
+        guard.check(steps)
 
     # ---- Algorithm 2 ------------------------------------------------------------------------
     rf = r_from_z(zf, act_dim)
@@ -266,6 +288,7 @@ def main():
     meta.update(env=env, level=level, dataset=ds.source if dataset is None else dataset, offline_ckpt=str(args.ckpt),
                 offline_algo=blob["algo"], offline_run_dir=str(Path(args.ckpt).resolve().parent))
     C.save_checkpoint(out, "aligned", "align", meta, **payload)
+    zfit_path.unlink(missing_ok=True)
     print(f"aligned: max|R-Z| = {max_diff:.2e}, Bellman residual at t=0 = {res_clip:.4g} "
           f"(unclipped {res_raw:.4g}), median |C_beta| = {report['C_beta_abs_median']:.3g} vs median |Z| = "
           f"{z_med:.3g} (beta {beta}; suggested {suggested})", flush=True)

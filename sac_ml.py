@@ -30,7 +30,6 @@ import aca_common as C
 import numpy as np
 import torch
 import torch.nn as nn
-import torch.nn.functional as F
 
 
 @dataclass
@@ -79,6 +78,8 @@ class Args:
     """policy log_std lower clamp (authors: -20; CleanRL: -5)"""
     ckpt_every: int = 50_000
     """iterations between resumable checkpoints (0 = only at the end)"""
+    check_every: int = 1000
+    """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__sac_ml__<seed>)"""
     resume: bool = False
@@ -213,6 +214,7 @@ def main():
     if start == 0 and args.eval_every:
         do_eval(0)
     timer = C.Timer()
+    guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf, zf))
     t0 = time.time()
     bar = C.progress(args.total_steps, start, desc="sac_ml")
     logs = {}
@@ -248,14 +250,12 @@ def main():
             with torch.no_grad():  # Polyak on the Q targets
                 torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
         done = it + 1
+        guard.update(done, qf_loss=q_loss, z_loss=z_loss, actor_loss=pi_loss, alpha_loss=a_loss)
         if done % 1000 == 0 or done == args.total_steps:
             logs = {"losses/qf_loss": q_loss.item() / 2, "losses/qf_values": q.mean().item(),
                     "losses/z_loss": z_loss.item() / 2, "losses/actor_loss": pi_loss.item(),
                     "losses/ml_logp": ml.item(), "losses/alpha": alpha.item(), "losses/alpha_loss": a_loss.item()}
             for k, v in logs.items():
-                if not np.isfinite(v):
-                    raise C.UserError(f"non-finite {k.split('/')[1]} ({v}) at iteration {done}; the last good "
-                                      f"checkpoint is {ckpt_path if ckpt_path.exists() else 'none yet'}")
                 run.log(k, v, done)
             run.log("charts/SPS", timer.rate(), done)
         if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
@@ -265,6 +265,7 @@ def main():
             save(done)
         bar.update(1)
     bar.close()
+    guard.check(args.total_steps)
     save(args.total_steps)
     final = run.evals[-1]
     run.write_summary(script="sac_ml.py", env_id=ds.env_id, dataset=ds.source, seed=args.seed, steps=args.total_steps,

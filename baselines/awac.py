@@ -25,7 +25,6 @@ from typing import Optional
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import aca_common as C  # noqa: E402
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 import torch.nn.functional as F  # noqa: E402
@@ -67,6 +66,8 @@ class Args:
     """online replay capacity (at least the dataset size)"""
     ckpt_every: int = 50_000
     """iterations / steps between resumable checkpoints (0 = only at the end of each phase)"""
+    check_every: int = 1000
+    """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__awac__<seed>)"""
     resume: bool = False
@@ -208,13 +209,11 @@ def main():
 
     def check(logs, step):
         for name, v in logs.items():
-            if not np.isfinite(v):
-                raise C.UserError(f"non-finite {name.split('/')[1]} ({v}) at step {step}; the last good "
-                                  f"checkpoint is {on_path if on_path.exists() else off_path}")
             run.log(name, v, step)
 
     t0 = time.time()
     timer = C.Timer()
+    guard = C.FiniteGuard(args.check_every, off_path, (actor, qf))
     # ---- offline ---------------------------------------------------------------------------
     if off_start < args.offline_steps:
         if off_start == 0 and args.eval_every:
@@ -224,6 +223,7 @@ def main():
             with timer:
                 q_loss, actor_loss, q = update(*rb.sample(args.batch_size))
             done = it + 1
+            guard.update(done, qf_loss=q_loss, actor_loss=actor_loss)
             if done % 1000 == 0:
                 check({"losses/qf_loss": q_loss.item() / 2, "losses/actor_loss": actor_loss.item(),
                        "losses/qf_values": q.mean().item(), "charts/SPS": timer.rate()}, done)
@@ -233,6 +233,8 @@ def main():
                 C.save_checkpoint(off_path, "offline", "awac", meta, **state(done, "offline"))
             bar.update(1)
         bar.close()
+    guard.check(args.offline_steps)
+    guard.ckpt_path = on_path
     offline_score = [e for e in run.evals if e["phase"] == "offline"][-1]["normalized_score"]
     # ---- online ----------------------------------------------------------------------------
     if on_start == 0:
@@ -253,6 +255,7 @@ def main():
         with timer_on:
             q_loss, actor_loss, q = update(*rb.sample(args.batch_size))
         done = step + 1
+        guard.update(args.offline_steps + done, qf_loss=q_loss, actor_loss=actor_loss)
         if done % 1000 == 0:
             check({"losses/qf_loss": q_loss.item() / 2, "losses/actor_loss": actor_loss.item(),
                    "charts/SPS": timer_on.rate()}, args.offline_steps + done)
@@ -262,6 +265,7 @@ def main():
             C.save_checkpoint(on_path, "online", "awac", meta, **state(done, "online"))
         bar.update(1)
     bar.close()
+    guard.check(args.offline_steps + args.total_steps)
     C.save_checkpoint(on_path, "online", "awac", meta, **state(args.total_steps, "online"))
     final = run.evals[-1]
     run.write_summary(script="baselines/awac.py", method="AWAC", env_id=ds.env_id, dataset=ds.source, seed=args.seed,

@@ -28,7 +28,6 @@ from typing import Optional
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import aca_common as C  # noqa: E402
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 
@@ -79,6 +78,8 @@ class Args:
     """N of the initial max priority"""
     ckpt_every: int = 10_000
     """steps between resumable checkpoints (0 = only at the end)"""
+    check_every: int = 1000
+    """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__br_from_<algo>__<seed>)"""
     resume: bool = False
@@ -253,6 +254,7 @@ def main():
     obs, _ = env.reset(seed=args.seed + step0)
     ep_ret = 0.0
     timer = C.Timer()
+    guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf, wnet))
     t0 = time.time()
     bar = C.progress(args.total_steps, step0, desc=script)
     for step in range(step0, args.total_steps):
@@ -299,15 +301,13 @@ def main():
                 prio[idx] = new_p
                 max_prio = max(max_prio, float(new_p.max()))
             n_updates += 1
+        guard.update(n_updates, qf_loss=q_loss, actor_loss=actor_loss, alpha_loss=alpha_loss, density_loss=w_loss)
         if n_updates % 1000 == 0:
             logs = {"losses/qf_loss": q_loss.item() / 2, "losses/qf_values": q.mean().item(),
                     "losses/actor_loss": actor_loss.item(), "losses/alpha": alpha.item(),
                     "losses/density_loss": w_loss.item(), "charts/max_priority": max_prio,
                     "charts/online_fraction": float((idx >= len(ds)).float().mean()), "charts/SPS": timer.rate()}
             for name, v in logs.items():
-                if not np.isfinite(v):
-                    raise C.UserError(f"non-finite {name.split('/')[1]} ({v}) at step {step + 1}; the last good "
-                                      f"checkpoint is {ckpt_path if ckpt_path.exists() else 'none yet'}")
                 run.log(name, v, step + 1)
         done = step + 1
         if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
@@ -317,6 +317,7 @@ def main():
             save(done)
         bar.update(1)
     bar.close()
+    guard.check(n_updates)
     save(args.total_steps)
     final = run.evals[-1]
     run.write_summary(script="baselines/balanced_replay.py", method=f"{blob['algo'].upper()}->BR", env_id=ds.env_id,

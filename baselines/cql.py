@@ -30,7 +30,6 @@ from typing import Optional
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import aca_common as C  # noqa: E402
 
-import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 
@@ -79,6 +78,8 @@ class Args:
     """initial Lagrange multiplier"""
     ckpt_every: int = 50_000
     """iterations between resumable checkpoints (0 = only at the end)"""
+    check_every: int = 1000
+    """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__cql__<seed>)"""
     resume: bool = False
@@ -200,6 +201,7 @@ def main():
     if start == 0 and args.eval_every:
         do_eval(0)
     timer = C.Timer()
+    guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf))
     t0 = time.time()
     bar = C.progress(args.total_steps, start, desc="cql")
     for it in range(start, args.total_steps):
@@ -234,14 +236,12 @@ def main():
             with torch.no_grad():
                 torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
         done = it + 1
+        guard.update(done, qf_loss=q_loss, actor_loss=actor_loss, temp_loss=temp_loss)
         if done % 1000 == 0 or done == args.total_steps:
             logs = {"losses/qf_loss": td.item() / 2, "losses/cql_penalty": penalty.item(),
                     "losses/qf_values": q_data.mean().item(), "losses/actor_loss": actor_loss.item(),
                     "losses/alpha": temp.item(), "losses/cql_alpha": float(cql_alpha)}
             for k, v in logs.items():
-                if not np.isfinite(v):
-                    raise C.UserError(f"non-finite {k.split('/')[1]} ({v}) at iteration {done}; the last good "
-                                      f"checkpoint is {ckpt_path if ckpt_path.exists() else 'none yet'}")
                 run.log(k, v, done)
             run.log("charts/SPS", timer.rate(), done)
         if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
@@ -251,6 +251,7 @@ def main():
             save(done)
         bar.update(1)
     bar.close()
+    guard.check(args.total_steps)
     save(args.total_steps)
     final = run.evals[-1]
     run.write_summary(script="baselines/cql.py", env_id=ds.env_id, dataset=ds.source, seed=args.seed,

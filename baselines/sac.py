@@ -75,6 +75,8 @@ class Args:
     """steps between snapshots (with --snapshot-dir)"""
     ckpt_every: int = 10_000
     """steps between resumable checkpoints (0 = only at the end)"""
+    check_every: int = 1000
+    """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__sac__<seed>, or __sac_scratch__ without --ckpt)"""
     resume: bool = False
@@ -231,6 +233,7 @@ def main():
     obs, _ = env.reset(seed=args.seed + start_step)
     ep_ret, ep_len, last_score = 0.0, 0, (run.evals[-1]["normalized_score"] if run.evals else float("nan"))
     timer = C.Timer()
+    guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf))
     t_start = time.time()
     bar = C.progress(args.total_steps, start_step, desc=script)
     for step in range(start_step, args.total_steps):
@@ -281,6 +284,7 @@ def main():
                 with torch.no_grad():
                     torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
                 global_update += 1
+            guard.update(global_update, qf_loss=q_loss, actor_loss=actor_loss, alpha_loss=alpha_loss)
             if global_update % 1000 == 0:
                 run.log("losses/qf_loss", q_loss.item() / 2, step)
                 run.log("losses/qf_values", q.mean().item(), step)
@@ -288,9 +292,6 @@ def main():
                 run.log("losses/alpha", alpha.item(), step)
                 run.log("losses/alpha_loss", alpha_loss.item(), step)
                 run.log("charts/SPS", timer.rate(), step)
-                if not (np.isfinite(q_loss.item()) and np.isfinite(actor_loss.item())):
-                    raise C.UserError(f"non-finite loss at step {step} (qf_loss={q_loss.item()}, "
-                                      f"actor_loss={actor_loss.item()}); last good checkpoint: {ckpt_path}")
 
         done_steps = step + 1
         if args.eval_every and done_steps % args.eval_every == 0 or done_steps == args.total_steps:
@@ -304,6 +305,7 @@ def main():
             save(done_steps)
         bar.update(1)
     bar.close()
+    guard.check(global_update)
     save(args.total_steps)
     final = run.evals[-1]
     offline_evals = blob.get("evals", []) if blob is not None else []

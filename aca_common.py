@@ -533,22 +533,43 @@ def resolve_dataset(env: str = "hopper", level: str = "medium", dataset: Optiona
 
 
 # ---- built-in datasets: D4RL's procedure with the project's own behaviour agents -------------
+def load_manifest(snapshots_dir) -> dict:
+    """A snapshot dir's manifest.json, with the level pins of levels.json beside it (if any):
+    {"medium": "<file>", "expert": "<file>"} fixes those choices once training is done."""
+    d = Path(snapshots_dir)
+    man = json.loads((d / "manifest.json").read_text())
+    if (d / "levels.json").is_file():
+        man["pinned"] = json.loads((d / "levels.json").read_text())
+    return man
+
+
 def agent_manifest(env: str) -> dict:
     """The committed behaviour-agent snapshots of `env` (agents/<env>/manifest.json)."""
     f = AGENTS_DIR / env / "manifest.json"
     if not f.is_file():
         raise UserError(f"no behaviour agent for {env} is committed (agents/{env}/manifest.json); build one with "
-                        f"`python baselines/sac.py --env {env} --total-steps 1000000 --snapshot-dir agents/{env}`")
-    return json.loads(f.read_text())
+                        f"`python baselines/sac.py --env {env} --total-steps 1000000 --random-steps 5000 "
+                        f"--snapshot-dir agents/{env}`")
+    return load_manifest(f.parent)
 
 
 def builtin_path(env: str, level: str) -> Path:
-    """Cache file of builtin:<env>-<level>. Its name carries a hash of the agent's manifest, so a
-    retrained or re-committed agent never serves data built from an older one."""
+    """Cache file of builtin:<env>-<level>. Its name carries a hash of what decides the level's
+    content (the snapshots it is rolled out from, their bytes, its size), so a retrained agent or
+    a new pin never serves data built from another one, and new snapshots of an agent still in
+    training do not invalidate levels they do not change."""
     import hashlib
 
-    digest = hashlib.sha256(json.dumps(agent_manifest(env), sort_keys=True).encode()).hexdigest()[:10]
-    return builtin_dir() / f"{env}-{level}-{digest}.hdf5"
+    picks = pick_snapshots(agent_manifest(env))
+    base = {"random": [], "medium": [picks["medium"]], "expert": [picks["expert"]],
+            "medium-replay": picks["replay"], "medium-expert": [picks["medium"], picks["expert"]]}[level]
+    h = hashlib.sha256(f"{level}:{level_size(env, level, None)}".encode())
+    for snap in base:
+        h.update(snap["file"].encode())
+        h.update((AGENTS_DIR / env / snap["file"]).read_bytes())
+    if level == "random":  # its metadata carries the expert's reference return
+        h.update(picks["expert"]["file"].encode())
+    return builtin_dir() / f"{env}-{level}-{h.hexdigest()[:10]}.hdf5"
 
 
 def load_builtin(env: str, level: str) -> Dataset:
@@ -578,16 +599,22 @@ def level_size(env: str, level: str, steps_per_level: Optional[int]) -> int:
 
 
 def pick_snapshots(manifest: dict) -> dict:
-    """expert = best evaluated snapshot; medium = the one closest to a third of expert's return;
-    replay = every snapshot up to medium (with the training steps each one stood for)."""
+    """expert = best evaluated snapshot; medium = the one closest to a third of expert's return
+    (above the random return); replay = every snapshot up to medium. A "pinned" entry
+    (levels.json) fixes medium and/or expert by file name."""
     snaps = sorted(manifest["snapshots"], key=lambda s: s["step"])
     if not snaps:
         raise UserError("behaviour-agent manifest lists no snapshots")
+    by_file = {s["file"]: s for s in snaps}
+    pins = manifest.get("pinned", {})
+    for lv, f in pins.items():
+        if f not in by_file:
+            raise UserError(f"levels.json pins {lv} to {f}, which the manifest does not list")
     r_rand = manifest.get("random_return", 0.0)
-    expert = max(snaps, key=lambda s: s["eval_return"])
+    expert = by_file[pins["expert"]] if "expert" in pins else max(snaps, key=lambda s: s["eval_return"])
     target = r_rand + (expert["eval_return"] - r_rand) / 3.0
     before = [s for s in snaps if s["step"] <= expert["step"]]
-    medium = min(before, key=lambda s: abs(s["eval_return"] - target))
+    medium = by_file[pins["medium"]] if "medium" in pins else min(before, key=lambda s: abs(s["eval_return"] - target))
     replay = [s for s in snaps if s["step"] <= medium["step"]]
     return dict(expert=expert, medium=medium, replay=replay)
 
@@ -665,7 +692,7 @@ def load_snapshot_policy(env: str, snap: dict, snapshots_dir: Path) -> SquashedG
 
 def reference_returns(env: str, snapshots_dir: Path, episodes: int = 20, seed: int = 10_000) -> tuple:
     """(random-policy return, expert-policy return), each averaged over `episodes` episodes."""
-    man = json.loads((Path(snapshots_dir) / "manifest.json").read_text())
+    man = load_manifest(snapshots_dir)
     expert = load_snapshot_policy(env, pick_snapshots(man)["expert"], snapshots_dir)
     env_id = ENVS[env].env_id
     r_rand = evaluate(None, env_id, episodes, seed, random_actions=True)[0].mean()
@@ -683,7 +710,7 @@ def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level:
     if not (snapshots / "manifest.json").is_file():
         agent_manifest(env) if snapshots == AGENTS_DIR / env else None
         raise UserError(f"no manifest.json in snapshot dir {snapshots}; train with baselines/sac.py --snapshot-dir")
-    man = json.loads((snapshots / "manifest.json").read_text())
+    man = load_manifest(snapshots)
     picks = pick_snapshots(man)
     n = level_size(env, level, steps_per_level)
     if level == "random":
@@ -692,13 +719,18 @@ def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level:
         parts = [(picks[level], n, False)]
     elif level == "medium-expert":
         parts = [(picks["medium"], n // 2, False), (picks["expert"], n - n // 2, False)]
-    else:  # medium-replay: each snapshot up to medium, for the share of training steps it stood for
+    else:  # medium-replay: the training run up to medium; snapshot i stands for steps [s_i, s_i+1)
         replay = picks["replay"]
-        spans = np.diff([0] + [s["step"] for s in replay]).astype(float)
-        spans = np.maximum(spans, 1.0)
-        counts = np.floor(spans / spans.sum() * n).astype(int)
-        counts[-1] += n - counts.sum()
-        parts = [(s, int(c), False) for s, c in zip(replay, counts) if c > 0]
+        steps = [s["step"] for s in replay]
+        spans = [(None, man.get("random_steps", 0))] if man.get("random_steps", 0) else []
+        for i, snap in enumerate(replay[:-1]):
+            lo = max(steps[i], man.get("random_steps", 0))
+            spans.append((snap, max(steps[i + 1] - lo, 0)))
+        spans = [sp for sp in spans if sp[1] > 0] or [(replay[-1], 1)]
+        total = sum(c for _, c in spans)
+        counts = [int(c / total * n) for _, c in spans]
+        counts[-1] += n - sum(counts)
+        parts = [(snap, c, snap is None) for (snap, _), c in zip(spans, counts) if c > 0]
     chunks = []
     for j, (snap, count, rand) in enumerate(parts):
         pol = None if rand else load_snapshot_policy(env, snap, snapshots)

@@ -19,7 +19,6 @@ Existing files are never overwritten unless --overwrite.
 
 from __future__ import annotations
 
-import json
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -70,7 +69,7 @@ def main():
     existing = [str(p) for p in targets.values() if p.exists()]
     if existing and not args.overwrite:
         raise C.UserError(f"{', '.join(existing)} already exist; pass --overwrite or another --out")
-    man = json.loads((snaps / "manifest.json").read_text())
+    man = C.load_manifest(snaps)
     refs = tuple(man["reference_returns"]) if "reference_returns" in man else \
         C.reference_returns(args.env, snaps, episodes=args.ref_episodes)
     print(f"reference returns: random {refs[0]:.1f}, expert {refs[1]:.1f}", flush=True)

@@ -168,3 +168,16 @@ def test_evaluate_batched_is_deterministic():
     r2, l2 = C.evaluate(actor, "Hopper-v4", 3, seed=5)
     np.testing.assert_array_equal(r1, r2)
     assert len(r1) == 3 and (l1 > 0).all()
+
+
+def test_levels_json_pins_medium(tiny_agent, tmp_path):
+    import shutil
+
+    d = tmp_path / "hopper"
+    shutil.copytree(tiny_agent, d)
+    (d / "levels.json").write_text(json.dumps({"medium": "policy_0001000.pt"}))
+    picks = C.pick_snapshots(C.load_manifest(d))
+    assert picks["medium"]["step"] == 1000 and [s["step"] for s in picks["replay"]] == [0, 1000]
+    (d / "levels.json").write_text(json.dumps({"medium": "policy_9.pt"}))
+    with pytest.raises(C.UserError, match="policy_9.pt"):
+        C.pick_snapshots(C.load_manifest(d))

@@ -336,7 +336,9 @@ def main():
     guard.check(n_updates)
     save(args.total_steps)
     final = run.evals[-1]
-    run.write_summary(script="aca_online.py", method="SAC->ACA" if args.ablation == "none" else args.ablation,
+    method = {"none": "ACA", "bc-only": "ACA (BC only)", "r-init-by-q": "ACA (R init by Q)"}[args.ablation]
+    method = ("CQL->" if meta.get("offline_algo") == "cql" else "SAC->") + method
+    run.write_summary(script="aca_online.py", method=method, env=env_name, level=level,
                       env_id=env_id, dataset=meta.get("dataset"), seed=args.seed, steps=args.total_steps,
                       final_return=final["return_mean"], final_normalized_score=final["normalized_score"],
                       offline_normalized_score=offline_score,

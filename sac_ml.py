@@ -268,7 +268,7 @@ def main():
     guard.check(args.total_steps)
     save(args.total_steps)
     final = run.evals[-1]
-    run.write_summary(script="sac_ml.py", env_id=ds.env_id, dataset=ds.source, seed=args.seed, steps=args.total_steps,
+    run.write_summary(script="sac_ml.py", method="SAC+ML", env=meta["env"], level=meta["level"], env_id=ds.env_id, dataset=ds.source, seed=args.seed, steps=args.total_steps,
                       final_return=final["return_mean"], final_normalized_score=final["normalized_score"],
                       updates_per_s=timer.rate(), wall_s=time.time() - t0, checkpoint=str(ckpt_path))
     run.close()

@@ -268,7 +268,7 @@ def main():
     guard.check(args.offline_steps + args.total_steps)
     C.save_checkpoint(on_path, "online", "awac", meta, **state(args.total_steps, "online"))
     final = run.evals[-1]
-    run.write_summary(script="baselines/awac.py", method="AWAC", env_id=ds.env_id, dataset=ds.source, seed=args.seed,
+    run.write_summary(script="baselines/awac.py", method="AWAC", env=meta["env"], level=meta["level"], env_id=ds.env_id, dataset=ds.source, seed=args.seed,
                       steps=args.total_steps, offline_steps=args.offline_steps, final_return=final["return_mean"],
                       final_normalized_score=final["normalized_score"], offline_normalized_score=offline_score,
                       delta=final["normalized_score"] - offline_score, offline_run_dir=str(run.dir),

@@ -320,7 +320,8 @@ def main():
     guard.check(n_updates)
     save(args.total_steps)
     final = run.evals[-1]
-    run.write_summary(script="baselines/balanced_replay.py", method=f"{blob['algo'].upper()}->BR", env_id=ds.env_id,
+    run.write_summary(script="baselines/balanced_replay.py", method={"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]],
+                      env=env_name, level=level, env_id=ds.env_id,
                       dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
                       final_return=final["return_mean"], final_normalized_score=final["normalized_score"],
                       offline_normalized_score=offline_score,

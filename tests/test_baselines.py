@@ -121,10 +121,10 @@ def test_sac_ml_to_sac_and_ablations(tiny_data, tmp_path):
     st = C.load_checkpoint(tmp_path / "sacsac" / "online.pt", phases=("online",))
     assert st["buffer"]["size"] == 800 + 30  # ALL dataset transitions prefilled
     _ok(run_script("align.py", "--ckpt", off / "offline.pt", "--diag-samples", 200, "--no-figure"))
-    for abl in ("bc-only", "r-init-by-q"):
+    for abl, name in (("bc-only", "SAC->ACA (BC only)"), ("r-init-by-q", "SAC->ACA (R init by Q)")):
         _ok(run_script("aca_online.py", "--ckpt", off / "aligned.pt", "--ablation", abl, "--total-steps", 30, *STEPS,
                        "--run-dir", tmp_path / abl))
-        assert json.loads((tmp_path / abl / "summary.json").read_text())["method"] == abl
+        assert json.loads((tmp_path / abl / "summary.json").read_text())["method"] == name
     _ok(run_script("baselines/sac.py", "--env", "hopper", "--total-steps", 300, *STEPS,
                    "--run-dir", tmp_path / "scratch"))
 

@@ -1,0 +1,200 @@
+"""Turn run directories into the paper's Table 2, Figure 2 and the transfer drop.
+
+    python report.py runs/sweep --out results/
+
+Reads every online run under the given directories (their summary.json and evals.csv, and the
+offline run each one started from) and writes into --out:
+  table2.md / table2.csv   final online normalised score (mean +- std over seeds) with, in
+                           parentheses, the change against the last offline score; a totals row
+  figure2.png              learning curves: the offline phase (left half) then the online phase
+                           (right half), mean with a std band over seeds, one panel per dataset
+  transfer_drop.md / .csv  min normalised score over the first 20 online evaluations minus the
+                           last offline score, per method and dataset (negative = a drop)
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import defaultdict
+from dataclasses import dataclass
+from pathlib import Path
+
+import aca_common as C
+
+import numpy as np
+from tyro.conf import Positional
+
+METHOD_ORDER = ("SAC->SAC", "CQL->SAC", "AWAC", "CQL->BR", "SAC->ACA", "CQL->ACA", "SAC->ACA (BC only)",
+                "SAC->ACA (R init by Q)", "SAC", "SAC->BR")
+
+
+@dataclass
+class Args:
+    run_dirs: Positional[tuple[str, ...]]
+    """run directories, or folders holding them (searched recursively)"""
+    out: str = "results"
+    """output directory"""
+    first_evals: int = 20
+    """online evaluations the transfer drop looks at"""
+
+
+def read_evals(run_dir: Path) -> list:
+    f = run_dir / "evals.csv"
+    if not f.is_file():
+        return []
+    with f.open() as fh:
+        return [dict(phase=r["phase"], step=int(r["step"]), score=float(r["normalized_score"])) for r in csv.DictReader(fh)]
+
+
+def collect(run_dirs) -> list:
+    """One record per finished online run: method, dataset, seed, scores and curves."""
+    recs = []
+    for root in run_dirs:
+        root = Path(root)
+        if not root.exists():
+            raise C.UserError(f"{root} does not exist")
+        for summ in sorted(root.rglob("summary.json")):
+            s = json.loads(summ.read_text())
+            if "method" not in s or s.get("offline_normalized_score", "absent") == "absent":
+                continue  # an offline run: reached through its online runs
+            d = summ.parent
+            ev = read_evals(d)
+            online = [e for e in ev if e["phase"] == "online"]
+            offline = [e for e in ev if e["phase"] == "offline"]  # AWAC keeps both phases in one dir
+            if not offline and s.get("offline_run_dir"):
+                offline = [e for e in read_evals(Path(s["offline_run_dir"])) if e["phase"] == "offline"]
+            recs.append(dict(method=s["method"], dataset=f"{s.get('env', '?')}-{s.get('level', '?')}",
+                             env=s.get("env", "?"), level=s.get("level", "?"), seed=s["seed"],
+                             final=s["final_normalized_score"], offline_score=s.get("offline_normalized_score"),
+                             online=online, offline=offline, run_dir=str(d)))
+    # SAC from scratch uses no dataset: it stands in every row of its env
+    levels = defaultdict(set)
+    for r in recs:
+        if r["method"] != "SAC":
+            levels[r["env"]].add(r["level"])
+    scratch = [r for r in recs if r["method"] == "SAC"]
+    recs = [r for r in recs if r["method"] != "SAC"]
+    for r in scratch:
+        for lv in sorted(levels[r["env"]]) or [r["level"]]:
+            recs.append(dict(r, level=lv, dataset=f"{r['env']}-{lv}"))
+    if not recs:
+        raise C.UserError(f"no finished online runs (summary.json with a method) under {', '.join(map(str, run_dirs))}")
+    return recs
+
+
+def ordered(methods):
+    return sorted(methods, key=lambda m: (METHOD_ORDER.index(m) if m in METHOD_ORDER else 99, m))
+
+
+def table2(recs, out: Path) -> str:
+    cells = defaultdict(list)
+    for r in recs:
+        cells[(r["dataset"], r["method"])].append(r)
+    methods = ordered({r["method"] for r in recs})
+    level_rank = {lv: i for i, lv in enumerate(C.LEVELS)}
+    datasets = sorted({r["dataset"] for r in recs},
+                      key=lambda d: (level_rank.get(d.split("-", 1)[1], 9), d))
+    lines = ["| dataset | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
+    rows_csv = []
+    totals = {m: [0.0, 0.0, 0] for m in methods}
+    for ds in datasets:
+        row = [ds]
+        for m in methods:
+            rs = cells.get((ds, m), [])
+            if not rs:
+                row.append("-")
+                continue
+            final = np.array([r["final"] for r in rs])
+            deltas = np.array([r["final"] - r["offline_score"] for r in rs if r["offline_score"] is not None])
+            d_txt = f" ({deltas.mean():+.2f})" if len(deltas) else ""
+            row.append(f"{final.mean():.2f}±{final.std():.2f}{d_txt}")
+            totals[m][0] += final.mean()
+            totals[m][1] += deltas.mean() if len(deltas) else 0.0
+            totals[m][2] += 1
+            rows_csv.append(dict(dataset=ds, method=m, seeds=len(rs), final_mean=final.mean(), final_std=final.std(),
+                                 delta_mean=deltas.mean() if len(deltas) else "", delta_std=deltas.std() if len(deltas) else ""))
+        lines.append("| " + " | ".join(row) + " |")
+    lines.append("| **total** | " + " | ".join(f"{t[0]:.2f} ({t[1]:+.2f})" if t[2] else "-" for t in totals.values()) + " |")
+    md = "\n".join(lines) + "\n"
+    (out / "table2.md").write_text(md)
+    with (out / "table2.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows_csv[0]))
+        w.writeheader()
+        w.writerows(rows_csv)
+    return md
+
+
+def transfer_drop(recs, out: Path, first: int) -> str:
+    cells = defaultdict(list)
+    for r in recs:
+        if r["offline_score"] is None or not r["online"]:
+            continue
+        cells[(r["dataset"], r["method"])].append(min(e["score"] for e in r["online"][:first]) - r["offline_score"])
+    lines = ["| dataset | method | seeds | drop (mean±std) |", "|---|---|---|---|"]
+    rows = []
+    for (ds, m), v in sorted(cells.items()):
+        v = np.array(v)
+        lines.append(f"| {ds} | {m} | {len(v)} | {v.mean():+.2f}±{v.std():.2f} |")
+        rows.append(dict(dataset=ds, method=m, seeds=len(v), drop_mean=v.mean(), drop_std=v.std()))
+    md = "\n".join(lines) + "\n"
+    (out / "transfer_drop.md").write_text(md)
+    with (out / "transfer_drop.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=["dataset", "method", "seeds", "drop_mean", "drop_std"])
+        w.writeheader()
+        w.writerows(rows)
+    return md
+
+
+def figure2(recs, out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    datasets = sorted({r["dataset"] for r in recs})
+    methods = ordered({r["method"] for r in recs})
+    colors = {m: plt.cm.tab10(i % 10) for i, m in enumerate(methods)}
+    fig, axes = plt.subplots(len(datasets), 1, figsize=(8, 3.2 * len(datasets)), squeeze=False)
+    for ax, ds in zip(axes[:, 0], datasets):
+        for m in methods:
+            rs = [r for r in recs if r["dataset"] == ds and r["method"] == m]
+            if not rs:
+                continue
+            for phase, x0 in (("offline", -1.0), ("online", 0.0)):
+                curves = [r[phase] for r in rs if r[phase]]
+                if not curves:
+                    continue
+                n = min(len(c) for c in curves)
+                steps = np.array([e["step"] for e in curves[0][:n]], dtype=float)
+                ys = np.array([[e["score"] for e in c[:n]] for c in curves])
+                x = x0 + steps / max(steps.max(), 1.0)  # each phase spans one unit: offline [-1, 0], online [0, 1]
+                mu, sd = ys.mean(0), ys.std(0)
+                ax.plot(x, mu, color=colors[m], label=m if phase == "online" else None)
+                ax.fill_between(x, mu - sd, mu + sd, color=colors[m], alpha=0.2)
+        ax.axvline(0.0, color="k", lw=0.8, ls="--")
+        ax.set_title(ds)
+        ax.set_ylabel("normalised score")
+        ax.set_xticks([-1, -0.5, 0, 0.5, 1])
+        ax.set_xticklabels(["offline start", "", "transfer", "", "online end"])
+        ax.legend(fontsize=7, loc="lower right")
+    fig.tight_layout()
+    path = out / "figure2.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def main():
+    args = C.cli(Args, description=__doc__)
+    recs = collect(args.run_dirs)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    print("Table 2 (final online score, change against the last offline score):\n" + table2(recs, out))
+    print(f"Transfer drop (min over the first {args.first_evals} online evaluations - last offline):\n"
+          + transfer_drop(recs, out, args.first_evals))
+    print(f"wrote {figure2(recs, out)}, table2.md/csv, transfer_drop.md/csv in {out}")
+
+
+if __name__ == "__main__":
+    C.run_main(main)

@@ -1,0 +1,56 @@
+"""Issue 6: a tiny grid end to end (local processes and submitit's local executor), then the report."""
+
+import csv
+import json
+
+from conftest import assert_user_error, run_script
+
+GRID = ("--envs", "hopper", "--levels", "medium", "--seeds", "1", "--offline-steps", "20", "--online-steps", "100",
+        "--eval-every", "50", "--eval-episodes", "1", "--z-steps", "20")
+
+
+def test_sweep_local_then_report_then_skip(tiny_data, tmp_path):
+    root = tmp_path / "sweep"
+    args = (*GRID, "--methods", "SAC-ACA", "SAC-SAC", "CQL-BR", "--dataset-template",
+            str(tiny_data / "hopper-{level}.hdf5"), "--root", root, "--workers", "2")
+    p = run_script("sweep.py", *args)
+    assert p.returncode == 0, p.stderr[-3000:] + p.stdout[-3000:]
+    assert "2 jobs, 0 already done" in p.stdout
+    # SAC->ACA and SAC->SAC share one SAC+ML run
+    assert sorted(d.name for d in (root / "hopper-medium").iterdir()) == [
+        "cql__1", "cql_br__1", "sac_ml__1", "sac_ml_aca__1", "sac_ml_sac__1"]
+    for d in ("sac_ml_aca__1", "sac_ml_sac__1", "cql_br__1"):
+        s = json.loads((root / "hopper-medium" / d / "summary.json").read_text())
+        assert s["steps"] == 100 and s["offline_normalized_score"] is not None
+    out = tmp_path / "report"
+    p = run_script("report.py", root, "--out", out)
+    assert p.returncode == 0, p.stderr[-3000:]
+    md = (out / "table2.md").read_text()
+    for m in ("SAC->ACA", "SAC->SAC", "CQL->BR", "hopper-medium", "total"):
+        assert m in md
+    with open(out / "table2.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {r["method"] for r in rows} == {"SAC->ACA", "SAC->SAC", "CQL->BR"}
+    aca = json.loads((root / "hopper-medium" / "sac_ml_aca__1" / "summary.json").read_text())
+    row = next(r for r in rows if r["method"] == "SAC->ACA")
+    assert float(row["final_mean"]) == aca["final_normalized_score"]
+    assert float(row["delta_mean"]) == aca["final_normalized_score"] - aca["offline_normalized_score"]
+    assert (out / "figure2.png").stat().st_size > 10_000 and (out / "transfer_drop.csv").is_file()
+    # an interrupted sweep continues where it stopped: remove one result, run again
+    (root / "hopper-medium" / "cql_br__1" / "summary.json").unlink()
+    p = run_script("sweep.py", *args)
+    assert p.returncode == 0 and "2 jobs, 1 already done, 1 to run" in p.stdout, p.stdout
+    assert (root / "hopper-medium" / "cql_br__1" / "summary.json").is_file()
+
+
+def test_sweep_submitit_local_executor(tiny_data, tmp_path):
+    root = tmp_path / "sweep"
+    p = run_script("sweep.py", *GRID, "--methods", "AWAC", "--dataset-template", str(tiny_data / "hopper-{level}.hdf5"),
+                   "--root", root, "--executor", "submitit-local")
+    assert p.returncode == 0, p.stderr[-3000:] + p.stdout[-3000:]
+    assert (root / "hopper-medium" / "awac__1" / "summary.json").is_file()
+    assert list((root / "submitit").iterdir())
+
+
+def test_sweep_unknown_method(tmp_path):
+    assert_user_error(run_script("sweep.py", "--methods", "TD3", "--root", tmp_path), "unknown method")

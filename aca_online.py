@@ -29,6 +29,7 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Literal, Optional
 
 import aca_common as C
@@ -158,6 +159,53 @@ def k_schedule(k: float, k0: float, K: float, k_min: float) -> float:
     return max(k - k0 / (K * 1000.0), k_min)
 
 
+def reduce(q: torch.Tensor, rho: float) -> torch.Tensor:
+    """Ensemble reduction over the twin axis: plain min (rho = 1), else rho min + (1 - rho) max."""
+    return q.min(0).values if rho == 1.0 else rho * q.min(0).values + (1 - rho) * q.max(0).values
+
+
+def update(net, opts, batch, k: float, beta: float, args, target_entropy: float) -> dict:
+    """One online ACA update (Algorithm 3): temperature (11), critic (30)-(31), actor (29), Polyak.
+    --ablation bc-only trains R with the plain SAC critic (32)-(33) instead."""
+    s, a, r, s2, d = batch
+    actor, actor0 = net.actor, net.actor0
+    # temperature (11)
+    with torch.no_grad():
+        _, logp_t = actor.sample(s)
+    alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()
+    opts["alpha"].zero_grad(set_to_none=True)
+    alpha_loss.backward()
+    opts["alpha"].step()
+    alpha = net.log_alpha.detach().exp()
+    cb_s = c_beta(actor0, s, beta)
+    aca_critic = args.ablation != "bc-only"
+    # critic (30)-(31): y = r + gamma (1-d) (min Rbar(s',a') + k CLIP(log pi0(a'|s')) - alpha log pi(a'|s'))
+    with torch.no_grad():
+        a2, logp2, u2 = actor.sample(s2, with_u=True)
+        v2 = reduce(net.rf_target(torch.cat([s2, a2], -1)), args.rho) - alpha * logp2
+        if aca_critic:
+            v2 = v2 + k * clip_beta(actor0.log_prob_u(s2, u2), c_beta(actor0, s2, beta))
+        y = r + args.gamma * (1.0 - d) * v2
+        prior = k * clip_beta(actor0.log_prob(s, a), cb_s) if aca_critic else torch.zeros_like(r)
+    q = net.rf(torch.cat([s, a], -1)) + prior  # Q^{k,beta}_i(s,a), Eq. 28
+    q_loss = (q - y).pow(2).mean(1).sum()
+    opts["rf"].zero_grad(set_to_none=True)
+    q_loss.backward()
+    opts["rf"].step()
+    # actor (29): the gradient flows through log pi0(a|s) via a; R's weights detached
+    pa, logp, u = actor.sample(s, with_u=True)
+    q_pi = k * clip_beta(actor0.log_prob_u(s, u), cb_s) + reduce(net.rf(torch.cat([s, pa], -1), detach=True), args.rho)
+    actor_loss = (alpha * logp - q_pi).mean()
+    opts["actor"].zero_grad(set_to_none=True)
+    actor_loss.backward()
+    grad_norm = nn.utils.clip_grad_norm_(actor.parameters(), args.actor_grad_clip)
+    opts["actor"].step()
+    with torch.no_grad():
+        torch._foreach_lerp_(list(net.rf_target.parameters()), list(net.rf.parameters()), args.tau)
+    return dict(alpha_loss=alpha_loss, qf_loss=q_loss, q=q, actor_loss=actor_loss, alpha=alpha,
+                grad_norm=grad_norm, c_beta=cb_s)
+
+
 def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
@@ -217,6 +265,7 @@ def main():
     if "qf" in carried:
         opts["rf"].load_state_dict(carried["qf"])
     target_entropy = -float(act_dim)
+    net = SimpleNamespace(actor=actor, actor0=actor0, rf=rf, rf_target=rf_target, log_alpha=log_alpha)
     rb = C.ReplayBuffer(obs_dim, act_dim, args.buffer_size, device)
     if ds is not None:
         rb.add_dataset(ds, ds.top_episodes(top_n))
@@ -257,9 +306,6 @@ def main():
         run.log("charts/k", k, step)
         return row
 
-    def reduce(q):  # ensemble reduction over the twin axis
-        return q.min(0).values if args.rho == 1.0 else args.rho * q.min(0).values + (1 - args.rho) * q.max(0).values
-
     if step0 == 0:
         do_eval(0)
     obs, _ = env.reset(seed=args.seed + step0)
@@ -282,47 +328,16 @@ def main():
 
         if rb.size > args.batch_size:
             with timer:
-                s, a, r, s2, d = rb.sample(args.batch_size)
-                # temperature (11)
-                with torch.no_grad():
-                    _, logp_t = actor.sample(s)
-                alpha_loss = -(log_alpha * (logp_t + target_entropy)).mean()
-                opts["alpha"].zero_grad(set_to_none=True)
-                alpha_loss.backward()
-                opts["alpha"].step()
-                alpha = log_alpha.detach().exp()
-                cb_s = c_beta(actor0, s, beta)
-                # critic (30)-(31); bc-only: (32)-(33), the plain SAC critic on R alone
-                with torch.no_grad():
-                    a2, logp2, u2 = actor.sample(s2, with_u=True)
-                    v2 = reduce(rf_target(torch.cat([s2, a2], -1))) - alpha * logp2
-                    if args.ablation != "bc-only":
-                        v2 = v2 + k * clip_beta(actor0.log_prob_u(s2, u2), c_beta(actor0, s2, beta))
-                    y = r + args.gamma * (1.0 - d) * v2
-                    prior = k * clip_beta(actor0.log_prob(s, a), cb_s) if args.ablation != "bc-only" else 0.0
-                r_sa = rf(torch.cat([s, a], -1))
-                q_loss = (r_sa + prior - y).pow(2).mean(1).sum()
-                opts["rf"].zero_grad(set_to_none=True)
-                q_loss.backward()
-                opts["rf"].step()
-                # actor (29): the gradient flows through log pi0(a|s) via a; R's weights detached
-                pa, logp, u = actor.sample(s, with_u=True)
-                q_pi = k * clip_beta(actor0.log_prob_u(s, u), cb_s) + reduce(rf(torch.cat([s, pa], -1), detach=True))
-                actor_loss = (alpha * logp - q_pi).mean()
-                opts["actor"].zero_grad(set_to_none=True)
-                actor_loss.backward()
-                grad_norm = nn.utils.clip_grad_norm_(actor.parameters(), args.actor_grad_clip)
-                opts["actor"].step()
-                with torch.no_grad():
-                    torch._foreach_lerp_(list(rf_target.parameters()), list(rf.parameters()), args.tau)
+                out = update(net, opts, rb.sample(args.batch_size), k, beta, args, target_entropy)
                 k = k_schedule(k, k0, K, k_min)
                 n_updates += 1
-            guard.update(n_updates, qf_loss=q_loss, actor_loss=actor_loss, alpha_loss=alpha_loss)
+            guard.update(n_updates, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"], alpha_loss=out["alpha_loss"])
             if n_updates % 1000 == 0:
-                logs = {"losses/qf_loss": q_loss.item() / 2, "losses/qf_values": (r_sa + prior).mean().item(),
-                        "losses/actor_loss": actor_loss.item(), "losses/alpha": alpha.item(),
-                        "losses/alpha_loss": alpha_loss.item(), "losses/actor_grad_norm": grad_norm.item(),
-                        "losses/C_beta": cb_s.mean().item(), "charts/k": k, "charts/SPS": timer.rate()}
+                logs = {"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
+                        "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
+                        "losses/alpha_loss": out["alpha_loss"].item(),
+                        "losses/actor_grad_norm": out["grad_norm"].item(), "losses/C_beta": out["c_beta"].mean().item(),
+                        "charts/k": k, "charts/SPS": timer.rate()}
                 for name, v in logs.items():
                     run.log(name, v, step + 1)
         done = step + 1

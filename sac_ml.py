@@ -23,6 +23,7 @@ from __future__ import annotations
 import copy
 import time
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Literal, Optional
 
 import aca_common as C
@@ -120,6 +121,89 @@ class Twin(nn.Module):
         return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
 
 
+def alpha_loss_fn(net, s, target_entropy):
+    """Temperature (11): -log_alpha * (log pi(a~|s) - H_bar), a~ ~ pi(s), H_bar = -|A|."""
+    with torch.no_grad():
+        _, logp = net.actor.sample(s)
+    return -(net.log_alpha * (logp + target_entropy)).mean()
+
+
+def critic_loss_fn(net, batch, alpha, gamma):
+    """Critics (9)-(10): y = r + gamma (1-d) (min_i Qbar_i(s',a') - alpha log pi(a'|s')), a' ~ pi(s')."""
+    s, a, r, s2, d = batch
+    with torch.no_grad():
+        a2, logp2 = net.actor.sample(s2)
+        y = r + gamma * (1.0 - d) * (net.qf_target(torch.cat([s2, a2], -1)).min(0).values - alpha * logp2)
+    q = net.qf(torch.cat([s, a], -1))
+    return (q - y).pow(2).mean(1).sum(), q
+
+
+def z_loss_fn(net, batch, alpha, gamma, z_target):
+    """Baselines (13)-(15), semi-gradient: sum_i mean((log pi(a|s) + Z_i(s) - y_Z)^2),
+    y_Z = r + gamma (1-d) (log pi(a'|s') + min_j Z_j(s') [- alpha log pi(a'|s') for the code's form])."""
+    s, a, r, s2, d = batch
+    with torch.no_grad():
+        logp_data = net.actor.log_prob(s, a)
+        _, logp2 = net.actor.sample(s2)
+        v2 = logp2 + net.zf(s2).min(0).values
+        if z_target == "code":
+            v2 = v2 - alpha * logp2
+        y_z = r + gamma * (1.0 - d) * v2
+    return (logp_data + net.zf(s) - y_z).pow(2).mean(1).sum()
+
+
+def actor_loss_fn(net, s, a, alpha, omega, lambda_form):
+    """Actor (7)-(8): lambda mean(alpha log pi(b|s) - min_i Q_i(s,b)) - mean(log pi(a|s)), b ~ pi(s)
+    reparameterised; Q's weights detached (no gradient into Q)."""
+    b, logp_b = net.actor.sample(s)
+    q_b = net.qf(torch.cat([s, b], -1), detach=True).min(0).values
+    if lambda_form == "code":
+        lam = omega / q_b.abs().mean().detach()
+    else:
+        with torch.no_grad():
+            lam = omega / net.qf(torch.cat([s, a], -1)).min(0).values.mean()
+    ml = net.actor.log_prob(s, a).mean()
+    return lam * (alpha * logp_b - q_b).mean() - ml, ml
+
+
+def update(net, opts, batch, args, target_entropy) -> dict:
+    """One SAC+ML iteration (Algorithm 1) in the order --update-order names; returns the losses."""
+    def step_(loss, key):
+        opts[key].zero_grad(set_to_none=True)
+        loss.backward()
+        opts[key].step()
+
+    s, a = batch[0], batch[1]
+    if args.update_order == "joint":  # one parameter snapshot, one backward, one step each
+        alpha = net.log_alpha.detach().exp()
+        a_loss = alpha_loss_fn(net, s, target_entropy)
+        q_loss, q = critic_loss_fn(net, batch, alpha, args.gamma)
+        z_loss = z_loss_fn(net, batch, alpha, args.gamma, args.z_target)
+        pi_loss, ml = actor_loss_fn(net, s, a, alpha, args.omega, args.lambda_form)
+        for o in opts.values():
+            o.zero_grad(set_to_none=True)
+        (a_loss + q_loss + z_loss + pi_loss).backward()
+        for o in opts.values():
+            o.step()
+    else:
+        a_loss = alpha_loss_fn(net, s, target_entropy)
+        step_(a_loss, "alpha")
+        alpha = net.log_alpha.detach().exp()
+        q_loss, q = critic_loss_fn(net, batch, alpha, args.gamma)
+        step_(q_loss, "qf")
+        if args.update_order == "authors":
+            z_loss = z_loss_fn(net, batch, alpha, args.gamma, args.z_target)
+            step_(z_loss, "zf")
+        pi_loss, ml = actor_loss_fn(net, s, a, alpha, args.omega, args.lambda_form)
+        step_(pi_loss, "actor")
+        if args.update_order == "paper":
+            z_loss = z_loss_fn(net, batch, alpha, args.gamma, args.z_target)
+            step_(z_loss, "zf")
+    with torch.no_grad():  # Polyak on the Q targets
+        torch._foreach_lerp_(list(net.qf_target.parameters()), list(net.qf.parameters()), args.tau)
+    return dict(alpha_loss=a_loss, qf_loss=q_loss, q=q, z_loss=z_loss, actor_loss=pi_loss, ml=ml, alpha=alpha)
+
+
 def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
@@ -139,6 +223,7 @@ def main():
                 zf=torch.optim.Adam(zf.parameters(), lr=args.z_lr, **adam),
                 alpha=torch.optim.Adam([log_alpha], lr=args.alpha_lr, **adam))
     target_entropy = -float(act_dim)  # H_bar = |A| (Table 9), standard SAC target entropy -|A|
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, zf=zf, log_alpha=log_alpha)
 
     rb = C.ReplayBuffer(obs_dim, act_dim, len(ds), device)
     rb.add_dataset(ds)
@@ -171,46 +256,6 @@ def main():
         rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
         return run.log_eval("offline", step, rets, ds.score(rets.mean()))
 
-    def alpha_loss_fn(b_obs):  # temperature (11)
-        with torch.no_grad():
-            _, logp = actor.sample(b_obs)
-        return -(log_alpha * (logp + target_entropy)).mean()
-
-    def critic_loss_fn(b_obs, b_act, b_rew, b_next, b_done, alpha):  # critics (9)-(10)
-        with torch.no_grad():
-            next_a, next_logp = actor.sample(b_next)
-            q_next = qf_target(torch.cat([b_next, next_a], -1)).min(0).values - alpha * next_logp
-            y = b_rew + args.gamma * (1.0 - b_done) * q_next
-        q = qf(torch.cat([b_obs, b_act], -1))
-        return (q - y).pow(2).mean(1).sum(), q
-
-    def z_loss_fn(b_obs, b_act, b_rew, b_next, b_done, alpha):  # baselines (13)-(15), semi-gradient
-        with torch.no_grad():
-            logp_data = actor.log_prob(b_obs, b_act)
-            next_a, next_logp = actor.sample(b_next)
-            v_next = next_logp + zf(b_next).min(0).values
-            if args.z_target == "code":
-                v_next = v_next - alpha * next_logp
-            y_z = b_rew + args.gamma * (1.0 - b_done) * v_next
-        z = zf(b_obs)
-        return (logp_data + z - y_z).pow(2).mean(1).sum()
-
-    def actor_loss_fn(b_obs, b_act, alpha):  # actor (7)-(8); Q's weights detached (no grad into Q)
-        b, logp_b = actor.sample(b_obs)
-        q_b = qf(torch.cat([b_obs, b], -1), detach=True).min(0).values
-        if args.lambda_form == "code":
-            lam = args.omega / q_b.abs().mean().detach()
-        else:
-            with torch.no_grad():
-                lam = args.omega / qf(torch.cat([b_obs, b_act], -1)).min(0).values.mean()
-        ml = actor.log_prob(b_obs, b_act).mean()
-        return lam * (alpha * logp_b - q_b).mean() - ml, ml
-
-    def step_(loss, key):
-        opts[key].zero_grad(set_to_none=True)
-        loss.backward()
-        opts[key].step()
-
     if start == 0 and args.eval_every:
         do_eval(0)
     timer = C.Timer()
@@ -220,41 +265,15 @@ def main():
     logs = {}
     for it in range(start, args.total_steps):
         with timer:
-            batch = rb.sample(args.batch_size)
-            b_obs, b_act = batch[0], batch[1]
-            if args.update_order == "joint":
-                alpha = log_alpha.detach().exp()
-                a_loss = alpha_loss_fn(b_obs)
-                q_loss, q = critic_loss_fn(*batch, alpha)
-                z_loss = z_loss_fn(*batch, alpha)
-                pi_loss, ml = actor_loss_fn(b_obs, b_act, alpha)
-                for o in opts.values():
-                    o.zero_grad(set_to_none=True)
-                (a_loss + q_loss + z_loss + pi_loss).backward()
-                for o in opts.values():
-                    o.step()
-            else:
-                a_loss = alpha_loss_fn(b_obs)
-                step_(a_loss, "alpha")
-                alpha = log_alpha.detach().exp()
-                q_loss, q = critic_loss_fn(*batch, alpha)
-                step_(q_loss, "qf")
-                if args.update_order == "authors":
-                    z_loss = z_loss_fn(*batch, alpha)
-                    step_(z_loss, "zf")
-                pi_loss, ml = actor_loss_fn(b_obs, b_act, alpha)
-                step_(pi_loss, "actor")
-                if args.update_order == "paper":
-                    z_loss = z_loss_fn(*batch, alpha)
-                    step_(z_loss, "zf")
-            with torch.no_grad():  # Polyak on the Q targets
-                torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
+            out = update(net, opts, rb.sample(args.batch_size), args, target_entropy)
         done = it + 1
-        guard.update(done, qf_loss=q_loss, z_loss=z_loss, actor_loss=pi_loss, alpha_loss=a_loss)
+        guard.update(done, qf_loss=out["qf_loss"], z_loss=out["z_loss"], actor_loss=out["actor_loss"],
+                     alpha_loss=out["alpha_loss"])
         if done % 1000 == 0 or done == args.total_steps:
-            logs = {"losses/qf_loss": q_loss.item() / 2, "losses/qf_values": q.mean().item(),
-                    "losses/z_loss": z_loss.item() / 2, "losses/actor_loss": pi_loss.item(),
-                    "losses/ml_logp": ml.item(), "losses/alpha": alpha.item(), "losses/alpha_loss": a_loss.item()}
+            logs = {"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
+                    "losses/z_loss": out["z_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
+                    "losses/ml_logp": out["ml"].item(), "losses/alpha": out["alpha"].item(),
+                    "losses/alpha_loss": out["alpha_loss"].item()}
             for k, v in logs.items():
                 run.log(k, v, done)
             run.log("charts/SPS", timer.rate(), done)

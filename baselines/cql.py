@@ -24,6 +24,7 @@ import math
 import sys
 import time
 from dataclasses import dataclass
+from types import SimpleNamespace
 from pathlib import Path
 from typing import Optional
 
@@ -141,6 +142,47 @@ def cql_penalty(qf, actor, s, a, s2, n_samples: int, act_dim: int):
     return penalty, q_data
 
 
+def update(net, opts, batch, args) -> dict:
+    """One CQL iteration in d3rlpy 1.1's order: temperature, Lagrange multiplier, critic, actor, Polyak."""
+    def step_(loss, key):
+        opts[key].zero_grad(set_to_none=True)
+        loss.backward()
+        opts[key].step()
+
+    s, a, r, s2, d = batch
+    actor, qf = net.actor, net.qf
+    act_dim = a.shape[-1]
+    # SAC temperature (11), target entropy -|A|
+    with torch.no_grad():
+        _, logp_t = actor.sample(s)
+    temp_loss = -(net.log_temp * (logp_t - act_dim)).mean()
+    step_(temp_loss, "temp")
+    temp = net.log_temp.detach().exp()
+    # critic: TD to the deterministic next action, no entropy term, plus the CQL penalty
+    with torch.no_grad():
+        a2 = torch.tanh(actor(s2)[0])
+        y = r + args.gamma * (1.0 - d) * net.qf_target(torch.cat([s2, a2], -1)).min(0).values
+    penalty, q_data = cql_penalty(qf, actor, s, a, s2, args.n_action_samples, act_dim)
+    td = (q_data - y).pow(2).mean(1).sum()
+    # Lagrange multiplier, before the critic step as in d3rlpy: maximise alpha' (w penalty - threshold).
+    # d3rlpy recomputes the penalty with fresh samples at the same Q; we reuse this one (detached).
+    if args.alpha_lr > 0:
+        alpha_loss = -(net.log_alpha.exp().clamp(0.0, 1e6) *
+                       (args.conservative_weight * penalty.detach() - args.alpha_threshold))
+        step_(alpha_loss, "alpha")
+    cql_alpha = net.log_alpha.detach().exp().clamp(0.0, 1e6)
+    q_loss = td + cql_alpha * (args.conservative_weight * penalty - args.alpha_threshold)
+    step_(q_loss, "qf")
+    # actor: SAC's, Q weights detached
+    pa, logp = actor.sample(s)
+    actor_loss = (temp * logp - qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
+    step_(actor_loss, "actor")
+    with torch.no_grad():
+        torch._foreach_lerp_(list(net.qf_target.parameters()), list(qf.parameters()), args.tau)
+    return dict(temp_loss=temp_loss, qf_loss=q_loss, td=td, penalty=penalty, q=q_data, actor_loss=actor_loss,
+                temp=temp, cql_alpha=cql_alpha)
+
+
 def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
@@ -159,7 +201,7 @@ def main():
                 qf=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, **adam),
                 temp=torch.optim.Adam([log_temp], lr=args.temp_lr, **adam),
                 alpha=torch.optim.Adam([log_alpha], lr=max(args.alpha_lr, 1e-12), **adam))
-    target_entropy = -float(act_dim)
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, log_temp=log_temp, log_alpha=log_alpha)
     rb = C.ReplayBuffer(obs_dim, act_dim, len(ds), device)
     rb.add_dataset(ds)
     ckpt_path = run.dir / "offline.pt"
@@ -193,11 +235,6 @@ def main():
         rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
         return run.log_eval("offline", step, rets, ds.score(rets.mean()))
 
-    def step_(loss, key):
-        opts[key].zero_grad(set_to_none=True)
-        loss.backward()
-        opts[key].step()
-
     if start == 0 and args.eval_every:
         do_eval(0)
     timer = C.Timer()
@@ -206,41 +243,13 @@ def main():
     bar = C.progress(args.total_steps, start, desc="cql")
     for it in range(start, args.total_steps):
         with timer:
-            s, a, r, s2, d = rb.sample(args.batch_size)
-            # SAC temperature (11)
-            with torch.no_grad():
-                _, logp_t = actor.sample(s)
-            temp_loss = -(log_temp * (logp_t + target_entropy)).mean()
-            step_(temp_loss, "temp")
-            temp = log_temp.detach().exp()
-            # critic: TD to the deterministic next action, no entropy term, plus the CQL penalty
-            with torch.no_grad():
-                a2 = torch.tanh(actor(s2)[0])
-                y = r + args.gamma * (1.0 - d) * qf_target(torch.cat([s2, a2], -1)).min(0).values
-            penalty, q_data = cql_penalty(qf, actor, s, a, s2, args.n_action_samples, act_dim)
-            td = (q_data - y).pow(2).mean(1).sum()
-            # Lagrange multiplier, before the critic step as in d3rlpy: maximise alpha' (w penalty - threshold).
-            # d3rlpy recomputes the penalty with fresh samples at the same Q; we reuse this one (detached).
-            if args.alpha_lr > 0:
-                alpha_loss = -(log_alpha.exp().clamp(0.0, 1e6) *
-                               (args.conservative_weight * penalty.detach() - args.alpha_threshold))
-                step_(alpha_loss, "alpha")
-            cql_alpha = log_alpha.detach().exp().clamp(0.0, 1e6)
-            cons = cql_alpha * (args.conservative_weight * penalty - args.alpha_threshold)
-            q_loss = td + cons
-            step_(q_loss, "qf")
-            # actor: SAC's, Q weights detached
-            pa, logp = actor.sample(s)
-            actor_loss = (temp * logp - qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
-            step_(actor_loss, "actor")
-            with torch.no_grad():
-                torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
+            out = update(net, opts, rb.sample(args.batch_size), args)
         done = it + 1
-        guard.update(done, qf_loss=q_loss, actor_loss=actor_loss, temp_loss=temp_loss)
+        guard.update(done, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"], temp_loss=out["temp_loss"])
         if done % 1000 == 0 or done == args.total_steps:
-            logs = {"losses/qf_loss": td.item() / 2, "losses/cql_penalty": penalty.item(),
-                    "losses/qf_values": q_data.mean().item(), "losses/actor_loss": actor_loss.item(),
-                    "losses/alpha": temp.item(), "losses/cql_alpha": float(cql_alpha)}
+            logs = {"losses/qf_loss": out["td"].item() / 2, "losses/cql_penalty": out["penalty"].item(),
+                    "losses/qf_values": out["q"].mean().item(), "losses/actor_loss": out["actor_loss"].item(),
+                    "losses/alpha": out["temp"].item(), "losses/cql_alpha": out["cql_alpha"].item()}
             for k, v in logs.items():
                 run.log(k, v, done)
             run.log("charts/SPS", timer.rate(), done)

@@ -1,0 +1,441 @@
+"""Update throughput of the real scripts against plain reference implementations, in one run.
+
+    python benchmarks/throughput.py                 # all, a table
+    python benchmarks/throughput.py --json          # one machine-readable line
+    python benchmarks/throughput.py --which sac_ml --updates 300
+
+For each algorithm, the update step the script itself runs (imported from it) and a plain
+reference of the same update written the way CleanRL / CORL / d3rlpy write it (kept in this file:
+one nn.Sequential per twin, one default Adam per network, a backward per loss with gradients into
+the critic from the actor loss, a Polyak loop over parameters; for CQL each sampled-action set
+through each Q net separately and the penalty computed again for the Lagrange step, as d3rlpy and
+CORL do) are timed on identical batches and seeds. Reported: updates/s, ms/update, the ratio to
+the reference, matmul FLOPs per update (torch's FlopCounterMode) and the fraction of this
+machine's matmul peak measured in the same run. Also: environment steps/s of a whole online ACA
+loop (env step, action, buffer, update) and the cost of one evaluation (10 episodes, batched).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Literal
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "baselines")]
+import aca_common as C  # noqa: E402
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+import torch.nn as nn  # noqa: E402
+import torch.nn.functional as F  # noqa: E402
+
+
+@dataclass
+class Args:
+    which: Literal["all", "sac_ml", "aca_online", "cql"] = "all"
+    """which update to time"""
+    updates: int = 200
+    """timed updates per implementation"""
+    warmup: int = 20
+    """untimed updates first"""
+    repeats: int = 3
+    """alternating timing rounds (the best round counts)"""
+    threads: int = 1
+    """torch CPU threads"""
+    device: str = "cpu"
+    """torch device"""
+    online_steps: int = 300
+    """environment steps of the timed online loop (0 = skip)"""
+    eval_cost: bool = True
+    """time one 10-episode evaluation"""
+    json: bool = False
+    """print one JSON line instead of a table"""
+
+
+OBS, ACT, B = 11, 3, 256  # hopper
+
+
+# ---- plain references -------------------------------------------------------------------------
+def mlp(i, o=1):
+    return nn.Sequential(nn.Linear(i, 256), nn.ReLU(), nn.Linear(256, 256), nn.ReLU(), nn.Linear(256, o))
+
+
+def plain_pair(twin):
+    """Two nn.Sequential copies of a batched Twin's members (same weights)."""
+    nets = []
+    for i in range(twin.n):
+        m = mlp(twin.w[0].shape[1])
+        with torch.no_grad():
+            for j, lin in enumerate((m[0], m[2], m[4])):
+                lin.weight.copy_(twin.w[j][i].T)
+                lin.bias.copy_(twin.b[j][i, 0])
+        nets.append(m)
+    return nets
+
+
+def polyak_loop(target, online, tau):
+    for p, tp in zip(online.parameters(), target.parameters()):
+        tp.data.copy_(tau * p.data + (1 - tau) * tp.data)
+
+
+def make_plain_sac_ml(fast):
+    q1, q2 = plain_pair(fast.qf)
+    z1, z2 = plain_pair(fast.zf)
+    ref = SimpleNamespace(actor=copy.deepcopy(fast.actor), q1=q1, q2=q2, q1t=copy.deepcopy(q1), q2t=copy.deepcopy(q2),
+                          z1=z1, z2=z2, log_alpha=fast.log_alpha.detach().clone().requires_grad_(True))
+    ref.opts = dict(actor=torch.optim.Adam(ref.actor.parameters(), lr=3e-4),
+                    qf=torch.optim.Adam(list(q1.parameters()) + list(q2.parameters()), lr=3e-4),
+                    zf=torch.optim.Adam(list(z1.parameters()) + list(z2.parameters()), lr=3e-4),
+                    alpha=torch.optim.Adam([ref.log_alpha], lr=3e-4))
+    return ref
+
+
+def plain_sac_ml_update(ref, batch, gamma=0.99, tau=0.005, omega=30.0, te=-float(ACT)):
+    s, a, r, s2, d = batch
+    o = ref.opts
+    with torch.no_grad():
+        _, logp = ref.actor.sample(s)
+    alpha_loss = -(ref.log_alpha * (logp + te)).mean()
+    o["alpha"].zero_grad()
+    alpha_loss.backward()
+    o["alpha"].step()
+    alpha = ref.log_alpha.detach().exp()
+    with torch.no_grad():
+        a2, logp2 = ref.actor.sample(s2)
+        x2 = torch.cat([s2, a2], -1)
+        y = r + gamma * (1 - d) * (torch.min(ref.q1t(x2), ref.q2t(x2)).squeeze(-1) - alpha * logp2)
+    x = torch.cat([s, a], -1)
+    q_loss = F.mse_loss(ref.q1(x).squeeze(-1), y) + F.mse_loss(ref.q2(x).squeeze(-1), y)
+    o["qf"].zero_grad()
+    q_loss.backward()
+    o["qf"].step()
+    with torch.no_grad():
+        lpd = ref.actor.log_prob(s, a)
+        _, lp2 = ref.actor.sample(s2)
+        yz = r + gamma * (1 - d) * (lp2 + torch.min(ref.z1(s2), ref.z2(s2)).squeeze(-1))
+    z_loss = F.mse_loss(lpd + ref.z1(s).squeeze(-1), yz) + F.mse_loss(lpd + ref.z2(s).squeeze(-1), yz)
+    o["zf"].zero_grad()
+    z_loss.backward()
+    o["zf"].step()
+    b, logp_b = ref.actor.sample(s)
+    xb = torch.cat([s, b], -1)
+    qb = torch.min(ref.q1(xb), ref.q2(xb)).squeeze(-1)
+    lam = omega / qb.abs().mean().detach()
+    actor_loss = lam * (alpha * logp_b - qb).mean() - ref.actor.log_prob(s, a).mean()
+    o["actor"].zero_grad()
+    actor_loss.backward()
+    o["actor"].step()
+    polyak_loop(ref.q1t, ref.q1, tau)
+    polyak_loop(ref.q2t, ref.q2, tau)
+    return dict(alpha_loss=alpha_loss, qf_loss=q_loss, z_loss=z_loss, actor_loss=actor_loss)
+
+
+def make_plain_aca(fast):
+    r1, r2 = plain_pair(fast.rf)
+    ref = SimpleNamespace(actor=copy.deepcopy(fast.actor), actor0=fast.actor0, r1=r1, r2=r2, r1t=copy.deepcopy(r1),
+                          r2t=copy.deepcopy(r2), log_alpha=fast.log_alpha.detach().clone().requires_grad_(True))
+    ref.opts = dict(actor=torch.optim.Adam(ref.actor.parameters(), lr=3e-4),
+                    rf=torch.optim.Adam(list(r1.parameters()) + list(r2.parameters()), lr=3e-4),
+                    alpha=torch.optim.Adam([ref.log_alpha], lr=3e-4))
+    return ref
+
+
+def plain_aca_update(ref, batch, k=1.0, beta=7.0, gamma=0.99, tau=0.005, te=-float(ACT)):
+    s, a, r, s2, d = batch
+    o = ref.opts
+
+    def cb(obs):
+        with torch.no_grad():
+            mu, ls = ref.actor0(obs)
+            sd = ls.exp()
+            return torch.min(C.squashed_log_prob(mu, ls, mu - beta * sd), C.squashed_log_prob(mu, ls, mu + beta * sd))
+
+    def clip(x, c):
+        return F.softplus(x - c) + c
+
+    with torch.no_grad():
+        _, logp = ref.actor.sample(s)
+    alpha_loss = -(ref.log_alpha * (logp + te)).mean()
+    o["alpha"].zero_grad()
+    alpha_loss.backward()
+    o["alpha"].step()
+    alpha = ref.log_alpha.detach().exp()
+    cb_s = cb(s)
+    with torch.no_grad():
+        a2, logp2, u2 = ref.actor.sample(s2, with_u=True)
+        x2 = torch.cat([s2, a2], -1)
+        v2 = torch.min(ref.r1t(x2), ref.r2t(x2)).squeeze(-1) - alpha * logp2
+        v2 = v2 + k * clip(ref.actor0.log_prob_u(s2, u2), cb(s2))
+        y = r + gamma * (1 - d) * v2
+        prior = k * clip(ref.actor0.log_prob(s, a), cb_s)
+    x = torch.cat([s, a], -1)
+    q_loss = F.mse_loss(ref.r1(x).squeeze(-1) + prior, y) + F.mse_loss(ref.r2(x).squeeze(-1) + prior, y)
+    o["rf"].zero_grad()
+    q_loss.backward()
+    o["rf"].step()
+    pa, lp, u = ref.actor.sample(s, with_u=True)
+    xp = torch.cat([s, pa], -1)
+    q_pi = k * clip(ref.actor0.log_prob_u(s, u), cb_s) + torch.min(ref.r1(xp), ref.r2(xp)).squeeze(-1)
+    actor_loss = (alpha * lp - q_pi).mean()
+    o["actor"].zero_grad()
+    actor_loss.backward()
+    nn.utils.clip_grad_norm_(ref.actor.parameters(), 0.25)
+    o["actor"].step()
+    polyak_loop(ref.r1t, ref.r1, tau)
+    polyak_loop(ref.r2t, ref.r2, tau)
+    return dict(alpha_loss=alpha_loss, qf_loss=q_loss, actor_loss=actor_loss)
+
+
+def plain_cql_update(ref, batch, n=10, gamma=0.99, tau=0.005, w=10.0, thr=10.0, te=-float(ACT)):
+    """CQL the d3rlpy / CORL way: every sampled-action set through every Q net separately."""
+    s, a, r, s2, d = batch
+    o = ref.opts
+
+    def penalty():
+        s_rep = s.repeat_interleave(n, 0)
+        with torch.no_grad():
+            pa, plp = ref.actor.sample(s_rep)
+            pa2, plp2 = ref.actor.sample(s2.repeat_interleave(n, 0))
+            ra = torch.rand(B * n, ACT) * 2 - 1
+        tot = 0.0
+        for q in (ref.q1, ref.q2):
+            sets = [q(torch.cat([s_rep, pa], -1)).view(B, n) - plp.view(B, n),
+                    q(torch.cat([s_rep, pa2], -1)).view(B, n) - plp2.view(B, n),
+                    q(torch.cat([s_rep, ra], -1)).view(B, n) - ACT * np.log(0.5)]
+            tot = tot + (torch.logsumexp(torch.cat(sets, 1), 1) - q(torch.cat([s, a], -1)).squeeze(-1)).mean()
+        return tot
+
+    with torch.no_grad():
+        _, logp = ref.actor.sample(s)
+    temp_loss = -(ref.log_temp * (logp + te)).mean()
+    o["temp"].zero_grad()
+    temp_loss.backward()
+    o["temp"].step()
+    temp = ref.log_temp.detach().exp()
+    with torch.no_grad():
+        pen_a = penalty()
+    alpha_loss = -(ref.log_alpha.exp().clamp(0, 1e6) * (w * pen_a - thr))
+    o["alpha"].zero_grad()
+    alpha_loss.backward()
+    o["alpha"].step()
+    with torch.no_grad():
+        a2 = torch.tanh(ref.actor(s2)[0])
+        x2 = torch.cat([s2, a2], -1)
+        y = r + gamma * (1 - d) * torch.min(ref.q1t(x2), ref.q2t(x2)).squeeze(-1)
+    x = torch.cat([s, a], -1)
+    td = F.mse_loss(ref.q1(x).squeeze(-1), y) + F.mse_loss(ref.q2(x).squeeze(-1), y)
+    q_loss = td + ref.log_alpha.detach().exp().clamp(0, 1e6) * (w * penalty() - thr)
+    o["qf"].zero_grad()
+    q_loss.backward()
+    o["qf"].step()
+    pa, lp = ref.actor.sample(s)
+    xp = torch.cat([s, pa], -1)
+    actor_loss = (temp * lp - torch.min(ref.q1(xp), ref.q2(xp)).squeeze(-1)).mean()
+    o["actor"].zero_grad()
+    actor_loss.backward()
+    o["actor"].step()
+    polyak_loop(ref.q1t, ref.q1, tau)
+    polyak_loop(ref.q2t, ref.q2, tau)
+    return dict(qf_loss=q_loss, actor_loss=actor_loss)
+
+
+# ---- the real updates, built as the scripts build them ----------------------------------------
+def fast_sac_ml(seed=0):
+    import sac_ml
+
+    torch.manual_seed(seed)
+    actor = C.SquashedGaussianActor(OBS, ACT)
+    qf = sac_ml.Twin(OBS + ACT)
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=sac_ml.Twin(OBS),
+                          log_alpha=torch.zeros(1, requires_grad=True))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
+                qf=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
+                zf=torch.optim.Adam(net.zf.parameters(), lr=3e-4, fused=True),
+                alpha=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
+    args = sac_ml.Args()
+    return net, (lambda batch: sac_ml.update(net, opts, batch, args, -float(ACT)))
+
+
+def fast_aca(seed=0):
+    import aca_online
+
+    torch.manual_seed(seed)
+    actor = C.SquashedGaussianActor(OBS, ACT)
+    rf = aca_online.Twin(OBS + ACT)
+    net = SimpleNamespace(actor=actor, actor0=copy.deepcopy(actor).requires_grad_(False), rf=rf,
+                          rf_target=copy.deepcopy(rf).requires_grad_(False), log_alpha=torch.zeros(1, requires_grad=True))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
+                rf=torch.optim.Adam(rf.parameters(), lr=3e-4, fused=True),
+                alpha=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
+    args = aca_online.Args(ckpt="")
+    return net, (lambda batch: aca_online.update(net, opts, batch, 1.0, 7.0, args, -float(ACT)))
+
+
+def fast_cql(seed=0):
+    """baselines/cql.py's loop body (it has no update function; the same code, step for step)."""
+    import cql
+
+    torch.manual_seed(seed)
+    actor = C.SquashedGaussianActor(OBS, ACT)
+    qf = cql.Twin(OBS + ACT)
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False),
+                          log_temp=torch.zeros(1, requires_grad=True), log_alpha=torch.zeros(1, requires_grad=True))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=1e-4, fused=True),
+                qf=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
+                temp=torch.optim.Adam([net.log_temp], lr=1e-4, fused=True),
+                alpha=torch.optim.Adam([net.log_alpha], lr=1e-4, fused=True))
+    return net, (lambda batch: cql.update(net, opts, batch, cql.Args()))
+
+
+def make_plain_cql(fast):
+    q1, q2 = plain_pair(fast.qf)
+    ref = SimpleNamespace(actor=copy.deepcopy(fast.actor), q1=q1, q2=q2, q1t=copy.deepcopy(q1), q2t=copy.deepcopy(q2),
+                          log_temp=fast.log_temp.detach().clone().requires_grad_(True),
+                          log_alpha=fast.log_alpha.detach().clone().requires_grad_(True))
+    ref.opts = dict(actor=torch.optim.Adam(ref.actor.parameters(), lr=1e-4),
+                    qf=torch.optim.Adam(list(q1.parameters()) + list(q2.parameters()), lr=3e-4),
+                    temp=torch.optim.Adam([ref.log_temp], lr=1e-4), alpha=torch.optim.Adam([ref.log_alpha], lr=1e-4))
+    return ref
+
+
+CASES = {
+    "sac_ml": (fast_sac_ml, make_plain_sac_ml, plain_sac_ml_update),
+    "aca_online": (fast_aca, make_plain_aca, plain_aca_update),
+    "cql": (fast_cql, make_plain_cql, plain_cql_update),
+}
+
+
+def batches(n, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    N = 100_000
+    data = (torch.randn(N, OBS, generator=g), torch.rand(N, ACT, generator=g) * 1.9 - 0.95,
+            torch.randn(N, generator=g), torch.randn(N, OBS, generator=g), (torch.rand(N, generator=g) < 0.01).float())
+    out = []
+    for _ in range(n):
+        idx = torch.randint(0, N, (B,), generator=g)
+        out.append(tuple(x[idx] for x in data))
+    return out
+
+
+def time_updates(fn, bs) -> float:
+    t = time.perf_counter()
+    for b in bs:
+        fn(b)
+    return time.perf_counter() - t
+
+
+def matmul_peak() -> float:
+    """GFLOP/s of fp32 matmuls of this workload's shapes (batch 256, width 256), best of 5."""
+    x, w = torch.randn(2048, 256), torch.randn(256, 256)
+    best = 0.0
+    for _ in range(5):
+        t = time.perf_counter()
+        for _ in range(50):
+            x @ w
+        best = max(best, 50 * 2 * 2048 * 256 * 256 / (time.perf_counter() - t) / 1e9)
+    return best
+
+
+def flops_per_update(fn, b) -> float:
+    from torch.utils.flop_counter import FlopCounterMode
+
+    with FlopCounterMode(display=False) as fc:
+        fn(b)
+    return fc.get_total_flops()
+
+
+def online_loop_rate(steps: int) -> float:
+    """Environment steps/s of a whole online ACA loop: act, env step, buffer add, one update."""
+    net, fast = fast_aca(0)
+    env = C.make_env("Hopper-v4")
+    rb = C.ReplayBuffer(OBS, ACT, 100_000, "cpu")
+    for b in batches(2):
+        rb.add_batch(*(x.numpy() for x in b))
+    obs, _ = env.reset(seed=0)
+    t = time.perf_counter()
+    for _ in range(steps):
+        act = net.actor.act(torch.as_tensor(obs, dtype=torch.float32)[None], deterministic=False)[0].numpy()
+        nobs, r, term, trunc, _ = env.step(act)
+        rb.add(obs, act, r, nobs, term)
+        obs = env.reset()[0] if term or trunc else nobs
+        fast(rb.sample(B))
+    return steps / (time.perf_counter() - t)
+
+
+def main():
+    args = C.cli(Args, description=__doc__)
+    C.setup_torch(0, args.threads, args.device)
+    res = dict(machine=dict(torch=torch.__version__, threads=args.threads, cpu=_cpu_name()), updates=args.updates)
+    peak = matmul_peak()
+    res["matmul_peak_gflops"] = peak
+    for name in (CASES if args.which == "all" else [args.which]):
+        make_fast, make_plain, plain_update = CASES[name]
+        net, fast = make_fast(0)
+        ref = make_plain(net)
+        bs = batches(args.warmup + args.updates, seed=1)
+        plain = (lambda b, ref=ref, pu=plain_update: pu(ref, b))
+        flops = flops_per_update(fast, bs[0])
+        for b in bs[:args.warmup]:
+            fast(b)
+            plain(b)
+        t_fast, t_plain = [], []
+        for _ in range(args.repeats):  # alternate, so that a busy neighbour hurts both alike
+            t_plain.append(time_updates(plain, bs[args.warmup:]))
+            t_fast.append(time_updates(fast, bs[args.warmup:]))
+        tf, tp = min(t_fast) / args.updates, min(t_plain) / args.updates
+        res[name] = dict(updates_per_s=1 / tf, ms_per_update=1000 * tf, plain_updates_per_s=1 / tp,
+                         plain_ms_per_update=1000 * tp, speedup=tp / tf, gflop_per_update=flops / 1e9,
+                         fraction_of_matmul_peak=flops / tf / 1e9 / peak)
+    if args.online_steps:
+        res["online_loop_env_steps_per_s"] = online_loop_rate(args.online_steps)
+    if args.eval_cost:
+        res["evaluation_10_episodes_s"], res["evaluation_env_steps"] = eval_cost()
+    if args.json:
+        print(json.dumps(res))
+        return
+    print(f"machine: {res['machine']}, matmul peak {peak:.0f} GFLOP/s (fp32, measured now)")
+    print(f"{'update':<12}{'ours upd/s':>12}{'ms':>8}{'plain upd/s':>13}{'ms':>8}{'speedup':>9}{'GFLOP':>8}{'% peak':>8}")
+    for name in CASES:
+        if name in res:
+            r = res[name]
+            print(f"{name:<12}{r['updates_per_s']:>12.1f}{r['ms_per_update']:>8.2f}{r['plain_updates_per_s']:>13.1f}"
+                  f"{r['plain_ms_per_update']:>8.2f}{r['speedup']:>8.2f}x{r['gflop_per_update']:>8.2f}"
+                  f"{100 * r['fraction_of_matmul_peak']:>7.0f}%")
+    if "online_loop_env_steps_per_s" in res:
+        print(f"online ACA loop: {res['online_loop_env_steps_per_s']:.1f} env steps/s (one update each)")
+    if "evaluation_10_episodes_s" in res:
+        print(f"one evaluation (10 episodes, batched): {res['evaluation_10_episodes_s']:.2f} s "
+              f"for {res['evaluation_env_steps']} env steps")
+
+
+def eval_cost():
+    """One 10-episode evaluation with the committed hopper expert snapshot (long episodes) if any."""
+    actor = C.SquashedGaussianActor(OBS, ACT)
+    try:
+        picks = C.pick_snapshots(C.agent_manifest("hopper"))
+        actor = C.load_snapshot_policy("hopper", picks["expert"], C.AGENTS_DIR / "hopper")
+    except C.UserError:
+        pass
+    t = time.perf_counter()
+    _, lens = C.evaluate(actor, "Hopper-v4", 10, seed=0)
+    return time.perf_counter() - t, int(lens.sum())
+
+
+def _cpu_name() -> str:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
+if __name__ == "__main__":
+    C.run_main(main)

@@ -326,6 +326,12 @@ class Dataset:
     def score(self, ret: float) -> float:
         return normalized_score(ret, self.ref_min, self.ref_max)
 
+    def own_score(self, ret: float) -> Optional[float]:
+        """Normalised by the dataset's own reference returns (built-in, Minari), if it has them."""
+        if self.own_ref_min is None or self.own_ref_max is None:
+            return None
+        return normalized_score(ret, self.own_ref_min, self.own_ref_max)
+
     def describe(self) -> dict:
         return dict(source=self.source, path=self.path, env_id=self.env_id, transitions=len(self),
                     ref_min=self.ref_min, ref_max=self.ref_max,
@@ -375,7 +381,8 @@ def builtin_dir() -> Path:
     return Path(os.environ.get("ACA_DATA_DIR", Path.home() / ".cache" / "aca" / "datasets"))
 
 
-def read_d4rl_hdf5(path, env_name: Optional[str] = None, level: str = "", source: str = "") -> Dataset:
+def read_d4rl_hdf5(path, env_name: Optional[str] = None, level: str = "", source: str = "",
+                   fallback_env: Optional[str] = None) -> Dataset:
     """Read a D4RL-layout HDF5 file (ours or D4RL's). Uses `next_observations` where present;
     otherwise builds s' from the next row and drops timeout rows (as d4rl.qlearning_dataset)."""
     import h5py
@@ -399,7 +406,7 @@ def read_d4rl_hdf5(path, env_name: Optional[str] = None, level: str = "", source
     md.update(attrs)
     env_id = _as_str(md.get("env_id")) if "env_id" in md else None
     if env_name is None:
-        env_name = _as_str(md.get("env_name")) if "env_name" in md else _guess_env(path.name)
+        env_name = _as_str(md.get("env_name")) if "env_name" in md else (_guess_env(path.name) or fallback_env)
     if env_name not in ENVS:
         raise UserError(f"cannot tell which env {path} was made on; pass --env {{{','.join(ENVS)}}}")
     info = ENVS[env_name]
@@ -523,7 +530,8 @@ def resolve_dataset(env: str = "hopper", level: str = "medium", dataset: Optiona
         env_, _, level_ = dataset[8:].partition("-")
         ds = load_builtin(env_, level_)
     elif dataset.endswith((".hdf5", ".h5")) or Path(dataset).exists():
-        ds = read_d4rl_hdf5(dataset, _guess_env(Path(dataset).name) and None, source=f"file:{dataset}")
+        ds = read_d4rl_hdf5(dataset, None, source=f"file:{dataset}", fallback_env=env)
+        ds.level = ds.level or level
     else:
         raise UserError(f"unknown dataset {dataset!r}; use a .hdf5 path, d4rl:<env>-<level>-v2, "
                         "minari:<id> or builtin:<env>-<level>")
@@ -950,9 +958,13 @@ class Run:
     def log(self, name: str, value: float, step: int) -> None:
         self.writer.add_scalar(name, value, step)
 
-    def log_eval(self, phase: str, step: int, returns: np.ndarray, score: float) -> dict:
+    def log_eval(self, phase: str, step: int, returns: np.ndarray, score: float, own_refs=None) -> dict:
+        """Append an evaluation to evals.csv and tensorboard; `own_refs` = (min, max) of the
+        dataset's own reference returns, logged as eval/own_normalized_score."""
         row = dict(phase=phase, step=int(step), return_mean=float(np.mean(returns)),
                    return_std=float(np.std(returns)), normalized_score=float(score))
+        if own_refs is not None and None not in own_refs:
+            self.log("eval/own_normalized_score", normalized_score(row["return_mean"], *own_refs), step)
         self.evals.append(row)
         self._write_evals()
         self.log("charts/episodic_return", row["return_mean"], step)

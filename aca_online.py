@@ -270,6 +270,8 @@ def main():
     if ds is not None:
         rb.add_dataset(ds, ds.top_episodes(top_n))
 
+    dinfo = meta.get("dataset_info") or {}
+    own_refs = (dinfo.get("own_ref_min"), dinfo.get("own_ref_max"))  # the dataset's own references, if any
     offline_evals = blob.get("offline_evals", [])
     offline_score = offline_evals[-1]["normalized_score"] if offline_evals else None
     ckpt_path = run.dir / "online.pt"
@@ -302,7 +304,7 @@ def main():
 
     def do_eval(step):
         rets, _ = C.evaluate(actor, env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
-        row = run.log_eval("online", step, rets, C.normalized_score(rets.mean(), info.ref_min, info.ref_max))
+        row = run.log_eval("online", step, rets, C.normalized_score(rets.mean(), info.ref_min, info.ref_max), own_refs)
         run.log("charts/k", k, step)
         return row
 

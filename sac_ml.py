@@ -254,7 +254,7 @@ def main():
 
     def do_eval(step):
         rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
-        return run.log_eval("offline", step, rets, ds.score(rets.mean()))
+        return run.log_eval("offline", step, rets, ds.score(rets.mean()), (ds.own_ref_min, ds.own_ref_max))
 
     if start == 0 and args.eval_every:
         do_eval(0)

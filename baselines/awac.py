@@ -186,7 +186,7 @@ def main():
 
     def do_eval(phase, step):
         rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
-        return run.log_eval(phase, step, rets, ds.score(rets.mean()))
+        return run.log_eval(phase, step, rets, ds.score(rets.mean()), (ds.own_ref_min, ds.own_ref_max))
 
     def update(s, a, r, s2, d):
         with torch.no_grad():  # critic target: no entropy term (temperature ~0)

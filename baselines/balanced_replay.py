@@ -242,7 +242,8 @@ def main():
 
     def do_eval(step):
         rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
-        return run.log_eval("online", step, rets, C.normalized_score(rets.mean(), info.ref_min, info.ref_max))
+        return run.log_eval("online", step, rets, C.normalized_score(rets.mean(), info.ref_min, info.ref_max),
+                            (ds.own_ref_min, ds.own_ref_max))
 
     def step_(loss, key):
         opts[key].zero_grad(set_to_none=True)

@@ -211,7 +211,7 @@ def main():
     def do_eval(step):
         rets, _ = C.evaluate(actor, env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
         score = C.normalized_score(rets.mean(), ref_min, ref_max)
-        run.log_eval("online", step, rets, score)
+        run.log_eval("online", step, rets, score, None if ds is None else (ds.own_ref_min, ds.own_ref_max))
         return rets, score
 
     def snapshot(step, rets):

@@ -575,8 +575,9 @@ def builtin_path(env: str, level: str) -> Path:
     for snap in base:
         h.update(snap["file"].encode())
         h.update((AGENTS_DIR / env / snap["file"]).read_bytes())
-    if level == "random":  # its metadata carries the expert's reference return
-        h.update(picks["expert"]["file"].encode())
+    # every level's metadata carries the expert's reference return
+    h.update(picks["expert"]["file"].encode())
+    h.update((AGENTS_DIR / env / picks["expert"]["file"]).read_bytes())
     return builtin_dir() / f"{env}-{level}-{h.hexdigest()[:10]}.hdf5"
 
 

@@ -93,7 +93,7 @@ def test_kill9_then_resume(phase, tiny_data, offline_ckpts, tmp_path):
 def test_align_zfit_kill9_then_resume(offline_ckpts, tmp_path):
     env = dict(os.environ, ACA_NO_PROGRESS="1", PYTHONWARNINGS="ignore")
     cmd = [sys.executable, str(ROOT / "align.py"), "--ckpt", str(offline_ckpts / "cql" / "offline.pt"), "--z-steps",
-           "3000", "--ckpt-every", "300", "--run-dir", str(tmp_path), "--no-figure", "--diag-samples", "200"]
+           "1200", "--ckpt-every", "200", "--run-dir", str(tmp_path), "--no-figure", "--diag-samples", "200"]
     kill_when(cmd, tmp_path / "align_zfit.pt", env)
     assert not (tmp_path / "aligned.pt").exists()
     p = subprocess.run(cmd, cwd=str(ROOT), env=env, capture_output=True, text=True)

@@ -717,8 +717,8 @@ def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level:
     info = check_env_level(env, level)
     snapshots = Path(snapshots) if snapshots is not None else AGENTS_DIR / env
     if not (snapshots / "manifest.json").is_file():
-        agent_manifest(env) if snapshots == AGENTS_DIR / env else None
-        raise UserError(f"no manifest.json in snapshot dir {snapshots}; train with baselines/sac.py --snapshot-dir")
+        raise UserError(f"no manifest.json in snapshot dir {snapshots}; train with `python baselines/sac.py "
+                        f"--env {env} --random-steps 5000 --snapshot-dir {snapshots}`")
     man = load_manifest(snapshots)
     picks = pick_snapshots(man)
     n = level_size(env, level, steps_per_level)

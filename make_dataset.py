@@ -60,9 +60,9 @@ def main():
     for level in args.levels:
         C.check_env_level(args.env, level)
     snaps = Path(args.snapshots) if args.snapshots else C.AGENTS_DIR / args.env
-    if not (snaps / "manifest.json").is_file():
-        if args.snapshots is None:
-            C.agent_manifest(args.env)
+    if args.snapshots is None:
+        C.agent_manifest(args.env)  # says which command builds the agent when none is committed
+    elif not (snaps / "manifest.json").is_file():
         raise C.UserError(f"no manifest.json in {snaps}; train with `python baselines/sac.py --snapshot-dir {snaps}`")
     out = Path(args.out)
     targets = {lv: out / f"{args.env}-{lv}.hdf5" for lv in args.levels}

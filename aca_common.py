@@ -836,9 +836,9 @@ class ReplayBuffer:
         return self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.done[idx]
 
     def state_dict(self) -> dict:
-        n = self.size
-        return dict(obs=self.obs[:n].cpu(), act=self.act[:n].cpu(), rew=self.rew[:n].cpu(),
-                    next_obs=self.next_obs[:n].cpu(), done=self.done[:n].cpu(), ptr=self.ptr, size=n)
+        n = self.size  # clone: torch.save of a slice would write the whole capacity's storage
+        return dict(obs=self.obs[:n].clone().cpu(), act=self.act[:n].clone().cpu(), rew=self.rew[:n].clone().cpu(),
+                    next_obs=self.next_obs[:n].clone().cpu(), done=self.done[:n].clone().cpu(), ptr=self.ptr, size=n)
 
     def load_state_dict(self, s: dict) -> None:
         n = s["size"]

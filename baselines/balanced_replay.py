@@ -231,12 +231,11 @@ def main():
 
     def save(step):
         n0 = len(ds)
-        online = dict(obs=rb.obs[n0:rb.size].cpu(), act=rb.act[n0:rb.size].cpu(), rew=rb.rew[n0:rb.size].cpu(),
-                      next_obs=rb.next_obs[n0:rb.size].cpu(), done=rb.done[n0:rb.size].cpu())
+        online = {k: getattr(rb, k)[n0:rb.size].clone().cpu() for k in ("obs", "act", "rew", "next_obs", "done")}
         C.save_checkpoint(ckpt_path, "online", script, meta, actor_config=actor.config, actor=actor.state_dict(),
                           qf=qf.state_dict(), qf_target=qf_target.state_dict(), wnet=wnet.state_dict(),
                           log_alpha=log_alpha.detach().cpu(), optimizers={k: o.state_dict() for k, o in opts.items()},
-                          online=online, priorities=prio[:rb.size].cpu(), max_prio=max_prio,
+                          online=online, priorities=prio[:rb.size].clone().cpu(), max_prio=max_prio,
                           rng=dict(torch=torch.get_rng_state()), step=step, updates=n_updates, evals=run.evals,
                           offline_evals=offline_evals)
 

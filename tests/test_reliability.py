@@ -175,3 +175,13 @@ def test_wrong_phase_for_offline_consumers(script, offline_ckpts, tmp_path):
 def test_resume_without_a_run(tiny_data, tmp_path):
     assert_user_error(run_script("sac_ml.py", "--dataset", tiny_data / "hopper-medium.hdf5", "--env", "hopper",
                                  "--run-dir", tmp_path / "empty", "--resume"), "no run to resume")
+
+
+def test_buffer_checkpoint_holds_only_its_contents(tmp_path):
+    import torch
+
+    rb = C.ReplayBuffer(11, 3, 100_000, "cpu")
+    rb.add_batch(*(torch.randn(10, d).numpy() for d in (11, 3)), torch.randn(10).numpy(), torch.randn(10, 11).numpy(),
+                 torch.zeros(10).numpy())
+    torch.save(rb.state_dict(), tmp_path / "b.pt")
+    assert (tmp_path / "b.pt").stat().st_size < 20_000  # not the 100k-row capacity

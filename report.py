@@ -97,7 +97,7 @@ def table2(recs, out: Path) -> str:
                       key=lambda d: (level_rank.get(d.split("-", 1)[1], 9), d))
     lines = ["| dataset | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     rows_csv = []
-    totals = {m: [0.0, 0.0, 0] for m in methods}
+    totals = {m: [0.0, 0.0, 0, 0] for m in methods}  # sum of finals, sum of deltas, cells, cells with a delta
     for ds in datasets:
         row = [ds]
         for m in methods:
@@ -112,10 +112,12 @@ def table2(recs, out: Path) -> str:
             totals[m][0] += final.mean()
             totals[m][1] += deltas.mean() if len(deltas) else 0.0
             totals[m][2] += 1
+            totals[m][3] += 1 if len(deltas) else 0
             rows_csv.append(dict(dataset=ds, method=m, seeds=len(rs), final_mean=final.mean(), final_std=final.std(),
                                  delta_mean=deltas.mean() if len(deltas) else "", delta_std=deltas.std() if len(deltas) else ""))
         lines.append("| " + " | ".join(row) + " |")
-    lines.append("| **total** | " + " | ".join(f"{t[0]:.2f} ({t[1]:+.2f})" if t[2] else "-" for t in totals.values()) + " |")
+    lines.append("| **total** | " + " | ".join(
+        (f"{t[0]:.2f}" + (f" ({t[1]:+.2f})" if t[3] else "")) if t[2] else "-" for t in totals.values()) + " |")
     md = "\n".join(lines) + "\n"
     (out / "table2.md").write_text(md)
     with (out / "table2.csv").open("w", newline="") as fh:

@@ -38,7 +38,7 @@ import torch.nn.functional as F  # noqa: E402
 
 @dataclass
 class Args:
-    which: Literal["all", "sac_ml", "aca_online", "cql"] = "all"
+    which: Literal["all", "sac_ml", "sac_ml_joint", "aca_online", "cql"] = "all"
     """which update to time"""
     updates: int = 200
     """timed updates per implementation"""
@@ -246,7 +246,7 @@ def plain_cql_update(ref, batch, n=10, gamma=0.99, tau=0.005, w=10.0, thr=10.0, 
 
 
 # ---- the real updates, built as the scripts build them ----------------------------------------
-def fast_sac_ml(seed=0):
+def fast_sac_ml(seed=0, order="authors"):
     import sac_ml
 
     torch.manual_seed(seed)
@@ -258,7 +258,7 @@ def fast_sac_ml(seed=0):
                 qf=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
                 zf=torch.optim.Adam(net.zf.parameters(), lr=3e-4, fused=True),
                 alpha=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
-    args = sac_ml.Args()
+    args = sac_ml.Args(update_order=order)
     return net, (lambda batch: sac_ml.update(net, opts, batch, args, -float(ACT)))
 
 
@@ -306,6 +306,9 @@ def make_plain_cql(fast):
 
 CASES = {
     "sac_ml": (fast_sac_ml, make_plain_sac_ml, plain_sac_ml_update),
+    # --update-order joint: every loss on one parameter snapshot, one backward (a different algorithm
+    # in detail, not validated on learning runs yet); timed against the same plain reference
+    "sac_ml_joint": (lambda seed=0: fast_sac_ml(seed, "joint"), make_plain_sac_ml, plain_sac_ml_update),
     "aca_online": (fast_aca, make_plain_aca, plain_aca_update),
     "cql": (fast_cql, make_plain_cql, plain_cql_update),
 }

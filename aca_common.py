@@ -420,17 +420,15 @@ def read_d4rl_hdf5(path, env_name: Optional[str] = None, level: str = "", source
     term = arr["terminals"].astype(bool).reshape(-1)
     tout = arr["timeouts"].astype(bool).reshape(-1)
     act = arr["actions"].astype(np.float32)
-    rew = arr["rewards"].astype(np.float32).reshape(-1) if arr["rewards"].ndim > 1 and arr["rewards"].shape[1] == 1 \
-        else arr["rewards"].astype(np.float32)
+    rew = arr["rewards"].astype(np.float32)
+    if rew.ndim == 2 and rew.shape[1] == 1:  # some files store (N, 1)
+        rew = rew[:, 0]
     if nxt is None:  # s' from the next row; rows whose successor is unknown are dropped
         keep = ~tout
         keep[-1] = False
         idx = np.flatnonzero(keep)
         nxt, obs, act, rew, term = obs[idx + 1], obs[idx], act[idx], rew[idx], term[idx]
-        tout = np.zeros_like(term)
-        ends = np.flatnonzero(~keep)  # mark the row before a dropped one as the end of its episode
-        tout_mark = np.isin(idx + 1, ends)
-        tout = tout | tout_mark
+        tout = np.isin(idx + 1, np.flatnonzero(~keep))  # the row before a dropped one ends its episode
     ds = Dataset(obs, act, rew, nxt.astype(np.float32), term, tout, env_id=env_id or info.env_id,
                  source=source or f"file:{path}", path=str(path), ref_min=info.ref_min, ref_max=info.ref_max,
                  own_ref_min=_opt_float(md.get("ref_min_score")), own_ref_max=_opt_float(md.get("ref_max_score")),

@@ -155,3 +155,30 @@ def test_wrong_phase_and_wrong_dims(tiny_data, tmp_path):
     bad = tmp_path / "bad.pt"
     bad.write_bytes((off / "offline.pt").read_bytes()[:5000])
     assert_user_error(run_script("align.py", "--ckpt", bad), "corrupt")
+
+
+@pytest.mark.parametrize("script", ["sac_ml.py", "align.py", "aca_online.py", "make_dataset.py", "sweep.py",
+                                    "report.py", "baselines/sac.py", "baselines/cql.py", "baselines/awac.py",
+                                    "baselines/balanced_replay.py", "benchmarks/throughput.py"])
+def test_help_lists_every_flag_with_its_docstring(script):
+    """Every Args field is a flag, and its one-line docstring is its help."""
+    import ast
+    import re
+
+    from conftest import ROOT
+
+    tree = ast.parse((ROOT / script).read_text())
+    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Args")
+    fields = []
+    for i, node in enumerate(cls.body):
+        if isinstance(node, ast.AnnAssign):
+            doc = cls.body[i + 1]
+            assert isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant), f"{node.target.id} has no docstring"
+            fields.append((node.target.id, doc.value.value))
+    p = run_script(script, "--help")
+    assert p.returncode == 0, p.stderr[-2000:]
+    text = re.sub(r"[\s│─╭╮╰╯]+", " ", p.stdout)
+    for name, doc in fields:
+        flag = name.replace("_", "-")
+        assert f"--{flag}" in text or name == "run_dirs", (script, flag)
+        assert " ".join(doc.split()[:3]) in text, (script, name, doc)

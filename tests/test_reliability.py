@@ -78,7 +78,13 @@ def test_kill9_then_resume(phase, tiny_data, offline_ckpts, tmp_path):
     killed_at = C.load_checkpoint(run / ckpt_name)["step"]
     p = subprocess.run(cmd + ["--resume"], cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
-    assert "resumed" in p.stdout
+    import re
+
+    m = re.search(r"resumed.*?(?:step|iteration) (\d+)", p.stdout)
+    assert m, p.stdout
+    every_ckpt = int(args[args.index("--ckpt-every") + 1])
+    resumed_at = int(m.group(1))
+    assert resumed_at == killed_at and killed_at >= every_ckpt  # lost at most one checkpoint interval
     final = C.load_checkpoint(run / ckpt_name, phases=(ckpt_phase,))
     total = int(args[args.index("--total-steps") + 1])
     assert final["step"] == total and killed_at < total

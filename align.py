@@ -262,7 +262,7 @@ def main():
         z_fit_steps=steps, max_abs_R_minus_Z=max_diff, beta=beta,
         bellman_residual_t0=res_clip, bellman_residual_t0_unclipped=res_raw,
         bellman_residual_t0_relative=res_clip / max(y_var, 1e-12),
-        C_beta_abs_median=c_beta(actor0, s, beta).abs().median().item(),
+        C_beta_abs_median=cb_s.abs().median().item(),
         C_beta_abs_quartiles=[torch.quantile(cb_s.abs(), q).item() for q in (0.25, 0.75)],
         Z_abs_median=z_med, Z_abs_quartiles=[torch.quantile(z_s.abs(), q).item() for q in (0.25, 0.75)],
         log_pi0_data_median=logp_a.median().item(),

@@ -27,8 +27,6 @@ from typing import Optional
 
 import aca_common as C
 
-import h5py
-import numpy as np
 
 
 @dataclass
@@ -76,7 +74,6 @@ def main():
     picks = C.pick_snapshots(man)
     print(f"medium = {picks['medium']['file']} (eval {picks['medium']['eval_return']:.0f}), "
           f"expert = {picks['expert']['file']} (eval {picks['expert']['eval_return']:.0f})", flush=True)
-    info = C.ENVS[args.env]
     tmpdir = None
     for level, path in sorted(targets.items(), key=lambda kv: kv[0] == "medium-expert"):
         if level == "medium-expert":  # D4RL's medium-expert: medium followed by expert
@@ -91,13 +88,10 @@ def main():
         else:
             C.build_level(args.env, level, path, snapshots=snaps, steps_per_level=args.steps_per_level,
                           seed=args.seed, refs=refs)
-        with h5py.File(path, "r") as f:
-            rew, term, tout = f["rewards"][()], f["terminals"][()], f["timeouts"][()]
-        ends = np.flatnonzero(term | tout) + 1
-        rets = np.array([rew[s:e].sum() for s, e in zip(np.r_[0, ends[:-1]], ends)])
-        score = C.normalized_score(rets.mean(), info.ref_min, info.ref_max)
-        own = C.normalized_score(rets.mean(), *refs)
-        print(f"{path}: {len(rew)} transitions, {len(rets)} episodes, mean return {rets.mean():.1f}, "
+        ds = C.read_d4rl_hdf5(path, args.env, level)  # the file as every script reads it
+        rets = ds.episode_returns()
+        score, own = ds.score(rets.mean()), ds.own_score(rets.mean())
+        print(f"{path}: {len(ds)} transitions, {len(rets)} episodes, mean return {rets.mean():.1f}, "
               f"D4RL score {score:.1f}, own-reference score {own:.1f}", flush=True)
     if tmpdir is not None:
         shutil.rmtree(tmpdir)

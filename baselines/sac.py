@@ -294,13 +294,12 @@ def main():
                 run.log("charts/SPS", timer.rate(), step)
 
         done_steps = step + 1
-        if args.eval_every and done_steps % args.eval_every == 0 or done_steps == args.total_steps:
+        evaluated = (args.eval_every and done_steps % args.eval_every == 0) or done_steps == args.total_steps
+        if evaluated:
             rets, last_score = do_eval(done_steps)
             bar.set_postfix(score=f"{last_score:.1f}", ret=f"{rets.mean():.0f}")
         if snap_dir is not None and (done_steps % args.snapshot_every == 0 or done_steps == args.total_steps):
-            srets = rets if (args.eval_every and done_steps % args.eval_every == 0) or done_steps == args.total_steps \
-                else do_eval(done_steps)[0]
-            snapshot(done_steps, srets)
+            snapshot(done_steps, rets if evaluated else do_eval(done_steps)[0])
         if args.ckpt_every and done_steps % args.ckpt_every == 0 and done_steps != args.total_steps:
             save(done_steps)
         bar.update(1)

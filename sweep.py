@@ -174,6 +174,9 @@ def main():
     args = C.cli(Args, description=__doc__)
     jobs = build_jobs(args)
     todo = [(n, st) for n, st in jobs if not all(Path(m).exists() for _, m, _, _ in st)]
+    # longest first: a CQL job (its offline phase is several times slower) started last would leave
+    # the other workers idle at the end of the grid
+    todo.sort(key=lambda job: "-cql-" not in job[0])
     print(f"{len(jobs)} jobs, {len(jobs) - len(todo)} already done, {len(todo)} to run", flush=True)
     if args.dry_run:
         for name, steps in todo:

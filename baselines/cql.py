@@ -91,6 +91,8 @@ class Args:
     """torch device (cpu, cuda, ...)"""
     threads: int = 1
     """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
+    bf16: bool = False
+    """score the penalty's sampled actions with bf16 hidden layers (fast on AMX CPUs and GPUs; see benchmarks/RESULTS.md)"""
     track: bool = False
     """log to Weights & Biases (needs wandb)"""
 
@@ -110,19 +112,26 @@ class Twin(nn.Module):
             self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
-        """x: (B, in) -> (n, B)."""
+    def forward(self, x: torch.Tensor, detach: bool = False, hidden_dtype: Optional[torch.dtype] = None
+                ) -> torch.Tensor:
+        """x: (B, in) -> (n, B). `hidden_dtype=torch.bfloat16` runs the two hidden layers in bf16
+        (gradients flow back to the fp32 weights); the output layer is always fp32."""
         w = [p.detach() for p in self.w] if detach else list(self.w)
         b = [p.detach() for p in self.b] if detach else list(self.b)
-        w0 = w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)
-        h = torch.relu((x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + b[0])
+        if hidden_dtype is not None:
+            x, w[:2], b[:2] = x.to(hidden_dtype), [p.to(hidden_dtype) for p in w[:2]], [p.to(hidden_dtype) for p in b[:2]]
+        # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous, which the
+        # backward's weight-gradient matmuls need to run without transposed copies
+        h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
         h = torch.relu(torch.baddbmm(b[1], h, w[1]))
-        return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
+        return torch.baddbmm(b[2], h.to(w[2].dtype), w[2]).squeeze(-1)
 
 
-def cql_penalty(qf, actor, s, a, s2, n_samples: int, act_dim: int):
+def cql_penalty(qf, actor, s, a, s2, n_samples: int, act_dim: int, bf16: bool = False):
     """The CQL(H) penalty before weighting: sum_i mean_b [logsumexp_30 (Q_i(s, a~) - log q(a~)) - Q_i(s, a)].
-    Returns (penalty, q_data) with q_data = Q_i(s, a) of shape (n, B)."""
+    Returns (penalty, q_data) with q_data = Q_i(s, a) of shape (n, B). `bf16`: the 30 sampled actions
+    per state (97% of the rows) go through the Q nets' hidden layers in bf16; Q(s, a_data), which the
+    TD loss also uses, stays fp32."""
     B = s.shape[0]
     with torch.no_grad():  # sampled actions and their log-probs carry no gradient (d3rlpy)
         s_rep = s.repeat_interleave(n_samples, 0)
@@ -131,10 +140,14 @@ def cql_penalty(qf, actor, s, a, s2, n_samples: int, act_dim: int):
         rand_a = torch.rand(B * n_samples, act_dim, device=s.device) * 2 - 1
         rand_logp = math.log(0.5 ** act_dim)
     # one ensemble forward for the data actions and all 3 x n sampled actions, all at state s
-    x = torch.cat([torch.cat([s, a], -1), torch.cat([s_rep.repeat(3, 1), torch.cat([pi_a, pi2_a, rand_a])], -1)])
-    q_all = qf(x)  # (n, B + 3 B n)
-    q_data = q_all[:, :B]
-    q_s = q_all[:, B:].view(qf.n, 3, B, n_samples)
+    x_data = torch.cat([s, a], -1)
+    x_sampled = torch.cat([s_rep.repeat(3, 1), torch.cat([pi_a, pi2_a, rand_a])], -1)
+    if bf16:
+        q_data, q_s = qf(x_data), qf(x_sampled, hidden_dtype=torch.bfloat16)
+    else:
+        q_all = qf(torch.cat([x_data, x_sampled]))  # (n, B + 3 B n)
+        q_data, q_s = q_all[:, :B], q_all[:, B:]
+    q_s = q_s.view(qf.n, 3, B, n_samples)
     corr = torch.stack([pi_logp.view(B, n_samples), pi2_logp.view(B, n_samples),
                         torch.full((B, n_samples), rand_logp, device=s.device)])  # (3, B, n_samples)
     scored = (q_s - corr).permute(0, 2, 1, 3).reshape(qf.n, B, 3 * n_samples)
@@ -162,7 +175,7 @@ def update(net, opts, batch, args) -> dict:
     with torch.no_grad():
         a2 = torch.tanh(actor(s2)[0])
         y = r + args.gamma * (1.0 - d) * net.qf_target(torch.cat([s2, a2], -1)).min(0).values
-    penalty, q_data = cql_penalty(qf, actor, s, a, s2, args.n_action_samples, act_dim)
+    penalty, q_data = cql_penalty(qf, actor, s, a, s2, args.n_action_samples, act_dim, args.bf16)
     td = (q_data - y).pow(2).mean(1).sum()
     # Lagrange multiplier, before the critic step as in d3rlpy: maximise alpha' (w penalty - threshold).
     # d3rlpy recomputes the penalty with fresh samples at the same Q; we reuse this one (detached).

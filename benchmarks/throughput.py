@@ -38,7 +38,7 @@ import torch.nn.functional as F  # noqa: E402
 
 @dataclass
 class Args:
-    which: Literal["all", "sac_ml", "sac_ml_joint", "aca_online", "cql"] = "all"
+    which: Literal["all", "sac_ml", "sac_ml_joint", "aca_online", "cql", "cql_bf16"] = "all"
     """which update to time"""
     updates: int = 200
     """timed updates per implementation"""
@@ -277,7 +277,7 @@ def fast_aca(seed=0):
     return net, (lambda batch: aca_online.update(net, opts, batch, 1.0, 7.0, args, -float(ACT)))
 
 
-def fast_cql(seed=0):
+def fast_cql(seed=0, bf16=False):
     """baselines/cql.py's loop body (it has no update function; the same code, step for step)."""
     import cql
 
@@ -290,7 +290,8 @@ def fast_cql(seed=0):
                 qf=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
                 temp=torch.optim.Adam([net.log_temp], lr=1e-4, fused=True),
                 alpha=torch.optim.Adam([net.log_alpha], lr=1e-4, fused=True))
-    return net, (lambda batch: cql.update(net, opts, batch, cql.Args()))
+    args = cql.Args(bf16=bf16)
+    return net, (lambda batch: cql.update(net, opts, batch, args))
 
 
 def make_plain_cql(fast):
@@ -311,6 +312,8 @@ CASES = {
     "sac_ml_joint": (lambda seed=0: fast_sac_ml(seed, "joint"), make_plain_sac_ml, plain_sac_ml_update),
     "aca_online": (fast_aca, make_plain_aca, plain_aca_update),
     "cql": (fast_cql, make_plain_cql, plain_cql_update),
+    # --bf16: the penalty's sampled actions through bf16 hidden layers (the fastest CQL option)
+    "cql_bf16": (lambda seed=0: fast_cql(seed, bf16=True), make_plain_cql, plain_cql_update),
 }
 
 

@@ -8,6 +8,7 @@ offline run each one started from) and writes into --out:
                            parentheses, the change against the last offline score; a totals row
   figure2.png              learning curves: the offline phase (left half) then the online phase
                            (right half), mean with a std band over seeds, one panel per dataset
+  curves.csv               the numbers behind figure2.png
   transfer_drop.md / .csv  min normalised score over the first 20 online evaluations minus the
                            last offline score, per method and dataset (negative = a drop)
 """
@@ -63,7 +64,10 @@ def collect(run_dirs) -> list:
             online = [e for e in ev if e["phase"] == "online"]
             offline = [e for e in ev if e["phase"] == "offline"]  # AWAC keeps both phases in one dir
             if not offline and s.get("offline_run_dir"):
-                offline = [e for e in read_evals(Path(s["offline_run_dir"])) if e["phase"] == "offline"]
+                od = Path(s["offline_run_dir"])
+                if not od.is_dir():  # run dirs copied elsewhere (results/): the offline run beside it
+                    od = d.parent / od.name
+                offline = [e for e in read_evals(od) if e["phase"] == "offline"]
             recs.append(dict(method=s["method"], dataset=f"{s.get('env', '?')}-{s.get('level', '?')}",
                              env=s.get("env", "?"), level=s.get("level", "?"), seed=s["seed"],
                              final=s["final_normalized_score"], offline_score=s.get("offline_normalized_score"),
@@ -158,6 +162,7 @@ def figure2(recs, out: Path) -> Path:
     methods = ordered({r["method"] for r in recs})
     colors = {m: plt.cm.tab10(i % 10) for i, m in enumerate(methods)}
     fig, axes = plt.subplots(len(datasets), 1, figsize=(8, 3.2 * len(datasets)), squeeze=False)
+    rows = []  # the numbers behind the figure, in curves.csv
     for ax, ds in zip(axes[:, 0], datasets):
         for m in methods:
             rs = [r for r in recs if r["dataset"] == ds and r["method"] == m]
@@ -172,6 +177,8 @@ def figure2(recs, out: Path) -> Path:
                 ys = np.array([[e["score"] for e in c[:n]] for c in curves])
                 x = x0 + steps / max(steps.max(), 1.0)  # each phase spans one unit: offline [-1, 0], online [0, 1]
                 mu, sd = ys.mean(0), ys.std(0)
+                rows += [dict(dataset=ds, method=m, phase=phase, step=int(st), seeds=len(ys), mean=a, std=b)
+                         for st, a, b in zip(steps, mu, sd)]
                 ax.plot(x, mu, color=colors[m], label=m if phase == "online" else None)
                 ax.fill_between(x, mu - sd, mu + sd, color=colors[m], alpha=0.2)
         ax.axvline(0.0, color="k", lw=0.8, ls="--")
@@ -184,6 +191,10 @@ def figure2(recs, out: Path) -> Path:
     path = out / "figure2.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    with (out / "curves.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=["dataset", "method", "phase", "step", "seeds", "mean", "std"])
+        w.writeheader()
+        w.writerows(rows)
     return path
 
 
@@ -195,7 +206,7 @@ def main():
     print("Table 2 (final online score, change against the last offline score):\n" + table2(recs, out))
     print(f"Transfer drop (min over the first {args.first_evals} online evaluations - last offline):\n"
           + transfer_drop(recs, out, args.first_evals))
-    print(f"wrote {figure2(recs, out)}, table2.md/csv, transfer_drop.md/csv in {out}")
+    print(f"wrote {figure2(recs, out)}, curves.csv, table2.md/csv, transfer_drop.md/csv in {out}")
 
 
 if __name__ == "__main__":

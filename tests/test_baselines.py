@@ -46,6 +46,30 @@ def test_cql_penalty_against_direct_formula():
     torch.testing.assert_close(q_data, qf(torch.cat([s, a], -1)))
 
 
+def test_cql_bf16_penalty_close_to_fp32():
+    """--bf16 scores the sampled actions with bf16 hidden layers: the penalty and the critic's
+    gradient stay within bf16 rounding of fp32; Q(s, a_data) (the TD loss's) is exactly fp32's."""
+    torch.manual_seed(0)
+    B, n, od, ad = 64, 10, 11, 3
+    qf = cql.Twin(od + ad)
+    actor = C.SquashedGaussianActor(od, ad)
+    s, s2, a = torch.randn(B, od), torch.randn(B, od), torch.rand(B, ad) * 2 - 1
+    out = {}
+    for bf16 in (False, True):
+        torch.manual_seed(1)
+        qf.zero_grad()
+        pen, q_data = cql.cql_penalty(qf, actor, s, a, s2, n, ad, bf16=bf16)
+        pen.backward()
+        out[bf16] = pen.detach(), q_data.detach(), [p.grad.clone() for p in qf.parameters()]
+        assert all(p.grad.dtype == torch.float32 for p in qf.parameters())
+    torch.testing.assert_close(out[True][1], out[False][1])
+    assert out[True][0] != out[False][0]  # bf16 was used...
+    assert abs(out[True][0] - out[False][0]) < 0.02 * abs(out[False][0]) + 0.02  # ...within its rounding
+    g16, g32 = (torch.cat([g.flatten() for g in out[k][2]]) for k in (True, False))
+    assert torch.nn.functional.cosine_similarity(g16, g32, 0) > 0.99
+    assert abs(g16.norm() / g32.norm() - 1) < 0.02
+
+
 def test_density_ratio_loss_and_priorities():
     w_off = torch.tensor([0.5, 1.0, 2.0])
     w_on = torch.tensor([1.0, 3.0])

@@ -2,6 +2,7 @@
 
 import csv
 import json
+import shutil
 
 from conftest import assert_user_error, run_script
 
@@ -36,6 +37,18 @@ def test_sweep_local_then_report_then_skip(tiny_data, tmp_path):
     assert float(row["final_mean"]) == aca["final_normalized_score"]
     assert float(row["delta_mean"]) == aca["final_normalized_score"] - aca["offline_normalized_score"]
     assert (out / "figure2.png").stat().st_size > 10_000 and (out / "transfer_drop.csv").is_file()
+    # run dirs copied without their checkpoints (as results/ keeps them) still report, with the
+    # offline curve found beside each online run
+    copy = tmp_path / "copied"
+    shutil.copytree(root / "hopper-medium", copy / "hopper-medium", ignore=shutil.ignore_patterns("*.pt"))
+    saved = root.rename(tmp_path / "moved-away")
+    p = run_script("report.py", copy, "--out", tmp_path / "report2")
+    saved.rename(root)
+    assert p.returncode == 0, p.stderr[-3000:]
+    with open(tmp_path / "report2" / "curves.csv") as f:
+        curves = list(csv.DictReader(f))
+    assert {r["phase"] for r in curves if r["method"] == "SAC->ACA"} == {"offline", "online"}
+    assert (tmp_path / "report2" / "table2.md").read_text() == md
     # an interrupted sweep continues where it stopped: remove one result, run again
     (root / "hopper-medium" / "cql_br__1" / "summary.json").unlink()
     p = run_script("sweep.py", *args)

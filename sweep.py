@@ -74,6 +74,8 @@ class Args:
     """--device passed to every phase"""
     threads: int = 1
     """--threads passed to every phase"""
+    cql_bf16: bool = False
+    """pass --bf16 to baselines/cql.py (its fastest option; see benchmarks/RESULTS.md)"""
     dry_run: bool = False
     """print the commands and exit"""
     extra: tuple[str, ...] = field(default_factory=tuple)
@@ -121,8 +123,9 @@ def build_jobs(args: Args) -> list:
                         jobs.append((f"{env}-{level}-awac-{seed}", steps))
                         continue
                     script = "sac_ml.py" if off == "sac_ml" else "baselines/cql.py"
+                    fast = ["--bf16"] if off == "cql" and args.cql_bf16 else []
                     steps.append((py + [script, *data, *s, "--total-steps", str(args.offline_steps),
-                                        "--run-dir", str(od), *common], od / "summary.json", od, "offline.pt"))
+                                        "--run-dir", str(od), *common, *fast], od / "summary.json", od, "offline.pt"))
                     ckpt = od / "offline.pt"
                     online = ["--total-steps", str(args.online_steps), *s, *common]
                     if any(m in methods for m in ("SAC-ACA", "ACA-BC-only", "ACA-R-init-by-Q", "CQL-ACA")):

@@ -67,3 +67,11 @@ def test_sweep_submitit_local_executor(tiny_data, tmp_path):
 
 def test_sweep_unknown_method(tmp_path):
     assert_user_error(run_script("sweep.py", "--methods", "TD3", "--root", tmp_path), "unknown method")
+
+
+def test_sweep_cql_bf16_reaches_cql_only(tmp_path):
+    p = run_script("sweep.py", "--methods", "SAC-ACA", "CQL-SAC", "--cql-bf16", "--root", tmp_path, "--dry-run")
+    assert p.returncode == 0, p.stderr[-2000:]
+    lines = [ln for ln in p.stdout.splitlines() if ".py" in ln]
+    assert [("--bf16" in ln) for ln in lines] == [("baselines/cql.py" in ln) for ln in lines]
+    assert any("baselines/cql.py" in ln for ln in lines)

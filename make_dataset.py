@@ -28,7 +28,6 @@ from typing import Optional
 import aca_common as C
 
 
-
 @dataclass
 class Args:
     env: str = "hopper"

@@ -139,7 +139,8 @@ def cql_penalty(qf, actor, s, a, s2, n_samples: int, act_dim: int, bf16: bool = 
         pi2_a, pi2_logp = actor.sample(s2.repeat_interleave(n_samples, 0))
         rand_a = torch.rand(B * n_samples, act_dim, device=s.device) * 2 - 1
         rand_logp = math.log(0.5 ** act_dim)
-    # one ensemble forward for the data actions and all 3 x n sampled actions, all at state s
+    # all at state s: in fp32 one ensemble forward for the data actions and all 3 x n sampled actions;
+    # with bf16 the sampled ones go through their own forward, so that Q(s, a_data) stays fp32
     x_data = torch.cat([s, a], -1)
     x_sampled = torch.cat([s_rep.repeat(3, 1), torch.cat([pi_a, pi2_a, rand_a])], -1)
     if bf16:

@@ -278,7 +278,7 @@ def fast_aca(seed=0):
 
 
 def fast_cql(seed=0, bf16=False):
-    """baselines/cql.py's loop body (it has no update function; the same code, step for step)."""
+    """baselines/cql.py's update, built as its main() builds it."""
     import cql
 
     torch.manual_seed(seed)

@@ -151,6 +151,33 @@ def squashed_log_prob(mu: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) 
     return gauss - (2.0 * (LOG_2 - u - F.softplus(-2.0 * u))).sum(-1)
 
 
+class SquashedGaussian:
+    """pi(.|s) for a batch of states: a = tanh(u), u ~ N(mu, exp(log_std)^2). Made by
+    `SquashedGaussianActor.dist(obs)`; keep one per state batch and parameter snapshot, so that
+    every sample and log-prob of an update shares one forward of the network."""
+
+    def __init__(self, mu: torch.Tensor, log_std: torch.Tensor):
+        self.mu, self.log_std = mu, log_std
+
+    def sample(self, noise: Optional[torch.Tensor] = None, with_u: bool = False):
+        """Reparameterised a = tanh(mu + sigma * eps) and log pi(a|s) (computed from the raw u);
+        `with_u` also returns u, so that another policy can score the same action exactly."""
+        if noise is None:
+            noise = torch.randn_like(self.mu)
+        u = self.mu + self.log_std.exp() * noise
+        a, logp = torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
+        return (a, logp, u) if with_u else (a, logp)
+
+    def log_prob_u(self, u: torch.Tensor) -> torch.Tensor:
+        """log pi(tanh(u)|s) from the pre-tanh u (no atanh: exact and differentiable in u)."""
+        return squashed_log_prob(self.mu, self.log_std, u)
+
+    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
+        """log pi(a|s) of *given* actions in [-1, 1] (dataset actions, or another policy's)."""
+        u = torch.atanh(actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6))
+        return squashed_log_prob(self.mu, self.log_std, u)
+
+
 class SquashedGaussianActor(nn.Module):
     """tanh-squashed Gaussian policy: trunk [obs, 256, 256] ReLU, heads for mean and log_std."""
 
@@ -168,26 +195,21 @@ class SquashedGaussianActor(nn.Module):
         h = self.trunk(obs)
         return self.mu(h), self.log_std(h).clamp(self.log_std_min, self.log_std_max)
 
+    def dist(self, obs: torch.Tensor) -> SquashedGaussian:
+        """pi(.|obs): one forward, any number of samples and log-probs."""
+        return SquashedGaussian(*self(obs))
+
     def sample(self, obs: torch.Tensor, noise: Optional[torch.Tensor] = None, with_u: bool = False):
-        """Reparameterised a = tanh(mu + sigma * eps) and log pi(a|s) (computed from the raw u);
-        `with_u` also returns u, so that another policy can score the same action exactly."""
-        mu, log_std = self(obs)
-        if noise is None:
-            noise = torch.randn_like(mu)
-        u = mu + log_std.exp() * noise
-        a, logp = torch.tanh(u), squashed_log_prob(mu, log_std, u)
-        return (a, logp, u) if with_u else (a, logp)
+        """`dist(obs).sample(...)`: a ~ pi(.|obs) reparameterised, and log pi(a|obs)."""
+        return self.dist(obs).sample(noise, with_u)
 
     def log_prob_u(self, obs: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """log pi(tanh(u)|s) from the pre-tanh u (no atanh: exact and differentiable in u)."""
-        mu, log_std = self(obs)
-        return squashed_log_prob(mu, log_std, u)
+        """`dist(obs).log_prob_u(u)`."""
+        return self.dist(obs).log_prob_u(u)
 
     def log_prob(self, obs: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
-        """log pi(a|s) of *given* actions in [-1, 1] (dataset actions, or another policy's)."""
-        mu, log_std = self(obs)
-        u = torch.atanh(actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6))
-        return squashed_log_prob(mu, log_std, u)
+        """`dist(obs).log_prob(actions)`."""
+        return self.dist(obs).log_prob(actions)
 
     @torch.no_grad()
     def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:

@@ -140,13 +140,11 @@ class Twin(nn.Module):
         return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
 
 
-def c_beta(actor0, obs: torch.Tensor, beta: float) -> torch.Tensor:
-    """Eq. 22, no grad: the full log-density at the raw pre-tanh vectors mu0 -/+ beta sigma0."""
+def c_beta(pi0, beta: float) -> torch.Tensor:
+    """Eq. 22, no grad: the full log-density of pi0(.|s) at the raw pre-tanh vectors mu0 -/+ beta sigma0."""
     with torch.no_grad():
-        mu, log_std = actor0(obs)
-        sd = log_std.exp()
-        return torch.minimum(C.squashed_log_prob(mu, log_std, mu - beta * sd),
-                             C.squashed_log_prob(mu, log_std, mu + beta * sd))
+        mu, sd = pi0.mu, pi0.log_std.exp()
+        return torch.minimum(pi0.log_prob_u(mu - beta * sd), pi0.log_prob_u(mu + beta * sd))
 
 
 def clip_beta(logp0: torch.Tensor, cb: torch.Tensor) -> torch.Tensor:
@@ -166,39 +164,42 @@ def reduce(q: torch.Tensor, rho: float) -> torch.Tensor:
 
 def update(net, opts, batch, k: float, beta: float, args, target_entropy: float) -> dict:
     """One online ACA update (Algorithm 3): temperature (11), critic (30)-(31), actor (29), Polyak.
-    --ablation bc-only trains R with the plain SAC critic (32)-(33) instead."""
+    --ablation bc-only trains R with the plain SAC critic (32)-(33) instead. pi(.|s), pi(.|s'),
+    pi0(.|s) and pi0(.|s') are each computed once and shared by the losses."""
     s, a, r, s2, d = batch
-    actor, actor0 = net.actor, net.actor0
+    pi_s = net.actor.dist(s)  # keeps its graph for the actor loss (the actor steps last)
+    with torch.no_grad():  # pi0 is frozen; pi(.|s') is only a target
+        pi_s2, pi0_s, pi0_s2 = net.actor.dist(s2), net.actor0.dist(s), net.actor0.dist(s2)
+        cb_s, cb_s2 = c_beta(pi0_s, beta), c_beta(pi0_s2, beta)
     # temperature (11)
     with torch.no_grad():
-        _, logp_t = actor.sample(s)
+        _, logp_t = pi_s.sample()
     alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()
     opts["alpha"].zero_grad(set_to_none=True)
     alpha_loss.backward()
     opts["alpha"].step()
     alpha = net.log_alpha.detach().exp()
-    cb_s = c_beta(actor0, s, beta)
     aca_critic = args.ablation != "bc-only"
     # critic (30)-(31): y = r + gamma (1-d) (min Rbar(s',a') + k CLIP(log pi0(a'|s')) - alpha log pi(a'|s'))
     with torch.no_grad():
-        a2, logp2, u2 = actor.sample(s2, with_u=True)
+        a2, logp2, u2 = pi_s2.sample(with_u=True)
         v2 = reduce(net.rf_target(torch.cat([s2, a2], -1)), args.rho) - alpha * logp2
         if aca_critic:
-            v2 = v2 + k * clip_beta(actor0.log_prob_u(s2, u2), c_beta(actor0, s2, beta))
+            v2 = v2 + k * clip_beta(pi0_s2.log_prob_u(u2), cb_s2)
         y = r + args.gamma * (1.0 - d) * v2
-        prior = k * clip_beta(actor0.log_prob(s, a), cb_s) if aca_critic else torch.zeros_like(r)
+        prior = k * clip_beta(pi0_s.log_prob(a), cb_s) if aca_critic else torch.zeros_like(r)
     q = net.rf(torch.cat([s, a], -1)) + prior  # Q^{k,beta}_i(s,a), Eq. 28
     q_loss = (q - y).pow(2).mean(1).sum()
     opts["rf"].zero_grad(set_to_none=True)
     q_loss.backward()
     opts["rf"].step()
     # actor (29): the gradient flows through log pi0(a|s) via a; R's weights detached
-    pa, logp, u = actor.sample(s, with_u=True)
-    q_pi = k * clip_beta(actor0.log_prob_u(s, u), cb_s) + reduce(net.rf(torch.cat([s, pa], -1), detach=True), args.rho)
+    pa, logp, u = pi_s.sample(with_u=True)
+    q_pi = k * clip_beta(pi0_s.log_prob_u(u), cb_s) + reduce(net.rf(torch.cat([s, pa], -1), detach=True), args.rho)
     actor_loss = (alpha * logp - q_pi).mean()
     opts["actor"].zero_grad(set_to_none=True)
     actor_loss.backward()
-    grad_norm = nn.utils.clip_grad_norm_(actor.parameters(), args.actor_grad_clip)
+    grad_norm = nn.utils.clip_grad_norm_(net.actor.parameters(), args.actor_grad_clip)
     opts["actor"].step()
     with torch.no_grad():
         torch._foreach_lerp_(list(net.rf_target.parameters()), list(net.rf.parameters()), args.tau)

@@ -121,30 +121,30 @@ class Twin(nn.Module):
         return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
 
 
-def alpha_loss_fn(net, s, target_entropy):
+def alpha_loss_fn(net, pi_s, target_entropy):
     """Temperature (11): -log_alpha * (log pi(a~|s) - H_bar), a~ ~ pi(s), H_bar = -|A|."""
     with torch.no_grad():
-        _, logp = net.actor.sample(s)
+        _, logp = pi_s.sample()
     return -(net.log_alpha * (logp + target_entropy)).mean()
 
 
-def critic_loss_fn(net, batch, alpha, gamma):
+def critic_loss_fn(net, batch, pi_s2, alpha, gamma):
     """Critics (9)-(10): y = r + gamma (1-d) (min_i Qbar_i(s',a') - alpha log pi(a'|s')), a' ~ pi(s')."""
     s, a, r, s2, d = batch
     with torch.no_grad():
-        a2, logp2 = net.actor.sample(s2)
+        a2, logp2 = pi_s2.sample()
         y = r + gamma * (1.0 - d) * (net.qf_target(torch.cat([s2, a2], -1)).min(0).values - alpha * logp2)
     q = net.qf(torch.cat([s, a], -1))
     return (q - y).pow(2).mean(1).sum(), q
 
 
-def z_loss_fn(net, batch, alpha, gamma, z_target):
+def z_loss_fn(net, batch, pi_s, pi_s2, alpha, gamma, z_target):
     """Baselines (13)-(15), semi-gradient: sum_i mean((log pi(a|s) + Z_i(s) - y_Z)^2),
     y_Z = r + gamma (1-d) (log pi(a'|s') + min_j Z_j(s') [- alpha log pi(a'|s') for the code's form])."""
     s, a, r, s2, d = batch
     with torch.no_grad():
-        logp_data = net.actor.log_prob(s, a)
-        _, logp2 = net.actor.sample(s2)
+        logp_data = pi_s.log_prob(a)
+        _, logp2 = pi_s2.sample()
         v2 = logp2 + net.zf(s2).min(0).values
         if z_target == "code":
             v2 = v2 - alpha * logp2
@@ -152,52 +152,62 @@ def z_loss_fn(net, batch, alpha, gamma, z_target):
     return (logp_data + net.zf(s) - y_z).pow(2).mean(1).sum()
 
 
-def actor_loss_fn(net, s, a, alpha, omega, lambda_form):
+def actor_loss_fn(net, pi_s, s, a, alpha, omega, lambda_form):
     """Actor (7)-(8): lambda mean(alpha log pi(b|s) - min_i Q_i(s,b)) - mean(log pi(a|s)), b ~ pi(s)
     reparameterised; Q's weights detached (no gradient into Q)."""
-    b, logp_b = net.actor.sample(s)
+    b, logp_b = pi_s.sample()
     q_b = net.qf(torch.cat([s, b], -1), detach=True).min(0).values
     if lambda_form == "code":
         lam = omega / q_b.abs().mean().detach()
     else:
         with torch.no_grad():
             lam = omega / net.qf(torch.cat([s, a], -1)).min(0).values.mean()
-    ml = net.actor.log_prob(s, a).mean()
+    ml = pi_s.log_prob(a).mean()
     return lam * (alpha * logp_b - q_b).mean() - ml, ml
 
 
 def update(net, opts, batch, args, target_entropy) -> dict:
-    """One SAC+ML iteration (Algorithm 1) in the order --update-order names; returns the losses."""
+    """One SAC+ML iteration (Algorithm 1) in the order --update-order names; returns the losses.
+    pi(.|s) and pi(.|s') are computed once per actor parameter snapshot and shared by every loss
+    (each loss still draws its own actions, as the authors' code does)."""
     def step_(loss, key):
         opts[key].zero_grad(set_to_none=True)
         loss.backward()
         opts[key].step()
 
-    s, a = batch[0], batch[1]
+    def dists():  # pi(.|s) keeps its graph for the actor loss; pi(.|s') is only ever a target
+        with torch.no_grad():
+            pi_s2 = net.actor.dist(s2)
+        return net.actor.dist(s), pi_s2
+
+    s, a, s2 = batch[0], batch[1], batch[3]
+    pi_s, pi_s2 = dists()
     if args.update_order == "joint":  # one parameter snapshot, one backward, one step each
         alpha = net.log_alpha.detach().exp()
-        a_loss = alpha_loss_fn(net, s, target_entropy)
-        q_loss, q = critic_loss_fn(net, batch, alpha, args.gamma)
-        z_loss = z_loss_fn(net, batch, alpha, args.gamma, args.z_target)
-        pi_loss, ml = actor_loss_fn(net, s, a, alpha, args.omega, args.lambda_form)
+        a_loss = alpha_loss_fn(net, pi_s, target_entropy)
+        q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
+        z_loss = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
+        pi_loss, ml = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)
         for o in opts.values():
             o.zero_grad(set_to_none=True)
         (a_loss + q_loss + z_loss + pi_loss).backward()
         for o in opts.values():
             o.step()
     else:
-        a_loss = alpha_loss_fn(net, s, target_entropy)
+        a_loss = alpha_loss_fn(net, pi_s, target_entropy)
         step_(a_loss, "alpha")
         alpha = net.log_alpha.detach().exp()
-        q_loss, q = critic_loss_fn(net, batch, alpha, args.gamma)
+        q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
         step_(q_loss, "qf")
         if args.update_order == "authors":
-            z_loss = z_loss_fn(net, batch, alpha, args.gamma, args.z_target)
+            z_loss = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
             step_(z_loss, "zf")
-        pi_loss, ml = actor_loss_fn(net, s, a, alpha, args.omega, args.lambda_form)
+        pi_loss, ml = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)
         step_(pi_loss, "actor")
-        if args.update_order == "paper":
-            z_loss = z_loss_fn(net, batch, alpha, args.gamma, args.z_target)
+        if args.update_order == "paper":  # Z sees the stepped actor
+            with torch.no_grad():
+                pi_s, pi_s2 = dists()
+            z_loss = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
             step_(z_loss, "zf")
     with torch.no_grad():  # Polyak on the Q targets
         torch._foreach_lerp_(list(net.qf_target.parameters()), list(net.qf.parameters()), args.tau)

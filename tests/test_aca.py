@@ -58,7 +58,7 @@ def test_c_beta_and_clip_beta_formulas():
     actor0 = C.SquashedGaussianActor(11, 3)
     s = torch.randn(32, 11)
     beta = 7.0
-    cb = aca_online.c_beta(actor0, s, beta)
+    cb = aca_online.c_beta(actor0.dist(s), beta)
     mu, log_std = actor0(s)
     sd = log_std.exp()
     # by hand from the raw pre-tanh values (tanh saturates at beta sigma; use the stable form)
@@ -98,7 +98,7 @@ def test_actor_gradient_flows_through_log_pi0():
     actor0 = C.SquashedGaussianActor(11, 3).requires_grad_(False)
     s = torch.randn(16, 11)
     _, _, u = actor.sample(s, with_u=True)
-    q = aca_online.clip_beta(actor0.log_prob_u(s, u), aca_online.c_beta(actor0, s, 7.0))
+    q = aca_online.clip_beta(actor0.log_prob_u(s, u), aca_online.c_beta(actor0.dist(s), 7.0))
     (-q.mean()).backward()
     g = torch.cat([p.grad.flatten() for p in actor.parameters() if p.grad is not None])
     assert g.abs().sum() > 0

@@ -109,6 +109,8 @@ class Args:
     """replace a run already in --run-dir"""
     device: str = "cpu"
     """torch device (cpu, cuda, ...)"""
+    bf16: bool = False
+    """run the twin critics' hidden layers in bf16 (output layers, losses and log-probs stay fp32; see benchmarks/RESULTS.md)"""
     threads: int = 1
     """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
     track: bool = False
@@ -119,10 +121,10 @@ class Twin(nn.Module):
     """Twin MLPs [obs+act, 256, 256, 1] as one batched ensemble (the R_i); `detach=True` uses
     detached weights (the actor's view of the critic)."""
 
-    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2, bf16: bool = False):
         super().__init__()
         dims = [in_dim, hidden, hidden, 1]
-        self.n, self.hidden = n, hidden
+        self.n, self.hidden, self.bf16 = n, hidden, bf16
         self.w = nn.ParameterList()
         self.b = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:]):
@@ -131,13 +133,16 @@ class Twin(nn.Module):
             self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
     def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
-        """x: (B, in) -> (n, B)."""
+        """x: (B, in) -> (n, B). With `bf16` the two hidden layers run in bf16 (gradients reach the
+        fp32 weights); the output layer is always fp32."""
         w = [p.detach() for p in self.w] if detach else list(self.w)
         b = [p.detach() for p in self.b] if detach else list(self.b)
-        w0 = w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)
-        h = torch.relu((x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + b[0])
+        if self.bf16:
+            x, w[:2], b[:2] = x.bfloat16(), [p.bfloat16() for p in w[:2]], [p.bfloat16() for p in b[:2]]
+        # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous
+        h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
         h = torch.relu(torch.baddbmm(b[1], h, w[1]))
-        return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
+        return torch.baddbmm(b[2], h.float(), w[2]).squeeze(-1)
 
 
 def c_beta(pi0, beta: float) -> torch.Tensor:
@@ -246,7 +251,7 @@ def main():
 
     actor = C.actor_from_state(blob["actor_config"], blob["actor"], device)
     actor0 = C.actor_from_state(blob["actor_config"], blob["actor0"], device).requires_grad_(False)  # theta_0
-    rf = Twin(obs_dim + act_dim).to(device)
+    rf = Twin(obs_dim + act_dim, bf16=args.bf16).to(device)
     if args.ablation == "none":
         rf.load_state_dict(blob["rf"])  # R_i(s,a) == Z_i(s) (Algorithm 2)
     else:

@@ -38,7 +38,7 @@ import torch.nn.functional as F  # noqa: E402
 
 @dataclass
 class Args:
-    which: Literal["all", "sac_ml", "sac_ml_joint", "aca_online", "cql", "cql_bf16"] = "all"
+    which: Literal["all", "sac_ml", "sac_ml_joint", "sac_ml_bf16", "aca_online", "aca_online_bf16", "cql", "cql_bf16"] = "all"
     """which update to time"""
     updates: int = 200
     """timed updates per implementation"""
@@ -246,13 +246,13 @@ def plain_cql_update(ref, batch, n=10, gamma=0.99, tau=0.005, w=10.0, thr=10.0, 
 
 
 # ---- the real updates, built as the scripts build them ----------------------------------------
-def fast_sac_ml(seed=0, order="authors"):
+def fast_sac_ml(seed=0, order="authors", bf16=False):
     import sac_ml
 
     torch.manual_seed(seed)
     actor = C.SquashedGaussianActor(OBS, ACT)
-    qf = sac_ml.Twin(OBS + ACT)
-    net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=sac_ml.Twin(OBS),
+    qf = sac_ml.Twin(OBS + ACT, bf16=bf16)
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=sac_ml.Twin(OBS, bf16=bf16),
                           log_alpha=torch.zeros(1, requires_grad=True))
     opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
                 qf=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
@@ -262,12 +262,12 @@ def fast_sac_ml(seed=0, order="authors"):
     return net, (lambda batch: sac_ml.update(net, opts, batch, args, -float(ACT)))
 
 
-def fast_aca(seed=0):
+def fast_aca(seed=0, bf16=False):
     import aca_online
 
     torch.manual_seed(seed)
     actor = C.SquashedGaussianActor(OBS, ACT)
-    rf = aca_online.Twin(OBS + ACT)
+    rf = aca_online.Twin(OBS + ACT, bf16=bf16)
     net = SimpleNamespace(actor=actor, actor0=copy.deepcopy(actor).requires_grad_(False), rf=rf,
                           rf_target=copy.deepcopy(rf).requires_grad_(False), log_alpha=torch.zeros(1, requires_grad=True))
     opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
@@ -310,7 +310,10 @@ CASES = {
     # --update-order joint: every loss on one parameter snapshot, one backward (a different algorithm
     # in detail, not validated on learning runs yet); timed against the same plain reference
     "sac_ml_joint": (lambda seed=0: fast_sac_ml(seed, "joint"), make_plain_sac_ml, plain_sac_ml_update),
+    # --bf16: the twins' hidden layers in bf16 (output layers, losses and log-probs fp32)
+    "sac_ml_bf16": (lambda seed=0: fast_sac_ml(seed, bf16=True), make_plain_sac_ml, plain_sac_ml_update),
     "aca_online": (fast_aca, make_plain_aca, plain_aca_update),
+    "aca_online_bf16": (lambda seed=0: fast_aca(seed, bf16=True), make_plain_aca, plain_aca_update),
     "cql": (fast_cql, make_plain_cql, plain_cql_update),
     # --bf16: the penalty's sampled actions through bf16 hidden layers (the fastest CQL option)
     "cql_bf16": (lambda seed=0: fast_cql(seed, bf16=True), make_plain_cql, plain_cql_update),
@@ -406,11 +409,11 @@ def main():
         print(json.dumps(res))
         return
     print(f"machine: {res['machine']}, matmul peak {peak:.0f} GFLOP/s (fp32, measured now)")
-    print(f"{'update':<12}{'ours upd/s':>12}{'ms':>8}{'plain upd/s':>13}{'ms':>8}{'speedup':>9}{'GFLOP':>8}{'% peak':>8}")
+    print(f"{'update':<16}{'ours upd/s':>12}{'ms':>8}{'plain upd/s':>13}{'ms':>8}{'speedup':>9}{'GFLOP':>8}{'% peak':>8}")
     for name in CASES:
         if name in res:
             r = res[name]
-            print(f"{name:<12}{r['updates_per_s']:>12.1f}{r['ms_per_update']:>8.2f}{r['plain_updates_per_s']:>13.1f}"
+            print(f"{name:<16}{r['updates_per_s']:>12.1f}{r['ms_per_update']:>8.2f}{r['plain_updates_per_s']:>13.1f}"
                   f"{r['plain_ms_per_update']:>8.2f}{r['speedup']:>8.2f}x{r['gflop_per_update']:>8.2f}"
                   f"{100 * r['fraction_of_matmul_peak']:>7.0f}%")
     if "online_loop_env_steps_per_s" in res:

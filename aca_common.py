@@ -870,12 +870,18 @@ class ReplayBuffer:
 # ----------------------------------------------------------------------------------------------
 # Evaluation: all episodes as one batch (one policy forward per step for every live env)
 # ----------------------------------------------------------------------------------------------
+_EVAL_ENVS: dict = {}  # env_id -> environments reused by evaluate()
+
+
 def evaluate(actor, env_id: str, episodes: int = 10, seed: int = 0, device="cpu",
              random_actions: bool = False, deterministic: bool = True):
     """Returns (returns, lengths) of `episodes` episodes run side by side with the deterministic
-    action tanh(mu) (or `deterministic=False` to sample)."""
+    action tanh(mu) (or `deterministic=False` to sample). The environments are made once per
+    process and reused (each episode starts from reset(seed=seed + i), so reuse changes nothing)."""
     gym = gym_module()
-    envs = [gym.make(env_id) for _ in range(episodes)]
+    pool = _EVAL_ENVS.setdefault(env_id, [])
+    pool.extend(gym.make(env_id) for _ in range(episodes - len(pool)))
+    envs = pool[:episodes]
     obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]).astype(np.float32)
     alive = np.ones(episodes, dtype=bool)
     rets = np.zeros(episodes)
@@ -898,8 +904,6 @@ def evaluate(actor, env_id: str, episodes: int = 10, seed: int = 0, device="cpu"
             obs[i] = o
             if term or trunc:
                 alive[i] = False
-    for e in envs:
-        e.close()
     if actor is not None and was_training:
         actor.train()
     return rets, lens

@@ -12,6 +12,7 @@ from conftest import C, assert_user_error, run_script
 
 import align
 import aca_online
+import sac_ml
 
 
 def test_squashed_log_prob_matches_torch_distributions():
@@ -103,6 +104,27 @@ def test_actor_gradient_flows_through_log_pi0():
     g = torch.cat([p.grad.flatten() for p in actor.parameters() if p.grad is not None])
     assert g.abs().sum() > 0
     assert all(p.grad is None for p in actor0.parameters())
+
+
+@pytest.mark.parametrize("Twin,in_dim", [(sac_ml.Twin, 14), (sac_ml.Twin, 11), (aca_online.Twin, 14)])
+def test_bf16_twin_close_to_fp32(Twin, in_dim):
+    """--bf16: the hidden layers in bf16, the output layer fp32; values and gradients stay within
+    bf16 rounding of fp32's and the gradients land on the fp32 weights."""
+    torch.manual_seed(0)
+    fp32, bf16 = Twin(in_dim), Twin(in_dim, bf16=True)
+    bf16.load_state_dict(fp32.state_dict())
+    x = torch.randn(256, in_dim)
+    out = {}
+    for net in (fp32, bf16):
+        y = net(x)
+        assert y.dtype == torch.float32 and y.shape == (2, 256)
+        (y.pow(2).mean() + net(x, detach=True).mean()).backward()  # detach: no gradient from that term
+        out[net.bf16] = y.detach(), torch.cat([p.grad.flatten() for p in net.parameters()])
+        assert all(p.dtype == torch.float32 and p.grad.dtype == torch.float32 for p in net.parameters())
+    (y32, g32), (y16, g16) = out[False], out[True]
+    assert not torch.equal(y16, y32)  # bf16 was used...
+    torch.testing.assert_close(y16, y32, atol=0.02, rtol=0.02)  # ...within its rounding
+    assert torch.nn.functional.cosine_similarity(g16, g32, 0) > 0.99 and abs(g16.norm() / g32.norm() - 1) < 0.02
 
 
 def test_chain_sac_ml_align_online(tiny_data, tmp_path):

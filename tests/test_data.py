@@ -164,10 +164,14 @@ def test_make_dataset_refuses_to_overwrite(tiny_data, tiny_agent):
 
 def test_evaluate_batched_is_deterministic():
     actor = C.SquashedGaussianActor(11, 3)
-    r1, l1 = C.evaluate(actor, "Hopper-v4", 3, seed=5)
-    r2, l2 = C.evaluate(actor, "Hopper-v4", 3, seed=5)
+    C._EVAL_ENVS.clear()
+    r1, l1 = C.evaluate(actor, "Hopper-v4", 3, seed=5)  # freshly made environments
+    r2, l2 = C.evaluate(actor, "Hopper-v4", 3, seed=5)  # the same ones, reused
     np.testing.assert_array_equal(r1, r2)
     assert len(r1) == 3 and (l1 > 0).all()
+    r3, _ = C.evaluate(actor, "Hopper-v4", 2, seed=5)  # fewer episodes: a prefix of the pool
+    np.testing.assert_array_equal(r3, r1[:2])
+    assert not np.array_equal(C.evaluate(actor, "Hopper-v4", 3, seed=6)[0], r1)
 
 
 def test_levels_json_pins_medium(tiny_agent, tmp_path):

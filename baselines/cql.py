@@ -97,6 +97,27 @@ class Args:
     """log to Weights & Biases (needs wandb)"""
 
 
+class Bf16HiddenOutputLayer(torch.autograd.Function):
+    """The fp32 output layer y = b + h w on bf16 hidden activations h (n, B, hidden), as
+    baddbmm(b, h.float(), w), with a hand-written backward: autograd's would form dL/dh as a
+    rank-1 (K = 1) fp32 bmm and then cast it to bf16, the slowest two ops of a --bf16 update
+    (profiled). Here dL/dh = dL/dy * w^T is one broadcast multiply written in bf16, as the cast
+    would leave it; dL/dw = h^T dL/dy and dL/db stay fp32."""
+
+    @staticmethod
+    def forward(ctx, h, w, b):
+        hf = h.float()
+        ctx.save_for_backward(hf, w)
+        return torch.baddbmm(b, hf, w)
+
+    @staticmethod
+    def backward(ctx, g):
+        hf, w = ctx.saved_tensors
+        grad_h = g.to(torch.bfloat16) * w.transpose(1, 2).to(torch.bfloat16)
+        grad_w = torch.bmm(g.transpose(1, 2), hf).transpose(1, 2)  # (g^T h)^T: no transposed copy of h
+        return grad_h, grad_w, g.sum(1, keepdim=True)
+
+
 class Twin(nn.Module):
     """Twin Q networks [obs+act, 256, 256, 1] as one batched ensemble (same layout as sac_ml.py's,
     so CQL->SAC loads them); `detach=True` uses detached weights (the actor's view)."""
@@ -124,19 +145,26 @@ class Twin(nn.Module):
         # backward's weight-gradient matmuls need to run without transposed copies
         h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
         h = torch.relu(torch.baddbmm(b[1], h, w[1]))
+        if hidden_dtype == torch.bfloat16:
+            return Bf16HiddenOutputLayer.apply(h, w[2], b[2]).squeeze(-1)
         return torch.baddbmm(b[2], h.to(w[2].dtype), w[2]).squeeze(-1)
 
 
-def cql_penalty(qf, actor, s, a, s2, n_samples: int, act_dim: int, bf16: bool = False):
+def cql_penalty(qf, pi_s, pi_s2, s, a, n_samples: int, act_dim: int, bf16: bool = False):
     """The CQL(H) penalty before weighting: sum_i mean_b [logsumexp_30 (Q_i(s, a~) - log q(a~)) - Q_i(s, a)].
     Returns (penalty, q_data) with q_data = Q_i(s, a) of shape (n, B). `bf16`: the 30 sampled actions
     per state (97% of the rows) go through the Q nets' hidden layers in bf16; Q(s, a_data), which the
-    TD loss also uses, stays fp32."""
+    TD loss also uses, stays fp32. pi_s, pi_s2: the policy at s and s' (`actor.dist`), each
+    repeated n_samples times rather than recomputed for repeated states."""
     B = s.shape[0]
+
+    def repeat(pi):  # pi(.|s) for each state repeated n_samples times, without another forward
+        return C.SquashedGaussian(pi.mu.repeat_interleave(n_samples, 0), pi.log_std.repeat_interleave(n_samples, 0))
+
     with torch.no_grad():  # sampled actions and their log-probs carry no gradient (d3rlpy)
         s_rep = s.repeat_interleave(n_samples, 0)
-        pi_a, pi_logp = actor.sample(s_rep)
-        pi2_a, pi2_logp = actor.sample(s2.repeat_interleave(n_samples, 0))
+        pi_a, pi_logp = repeat(pi_s).sample()
+        pi2_a, pi2_logp = repeat(pi_s2).sample()
         rand_a = torch.rand(B * n_samples, act_dim, device=s.device) * 2 - 1
         rand_logp = math.log(0.5 ** act_dim)
     # all at state s: in fp32 one ensemble forward for the data actions and all 3 x n sampled actions;
@@ -164,19 +192,22 @@ def update(net, opts, batch, args) -> dict:
         opts[key].step()
 
     s, a, r, s2, d = batch
-    actor, qf = net.actor, net.qf
+    qf = net.qf
     act_dim = a.shape[-1]
+    pi_s = net.actor.dist(s)  # one forward per state batch, shared by every loss (the actor steps last)
+    with torch.no_grad():
+        pi_s2 = net.actor.dist(s2)
     # SAC temperature (11), target entropy -|A|
     with torch.no_grad():
-        _, logp_t = actor.sample(s)
+        _, logp_t = pi_s.sample()
     temp_loss = -(net.log_temp * (logp_t - act_dim)).mean()
     step_(temp_loss, "temp")
     temp = net.log_temp.detach().exp()
     # critic: TD to the deterministic next action, no entropy term, plus the CQL penalty
     with torch.no_grad():
-        a2 = torch.tanh(actor(s2)[0])
+        a2 = torch.tanh(pi_s2.mu)
         y = r + args.gamma * (1.0 - d) * net.qf_target(torch.cat([s2, a2], -1)).min(0).values
-    penalty, q_data = cql_penalty(qf, actor, s, a, s2, args.n_action_samples, act_dim, args.bf16)
+    penalty, q_data = cql_penalty(qf, pi_s, pi_s2, s, a, args.n_action_samples, act_dim, args.bf16)
     td = (q_data - y).pow(2).mean(1).sum()
     # Lagrange multiplier, before the critic step as in d3rlpy: maximise alpha' (w penalty - threshold).
     # d3rlpy recomputes the penalty with fresh samples at the same Q; we reuse this one (detached).
@@ -188,7 +219,7 @@ def update(net, opts, batch, args) -> dict:
     q_loss = td + cql_alpha * (args.conservative_weight * penalty - args.alpha_threshold)
     step_(q_loss, "qf")
     # actor: SAC's, Q weights detached
-    pa, logp = actor.sample(s)
+    pa, logp = pi_s.sample()
     actor_loss = (temp * logp - qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
     step_(actor_loss, "actor")
     with torch.no_grad():

@@ -23,7 +23,7 @@ def test_cql_penalty_against_direct_formula():
     s, s2 = torch.randn(B, od), torch.randn(B, od)
     a = torch.rand(B, ad) * 2 - 1
     torch.manual_seed(1)
-    pen, q_data = cql.cql_penalty(qf, actor, s, a, s2, n, ad)
+    pen, q_data = cql.cql_penalty(qf, actor.dist(s), actor.dist(s2), s, a, n, ad)
     # the same samples, drawn in the same order, scored one state and one action at a time
     torch.manual_seed(1)
     with torch.no_grad():
@@ -58,7 +58,7 @@ def test_cql_bf16_penalty_close_to_fp32():
     for bf16 in (False, True):
         torch.manual_seed(1)
         qf.zero_grad()
-        pen, q_data = cql.cql_penalty(qf, actor, s, a, s2, n, ad, bf16=bf16)
+        pen, q_data = cql.cql_penalty(qf, actor.dist(s), actor.dist(s2), s, a, n, ad, bf16=bf16)
         pen.backward()
         out[bf16] = pen.detach(), q_data.detach(), [p.grad.clone() for p in qf.parameters()]
         assert all(p.grad.dtype == torch.float32 for p in qf.parameters())
@@ -68,6 +68,28 @@ def test_cql_bf16_penalty_close_to_fp32():
     g16, g32 = (torch.cat([g.flatten() for g in out[k][2]]) for k in (True, False))
     assert torch.nn.functional.cosine_similarity(g16, g32, 0) > 0.99
     assert abs(g16.norm() / g32.norm() - 1) < 0.02
+
+
+def test_bf16_output_layer_backward_matches_autograd():
+    """cql.py's hand-written backward of the fp32 output layer on bf16 activations gives autograd's
+    gradients: dL/dw and dL/db in fp32 (the same sums), dL/dh within bf16 rounding (of g, w, g w)."""
+    torch.manual_seed(0)
+    h = torch.relu(torch.randn(2, 300, 256)).bfloat16().requires_grad_()
+    w, b = torch.randn(2, 256, 1, requires_grad=True), torch.randn(2, 1, 1, requires_grad=True)
+    g = torch.randn(2, 300, 1)
+    grads = []
+    for fn in (cql.Bf16HiddenOutputLayer.apply, lambda h, w, b: torch.baddbmm(b, h.float(), w)):
+        y = fn(h, w, b)
+        y.backward(g)
+        grads.append((y.detach(), *(t.grad.clone() for t in (h, w, b))))
+        for t in (h, w, b):
+            t.grad = None
+    (y1, gh1, gw1, gb1), (y2, gh2, gw2, gb2) = grads
+    assert y1.dtype == torch.float32 and gh1.dtype == torch.bfloat16
+    torch.testing.assert_close(y1, y2)
+    torch.testing.assert_close(gw1, gw2, rtol=1e-5, atol=1e-4)
+    torch.testing.assert_close(gb1, gb2)
+    torch.testing.assert_close(gh1.float(), gh2.float(), rtol=1 / 64, atol=1e-3)  # g, w and g*w each rounded once
 
 
 def test_density_ratio_loss_and_priorities():

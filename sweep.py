@@ -76,6 +76,8 @@ class Args:
     """--threads passed to every phase"""
     cql_bf16: bool = False
     """pass --bf16 to baselines/cql.py (its fastest option; see benchmarks/RESULTS.md)"""
+    bf16: bool = False
+    """pass --bf16 to every phase that has it: sac_ml.py, baselines/cql.py, aca_online.py"""
     dry_run: bool = False
     """print the commands and exit"""
     extra: tuple[str, ...] = field(default_factory=tuple)
@@ -123,7 +125,7 @@ def build_jobs(args: Args) -> list:
                         jobs.append((f"{env}-{level}-awac-{seed}", steps))
                         continue
                     script = "sac_ml.py" if off == "sac_ml" else "baselines/cql.py"
-                    fast = ["--bf16"] if off == "cql" and args.cql_bf16 else []
+                    fast = ["--bf16"] if args.bf16 or (off == "cql" and args.cql_bf16) else []
                     steps.append((py + [script, *data, *s, "--total-steps", str(args.offline_steps),
                                         "--run-dir", str(od), *common, *fast], od / "summary.json", od, "offline.pt"))
                     ckpt = od / "offline.pt"
@@ -139,7 +141,8 @@ def build_jobs(args: Args) -> list:
                         rd = base / f"{off}_{tag}__{seed}"
                         if tag.startswith("aca"):
                             abl = {"aca": "none", "aca_bc_only": "bc-only", "aca_r_init_by_q": "r-init-by-q"}[tag]
-                            cmd = py + ["aca_online.py", "--ckpt", str(od / "aligned.pt"), "--ablation", abl]
+                            cmd = py + ["aca_online.py", "--ckpt", str(od / "aligned.pt"), "--ablation", abl,
+                                        *(["--bf16"] if args.bf16 else [])]
                         elif tag == "sac":
                             cmd = py + ["baselines/sac.py", "--ckpt", str(ckpt)]
                         else:

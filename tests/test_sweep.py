@@ -75,3 +75,12 @@ def test_sweep_cql_bf16_reaches_cql_only(tmp_path):
     lines = [ln for ln in p.stdout.splitlines() if ".py" in ln]
     assert [("--bf16" in ln) for ln in lines] == [("baselines/cql.py" in ln) for ln in lines]
     assert any("baselines/cql.py" in ln for ln in lines)
+
+
+def test_sweep_bf16_reaches_every_phase_that_has_it(tmp_path):
+    p = run_script("sweep.py", "--methods", "SAC-ACA", "SAC-SAC", "CQL-SAC", "--bf16", "--root", tmp_path, "--dry-run")
+    assert p.returncode == 0, p.stderr[-2000:]
+    lines = [ln for ln in p.stdout.splitlines() if ".py" in ln]
+    has = ("sac_ml.py", "baselines/cql.py", "aca_online.py")
+    assert [("--bf16" in ln) for ln in lines] == [any(h in ln for h in has) for ln in lines]
+    assert all(any(h in ln for ln in lines) for h in has) and any("baselines/sac.py" in ln for ln in lines)

@@ -12,7 +12,8 @@ through each Q net separately and the penalty computed again for the Lagrange st
 CORL do) are timed on identical batches and seeds. Reported: updates/s, ms/update, the ratio to
 the reference, matmul FLOPs per update (torch's FlopCounterMode) and the fraction of this
 machine's matmul peak measured in the same run. Also: environment steps/s of a whole online ACA
-loop (env step, action, buffer, update) and the cost of one evaluation (10 episodes, batched).
+loop (env step, action, buffer, update), the cost of one evaluation (10 episodes, batched), of one
+minibatch draw, and from these the paper's protocol for one dataset and seed (fp32 and --bf16).
 """
 
 from __future__ import annotations
@@ -359,9 +360,9 @@ def flops_per_update(fn, b) -> float:
     return fc.get_total_flops()
 
 
-def online_loop_rate(steps: int) -> float:
+def online_loop_rate(steps: int, bf16: bool = False) -> float:
     """Environment steps/s of a whole online ACA loop: act, env step, buffer add, one update."""
-    net, fast = fast_aca(0)
+    net, fast = fast_aca(0, bf16)
     env = C.make_env("Hopper-v4")
     rb = C.ReplayBuffer(OBS, ACT, 100_000, "cpu")
     for b in batches(2):
@@ -403,8 +404,14 @@ def main():
                          fraction_of_matmul_peak=flops / tf / 1e9 / peak)
     if args.online_steps:
         res["online_loop_env_steps_per_s"] = online_loop_rate(args.online_steps)
+        res["online_loop_bf16_env_steps_per_s"] = online_loop_rate(args.online_steps, bf16=True)
     if args.eval_cost:
         res["evaluation_10_episodes_s"], res["evaluation_env_steps"] = eval_cost()
+    res["sample_ms"] = sample_cost()
+    if args.online_steps and args.eval_cost and "sac_ml" in res and "sac_ml_bf16" in res:
+        for key, off, on in (("fp32", "sac_ml", "online_loop_env_steps_per_s"),
+                             ("bf16", "sac_ml_bf16", "online_loop_bf16_env_steps_per_s")):
+            res[f"protocol_estimate_{key}_s"] = protocol_estimate(res, off, on)
     if args.json:
         print(json.dumps(res))
         return
@@ -418,9 +425,46 @@ def main():
                   f"{100 * r['fraction_of_matmul_peak']:>7.0f}%")
     if "online_loop_env_steps_per_s" in res:
         print(f"online ACA loop: {res['online_loop_env_steps_per_s']:.1f} env steps/s (one update each)")
+    if "online_loop_bf16_env_steps_per_s" in res:
+        print(f"online ACA loop --bf16: {res['online_loop_bf16_env_steps_per_s']:.1f} env steps/s")
     if "evaluation_10_episodes_s" in res:
         print(f"one evaluation (10 episodes, batched): {res['evaluation_10_episodes_s']:.2f} s "
               f"for {res['evaluation_env_steps']} env steps")
+    print(f"one offline minibatch of {B} from 1M transitions: {res['sample_ms']:.2f} ms")
+    for key in ("fp32", "bf16"):
+        if f"protocol_estimate_{key}_s" in res:
+            print(f"paper protocol estimate ({key}): {res[f'protocol_estimate_{key}_s'] / 3600:.2f} h "
+                  f"(500k SAC+ML updates + sampling, 600 evaluations, 100k online steps; alignment not included)")
+
+
+PROTOCOL = dict(offline_updates=500_000, online_steps=100_000, eval_every=1000)
+
+
+def protocol_estimate(res: dict, offline_case: str, online_key: str) -> float:
+    """Seconds for the paper's protocol for one dataset and seed from this run's rates: 500k SAC+ML
+    updates (each with its minibatch draw), an evaluation every 1000 steps of both phases, 100k steps
+    of the whole online loop. The evaluation cost is the 10-episode one timed above (long episodes)."""
+    p = PROTOCOL
+    evals = (p["offline_updates"] + p["online_steps"]) // p["eval_every"]
+    offline = p["offline_updates"] * (res[offline_case]["ms_per_update"] + res["sample_ms"]) / 1000
+    return offline + evals * res["evaluation_10_episodes_s"] + p["online_steps"] / res[online_key]
+
+
+def sample_cost(n: int = 300) -> float:
+    """ms per minibatch draw from a replay buffer holding 1M transitions (what sac_ml.py draws from)."""
+    rb = C.ReplayBuffer(OBS, ACT, 1_000_000, "cpu")
+    g = np.random.default_rng(0)
+    for _ in range(10):
+        k = 100_000
+        rb.add_batch(g.standard_normal((k, OBS), np.float32), g.uniform(-1, 1, (k, ACT)).astype(np.float32),
+                     g.standard_normal(k).astype(np.float32), g.standard_normal((k, OBS), np.float32),
+                     np.zeros(k, np.float32))
+    for _ in range(20):
+        rb.sample(B)
+    t = time.perf_counter()
+    for _ in range(n):
+        rb.sample(B)
+    return 1000 * (time.perf_counter() - t) / n
 
 
 def eval_cost():

@@ -44,3 +44,17 @@ def test_fast_update_equals_plain_reference(name):
         _twin_vs_pair(net.rf, (ref.r1, ref.r2))
         _twin_vs_pair(net.rf_target, (ref.r1t, ref.r2t))
     assert fast_losses[0] != fast_losses[-1]  # the parameters did move
+
+
+def test_benchmark_json_has_protocol_estimate():
+    """benchmarks/throughput.py runs end to end at a tiny size and reports the protocol estimate."""
+    import json
+    import subprocess
+
+    p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "throughput.py"), "--which", "sac_ml", "--updates", "3",
+                        "--warmup", "1", "--repeats", "1", "--online-steps", "5", "--json"],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert p.returncode == 0, p.stderr[-2000:]
+    res = json.loads(p.stdout.strip().splitlines()[-1])
+    assert res["sac_ml"]["speedup"] > 0 and res["sample_ms"] > 0 and res["evaluation_10_episodes_s"] > 0
+    assert "protocol_estimate_fp32_s" not in res  # needs sac_ml_bf16 too: only with --which all

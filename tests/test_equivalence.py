@@ -58,3 +58,21 @@ def test_benchmark_json_has_protocol_estimate():
     res = json.loads(p.stdout.strip().splitlines()[-1])
     assert res["sac_ml"]["speedup"] > 0 and res["sample_ms"] > 0 and res["evaluation_10_episodes_s"] > 0
     assert "protocol_estimate_fp32_s" not in res  # needs sac_ml_bf16 too: only with --which all
+
+
+def test_sac_ml_update_orders():
+    """--update-order: every order sees the same snapshot for the temperature loss; `joint` computes
+    Z's loss on the snapshot the authors' order also uses (Z reads neither alpha nor Q with the
+    paper's target), `paper` computes it after the actor's step, so it differs."""
+    b = tp.batches(1, seed=5)[0]
+    out = {}
+    for order in ("authors", "paper", "joint"):
+        net, fast = tp.fast_sac_ml(0, order)
+        torch.manual_seed(11)
+        out[order] = {k: v.item() for k, v in fast(b).items() if k.endswith("loss")}
+        assert all(torch.isfinite(torch.tensor(v)) for v in out[order].values())
+    a, p, j = out["authors"], out["paper"], out["joint"]
+    assert a["alpha_loss"] == p["alpha_loss"] == j["alpha_loss"]
+    assert a["qf_loss"] == pytest.approx(p["qf_loss"], rel=1e-6)  # both after the temperature step
+    assert j["z_loss"] == pytest.approx(a["z_loss"], rel=1e-6)
+    assert p["z_loss"] != pytest.approx(a["z_loss"], rel=1e-6)

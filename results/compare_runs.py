@@ -1,6 +1,6 @@
 """Compare fp32 and --bf16 runs of the same seeds (results/*-bf16-check): a Markdown table per seed of
 the final score, the mean of the last 10 evaluations and the mean of all, then the mean and spread
-over seeds, from each run's evals.csv.
+over seeds, then the mean over seeds of each window of 10 evaluations, from each run's evals.csv.
 
     python results/compare_runs.py results/sac-ml-bf16-check/runs/hopper-medium sac_ml offline
     python results/compare_runs.py results/aca-online-bf16-check/runs/hopper-medium aca online
@@ -40,6 +40,17 @@ def main(root: str, prefix: str, phase: str) -> None:
             v = [r[j] for r in per[kind]]
             cells.append(f"{st.mean(v):.1f} ± {st.stdev(v):.1f}" if len(v) > 1 else "-")
     print("| " + " | ".join(cells) + " |")
+    # the curve in windows of 10 evaluations (after the one at step 0), mean over seeds
+    curves = {k: [scores(root / f"{prefix}_{k}__{sd}", phase) for sd in seeds
+                  if (root / f"{prefix}_{k}__{sd}" / "summary.json").is_file()] for k in ("fp32", "bf16")}
+    n = min(len(c) for cs in curves.values() for c in cs)
+    wins = [(a, min(a + 10, n)) for a in range(1, n, 10)]
+    print()
+    print("| evaluations | " + " | ".join(f"{a}-{b - 1}" for a, b in wins) + " |")
+    print("|---|" + "---|" * len(wins))
+    for k, cs in curves.items():
+        print(f"| {k} (mean of {len(cs)} seeds) | " +
+              " | ".join(f"{st.mean(st.mean(c[a:b]) for c in cs):.1f}" for a, b in wins) + " |")
 
 
 if __name__ == "__main__":

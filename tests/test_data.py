@@ -170,7 +170,7 @@ def test_evaluate_batched_is_deterministic():
     np.testing.assert_array_equal(r1, r2)
     assert len(r1) == 3 and (l1 > 0).all()
     r3, _ = C.evaluate(actor, "Hopper-v4", 2, seed=5)  # fewer episodes: a prefix of the pool
-    np.testing.assert_array_equal(r3, r1[:2])
+    np.testing.assert_allclose(r3, r1[:2], rtol=1e-6)  # a batch of 2 rounds the forward differently
     assert not np.array_equal(C.evaluate(actor, "Hopper-v4", 3, seed=6)[0], r1)
 
 

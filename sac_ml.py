@@ -98,9 +98,9 @@ class Args:
 
 
 class Twin(nn.Module):
-    """Twin MLPs [in, 256, 256, 1] as one batched ensemble (Q: in = obs+act; Z: in = obs): the first
-    layer is one wide matmul shared by both members, the others batched matmuls. nn.Linear's default
-    init per member. `detach=True` uses detached weights (the actor's view of the critic)."""
+    """Twin MLPs [in, 256, 256, 1] as one batched ensemble (Q: in = obs+act; Z: in = obs): each layer
+    is one batched matmul over both members. nn.Linear's default init per member. `detach=True` uses
+    detached weights (the actor's view of the critic)."""
 
     def __init__(self, in_dim: int, hidden: int = 256, n: int = 2, bf16: bool = False):
         super().__init__()

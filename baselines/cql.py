@@ -113,9 +113,10 @@ class Bf16HiddenOutputLayer(torch.autograd.Function):
     @staticmethod
     def backward(ctx, g):
         hf, w = ctx.saved_tensors
-        grad_h = g.to(torch.bfloat16) * w.transpose(1, 2).to(torch.bfloat16)
-        grad_w = torch.bmm(g.transpose(1, 2), hf).transpose(1, 2)  # (g^T h)^T: no transposed copy of h
-        return grad_h, grad_w, g.sum(1, keepdim=True)
+        need_h, need_w, need_b = ctx.needs_input_grad
+        grad_h = g.to(torch.bfloat16) * w.transpose(1, 2).to(torch.bfloat16) if need_h else None
+        grad_w = torch.bmm(g.transpose(1, 2), hf).transpose(1, 2) if need_w else None  # no transposed copy of h
+        return grad_h, grad_w, g.sum(1, keepdim=True) if need_b else None
 
 
 class Twin(nn.Module):

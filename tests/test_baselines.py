@@ -187,3 +187,11 @@ def test_awac_offline_then_online(tiny_data, tmp_path):
     C.load_checkpoint(run / "online.pt", phases=("online",), algos=("awac",))
     # its policy is not a squashed Gaussian: align.py says so
     assert_user_error(run_script("align.py", "--ckpt", run / "offline.pt"), "sac_ml")
+
+
+def test_bf16_output_layer_with_detached_weights():
+    """The actor's view (detached weights): the hand-written backward gives h its gradient only."""
+    h = torch.relu(torch.randn(2, 8, 16)).bfloat16().requires_grad_()
+    w, b = torch.randn(2, 16, 1), torch.randn(2, 1, 1)
+    cql.Bf16HiddenOutputLayer.apply(h, w, b).sum().backward()
+    assert h.grad is not None and h.grad.dtype == torch.bfloat16 and w.grad is None and b.grad is None

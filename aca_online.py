@@ -169,13 +169,13 @@ def reduce(q: torch.Tensor, rho: float) -> torch.Tensor:
 
 def update(net, opts, batch, k: float, beta: float, args, target_entropy: float) -> dict:
     """One online ACA update (Algorithm 3): temperature (11), critic (30)-(31), actor (29), Polyak.
-    --ablation bc-only trains R with the plain SAC critic (32)-(33) instead. pi(.|s), pi(.|s'),
-    pi0(.|s) and pi0(.|s') are each computed once and shared by the losses."""
+    --ablation bc-only trains R with the plain SAC critic (32)-(33) instead. pi(.|s), pi(.|s')
+    and pi0(.|s) are each computed once and shared by the losses."""
     s, a, r, s2, d = batch
     pi_s = net.actor.dist(s)  # keeps its graph for the actor loss (the actor steps last)
     with torch.no_grad():  # pi0 is frozen; pi(.|s') is only a target
-        pi_s2, pi0_s, pi0_s2 = net.actor.dist(s2), net.actor0.dist(s), net.actor0.dist(s2)
-        cb_s, cb_s2 = c_beta(pi0_s, beta), c_beta(pi0_s2, beta)
+        pi_s2, pi0_s = net.actor.dist(s2), net.actor0.dist(s)
+        cb_s = c_beta(pi0_s, beta)
     # temperature (11)
     with torch.no_grad():
         _, logp_t = pi_s.sample()
@@ -190,7 +190,8 @@ def update(net, opts, batch, k: float, beta: float, args, target_entropy: float)
         a2, logp2, u2 = pi_s2.sample(with_u=True)
         v2 = reduce(net.rf_target(torch.cat([s2, a2], -1)), args.rho) - alpha * logp2
         if aca_critic:
-            v2 = v2 + k * clip_beta(pi0_s2.log_prob_u(u2), cb_s2)
+            pi0_s2 = net.actor0.dist(s2)
+            v2 = v2 + k * clip_beta(pi0_s2.log_prob_u(u2), c_beta(pi0_s2, beta))
         y = r + args.gamma * (1.0 - d) * v2
         prior = k * clip_beta(pi0_s.log_prob(a), cb_s) if aca_critic else torch.zeros_like(r)
     q = net.rf(torch.cat([s, a], -1)) + prior  # Q^{k,beta}_i(s,a), Eq. 28

@@ -126,15 +126,12 @@ def r_from_z(zf: Twin, act_dim: int) -> Twin:
     return rf.to(zf.w[0].device)
 
 
-def c_beta(actor0, obs: torch.Tensor, beta: float) -> torch.Tensor:
+def c_beta(pi0, beta: float) -> torch.Tensor:
     """Eq. 22: C_beta(s) = min over +/- of log pi0(tanh(mu0 +/- beta sigma0)|s), from the raw
-    pre-tanh vectors mu0 +/- beta sigma0 (no grad)."""
+    pre-tanh vectors mu0 +/- beta sigma0 (no grad); pi0 = actor0.dist(s)."""
     with torch.no_grad():
-        mu, log_std = actor0(obs)
-        sd = log_std.exp()
-        lo = C.squashed_log_prob(mu, log_std, mu - beta * sd)
-        hi = C.squashed_log_prob(mu, log_std, mu + beta * sd)
-        return torch.minimum(lo, hi)
+        mu, sd = pi0.mu, pi0.log_std.exp()
+        return torch.minimum(pi0.log_prob_u(mu - beta * sd), pi0.log_prob_u(mu + beta * sd))
 
 
 def clip_beta(logp0: torch.Tensor, cb: torch.Tensor) -> torch.Tensor:
@@ -238,10 +235,11 @@ def main():
     idx = torch.randperm(len(ds), generator=g)[:n].to(device)
     s, a, r, s2, d = obs_t[idx], act_t[idx], rew_t[idx], nxt_t[idx], done_t[idx]
     with torch.no_grad():
-        cb_s, cb_s2 = c_beta(actor0, s, beta), c_beta(actor0, s2, beta)
-        logp_a = actor0.log_prob(s, a)
-        a2, logp2 = actor0.sample(s2)
-        logp0_a2 = actor0.log_prob(s2, a2)
+        pi0_s, pi0_s2 = actor0.dist(s), actor0.dist(s2)
+        cb_s, cb_s2 = c_beta(pi0_s, beta), c_beta(pi0_s2, beta)
+        logp_a = pi0_s.log_prob(a)
+        a2, logp2 = pi0_s2.sample()
+        logp0_a2 = pi0_s2.log_prob(a2)
         r_sa = rf(torch.cat([s, a], -1))  # (2, n)
         r_next = rf_target(torch.cat([s2, a2], -1)).min(0).values
         z_s = zf(s).min(0).values
@@ -254,7 +252,7 @@ def main():
         y_var = y_clip.var().item()
         grid = [1.0, 2.0, 3.0, 5.0, 7.0, 10.0, 15.0, 20.0, 30.0]
         z_med = z_s.abs().median().item()
-        cmeds = {b: c_beta(actor0, s, b).abs().median().item() for b in grid}
+        cmeds = {b: c_beta(pi0_s, b).abs().median().item() for b in grid}
         suggested = next((b for b in grid if cmeds[b] >= z_med), grid[-1])
     report = dict(
         checkpoint=str(Path(args.ckpt)), offline_algo=blob["algo"], dataset=ds.source, level=level,
@@ -323,7 +321,8 @@ def figure1(path, blob, actor0, rf, ds, ood_ds, beta, device, seed):
             a = torch.as_tensor(a_np, device=device).repeat(len(sweep), 1)
             a[:, j] = sweep
             with torch.no_grad():
-                q_al = clip_beta(actor0.log_prob(s, a), c_beta(actor0, s, beta)) + rf(torch.cat([s, a], -1)).min(0).values
+                pi0 = actor0.dist(s)
+                q_al = clip_beta(pi0.log_prob(a), c_beta(pi0, beta)) + rf(torch.cat([s, a], -1)).min(0).values
                 q_of = qf_off(torch.cat([s, a], -1)).min(0).values if qf_off is not None else None
             ax = axes[r, j]
             x = sweep.cpu().numpy()

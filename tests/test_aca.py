@@ -77,7 +77,7 @@ def test_c_beta_and_clip_beta_formulas():
     far = x[-1] - cb > 30
     torch.testing.assert_close(clipped[-1][far], x[-1][far])  # identity well above C_beta
     torch.testing.assert_close(align.clip_beta(x, cb), clipped)
-    torch.testing.assert_close(align.c_beta(actor0, s, beta), cb)
+    torch.testing.assert_close(align.c_beta(actor0.dist(s), beta), cb)
 
 
 @pytest.mark.parametrize("level,steps,expect", [

@@ -46,8 +46,15 @@ def test_fast_update_equals_plain_reference(name):
     assert fast_losses[0] != fast_losses[-1]  # the parameters did move
 
 
-def test_benchmark_json_has_protocol_estimate():
-    """benchmarks/throughput.py runs end to end at a tiny size and reports the protocol estimate."""
+def test_protocol_estimate_from_rates():
+    """500k offline updates with their draws + 600 evaluations + 100k steps of the online loop."""
+    res = dict(sac_ml=dict(ms_per_update=10.0), sample_ms=0.1, evaluation_10_episodes_s=2.0, loop=50.0)
+    assert tp.protocol_estimate(res, "sac_ml", "loop") == pytest.approx(500_000 * 0.0101 + 600 * 2.0 + 100_000 / 50.0)
+
+
+def test_benchmark_runs_and_prints_json():
+    """benchmarks/throughput.py runs end to end at a tiny size; the protocol estimate needs both
+    SAC+ML cases, so a single one leaves it out."""
     import json
     import subprocess
 

@@ -262,10 +262,9 @@ def main():
         rf.load_state_dict(blob["qf_offline"])  # R_i initialised from the offline Q_mu_i
     rf_target = copy.deepcopy(rf).requires_grad_(False)
     log_alpha = torch.zeros(1, device=device, requires_grad=True)  # alpha reset to 1
-    adam = dict(fused=True) if device.type in ("cpu", "cuda") else {}
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **adam),
-                rf=torch.optim.Adam(rf.parameters(), lr=args.critic_lr, **adam),
-                alpha=torch.optim.Adam([log_alpha], lr=args.alpha_lr, **adam))
+    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),
+                rf=C.Adam(rf.parameters(), lr=args.critic_lr),
+                alpha=C.Adam([log_alpha], lr=args.alpha_lr))
     carried = blob.get("optimizers", {})  # only with align.py --carry-optimizers (the authors' code)
     if "actor" in carried:
         opts["actor"].load_state_dict(carried["actor"])

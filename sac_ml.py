@@ -175,10 +175,12 @@ def update(net, opts, batch, args, target_entropy) -> dict:
     """One SAC+ML iteration (Algorithm 1) in the order --update-order names; returns the losses.
     pi(.|s) and pi(.|s') are computed once per actor parameter snapshot and shared by every loss
     (each loss still draws its own actions, as the authors' code does)."""
-    def step_(loss, key):
-        opts[key].zero_grad(set_to_none=True)
+    def step_(loss, *keys):
+        for k in keys:
+            opts[k].zero_grad(set_to_none=True)
         loss.backward()
-        opts[key].step()
+        for k in keys:
+            opts[k].step()
 
     def dists():  # pi(.|s) keeps its graph for the actor loss; pi(.|s') is only ever a target
         with torch.no_grad():
@@ -203,10 +205,11 @@ def update(net, opts, batch, args, target_entropy) -> dict:
         step_(a_loss, "alpha")
         alpha = net.log_alpha.detach().exp()
         q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
-        step_(q_loss, "qf")
-        if args.update_order == "authors":
+        if args.update_order == "authors":  # neither loss reads the other's parameters, so one
             z_loss = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
-            step_(z_loss, "zf")
+            step_(q_loss + z_loss, "qf", "zf")  # backward is exactly the Q step, then the Z step
+        else:
+            step_(q_loss, "qf")
         pi_loss, ml = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)
         step_(pi_loss, "actor")
         if args.update_order == "paper":  # Z sees the stepped actor
@@ -232,11 +235,10 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     zf = Twin(obs_dim, bf16=args.bf16).to(device)  # Z_1, Z_2 (no target network: semi-gradient, Eq. 14)
     log_alpha = torch.tensor([float(np.log(args.init_alpha))], device=device, requires_grad=True)
-    adam = dict(fused=True) if device.type in ("cpu", "cuda") else {}
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **adam),
-                qf=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, **adam),
-                zf=torch.optim.Adam(zf.parameters(), lr=args.z_lr, **adam),
-                alpha=torch.optim.Adam([log_alpha], lr=args.alpha_lr, **adam))
+    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),
+                qf=C.Adam(qf.parameters(), lr=args.critic_lr),
+                zf=C.Adam(zf.parameters(), lr=args.z_lr),
+                alpha=C.Adam([log_alpha], lr=args.alpha_lr))
     target_entropy = -float(act_dim)  # H_bar = |A| (Table 9), standard SAC target entropy -|A|
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, zf=zf, log_alpha=log_alpha)
 

@@ -149,9 +149,8 @@ def main():
     actor = AWACPolicy(obs_dim, act_dim).to(device)
     qf = Twin(obs_dim + act_dim).to(device)
     qf_target = copy.deepcopy(qf).requires_grad_(False)
-    adam = dict(fused=True) if device.type in ("cpu", "cuda") else {}
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **adam),
-                qf=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, **adam))
+    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),
+                qf=C.Adam(qf.parameters(), lr=args.critic_lr))
     rb = C.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) + args.total_steps), device)
     rb.add_dataset(ds)  # offline: the dataset; online: prefilled with ALL of it
     off_path, on_path = run.dir / "offline.pt", run.dir / "online.pt"

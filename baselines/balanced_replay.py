@@ -188,11 +188,10 @@ def main():
     qf_target.load_state_dict(blob.get("qf_target", blob["qf"]))
     log_alpha = blob["log_alpha"].clone().to(device).requires_grad_(True)
     wnet = DensityRatio(obs_dim + act_dim).to(device)
-    adam = dict(fused=True) if device.type in ("cpu", "cuda") else {}
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **adam),
-                qf=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, **adam),
-                alpha=torch.optim.Adam([log_alpha], lr=args.alpha_lr, **adam),
-                w=torch.optim.Adam(wnet.parameters(), lr=args.density_lr, **adam))
+    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),
+                qf=C.Adam(qf.parameters(), lr=args.critic_lr),
+                alpha=C.Adam([log_alpha], lr=args.alpha_lr),
+                w=C.Adam(wnet.parameters(), lr=args.density_lr))
     target_entropy = -float(act_dim)
 
     # the prioritised RL buffer: dataset (priority 1) followed by every online sample

@@ -242,11 +242,10 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     log_temp = torch.tensor([math.log(args.init_temperature)], device=device, requires_grad=True)
     log_alpha = torch.tensor([math.log(args.init_alpha)], device=device, requires_grad=True)  # Lagrange
-    adam = dict(fused=True) if device.type in ("cpu", "cuda") else {}
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **adam),
-                qf=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, **adam),
-                temp=torch.optim.Adam([log_temp], lr=args.temp_lr, **adam),
-                alpha=torch.optim.Adam([log_alpha], lr=max(args.alpha_lr, 1e-12), **adam))
+    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),
+                qf=C.Adam(qf.parameters(), lr=args.critic_lr),
+                temp=C.Adam([log_temp], lr=args.temp_lr),
+                alpha=C.Adam([log_alpha], lr=max(args.alpha_lr, 1e-12)))
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, log_temp=log_temp, log_alpha=log_alpha)
     rb = C.ReplayBuffer(obs_dim, act_dim, len(ds), device)
     rb.add_dataset(ds)

@@ -156,10 +156,9 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     if blob is not None and "qf_target" in blob:
         qf_target.load_state_dict(blob["qf_target"])
-    adam = dict(fused=True) if device.type in ("cpu", "cuda") else {}
-    actor_opt = torch.optim.Adam(actor.parameters(), lr=args.actor_lr, **adam)
-    q_opt = torch.optim.Adam(qf.parameters(), lr=args.critic_lr, **adam)
-    alpha_opt = torch.optim.Adam([log_alpha], lr=args.alpha_lr, **adam)
+    actor_opt = C.Adam(actor.parameters(), lr=args.actor_lr)
+    q_opt = C.Adam(qf.parameters(), lr=args.critic_lr)
+    alpha_opt = C.Adam([log_alpha], lr=args.alpha_lr)
     if blob is not None and args.load_optimizers and "optimizers" in blob:
         for opt, key in ((actor_opt, "actor"), (q_opt, "qf"), (alpha_opt, "alpha")):
             if key in blob["optimizers"]:

@@ -10,8 +10,9 @@ one nn.Sequential per twin, one default Adam per network, a backward per loss wi
 the critic from the actor loss, a Polyak loop over parameters; for CQL each sampled-action set
 through each Q net separately and the penalty computed again for the Lagrange step, as d3rlpy and
 CORL do) are timed on identical batches and seeds. Reported: updates/s, ms/update, the ratio to
-the reference, matmul FLOPs per update (torch's FlopCounterMode) and the fraction of this
-machine's matmul peak measured in the same run. Also: environment steps/s of a whole online ACA
+the reference, matmul FLOPs per update (torch's FlopCounterMode), the fraction of this
+machine's matmul peak measured in the same run, the time our update spends inside matmul kernels
+(profiled) and the speedup ceiling it sets (plain ms / that: the ratio if all else took no time). Also: environment steps/s of a whole online ACA
 loop (env step, action, buffer, update), the cost of one evaluation (10 episodes, batched), of one
 minibatch draw, and from these the paper's protocol for one dataset and seed (fp32 and --bf16).
 """
@@ -255,10 +256,10 @@ def fast_sac_ml(seed=0, order="authors", bf16=False):
     qf = sac_ml.Twin(OBS + ACT, bf16=bf16)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=sac_ml.Twin(OBS, bf16=bf16),
                           log_alpha=torch.zeros(1, requires_grad=True))
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
-                qf=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
-                zf=torch.optim.Adam(net.zf.parameters(), lr=3e-4, fused=True),
-                alpha=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
+    opts = dict(actor=C.Adam(actor.parameters(), lr=3e-4),
+                qf=C.Adam(qf.parameters(), lr=3e-4),
+                zf=C.Adam(net.zf.parameters(), lr=3e-4),
+                alpha=C.Adam([net.log_alpha], lr=3e-4))
     args = sac_ml.Args(update_order=order)
     return net, (lambda batch: sac_ml.update(net, opts, batch, args, -float(ACT)))
 
@@ -271,9 +272,9 @@ def fast_aca(seed=0, bf16=False):
     rf = aca_online.Twin(OBS + ACT, bf16=bf16)
     net = SimpleNamespace(actor=actor, actor0=copy.deepcopy(actor).requires_grad_(False), rf=rf,
                           rf_target=copy.deepcopy(rf).requires_grad_(False), log_alpha=torch.zeros(1, requires_grad=True))
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
-                rf=torch.optim.Adam(rf.parameters(), lr=3e-4, fused=True),
-                alpha=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
+    opts = dict(actor=C.Adam(actor.parameters(), lr=3e-4),
+                rf=C.Adam(rf.parameters(), lr=3e-4),
+                alpha=C.Adam([net.log_alpha], lr=3e-4))
     args = aca_online.Args(ckpt="")
     return net, (lambda batch: aca_online.update(net, opts, batch, 1.0, 7.0, args, -float(ACT)))
 
@@ -287,10 +288,10 @@ def fast_cql(seed=0, bf16=False):
     qf = cql.Twin(OBS + ACT)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False),
                           log_temp=torch.zeros(1, requires_grad=True), log_alpha=torch.zeros(1, requires_grad=True))
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=1e-4, fused=True),
-                qf=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
-                temp=torch.optim.Adam([net.log_temp], lr=1e-4, fused=True),
-                alpha=torch.optim.Adam([net.log_alpha], lr=1e-4, fused=True))
+    opts = dict(actor=C.Adam(actor.parameters(), lr=1e-4),
+                qf=C.Adam(qf.parameters(), lr=3e-4),
+                temp=C.Adam([net.log_temp], lr=1e-4),
+                alpha=C.Adam([net.log_alpha], lr=1e-4))
     args = cql.Args(bf16=bf16)
     return net, (lambda batch: cql.update(net, opts, batch, args))
 
@@ -360,6 +361,21 @@ def flops_per_update(fn, b) -> float:
     return fc.get_total_flops()
 
 
+MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
+
+
+def matmul_ms(fn, bs) -> float:
+    """ms per update spent inside matmul kernels (torch.profiler self time, over `bs`): the part
+    that no amount of overhead removal shrinks. plain ms / this = the speedup if everything else
+    took no time (the profiler's own cost inflates it a little, so the ceiling is, if anything, low)."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for b in bs:
+            fn(b)
+    return sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in MATMUL_OPS) / 1000 / len(bs)
+
+
 def online_loop_rate(steps: int, bf16: bool = False) -> float:
     """Environment steps/s of a whole online ACA loop: act, env step, buffer add, one update."""
     net, fast = fast_aca(0, bf16)
@@ -399,9 +415,11 @@ def main():
             t_plain.append(time_updates(plain, bs[args.warmup:]))
             t_fast.append(time_updates(fast, bs[args.warmup:]))
         tf, tp = min(t_fast) / args.updates, min(t_plain) / args.updates
+        mm = matmul_ms(fast, bs[args.warmup:args.warmup + 20])
         res[name] = dict(updates_per_s=1 / tf, ms_per_update=1000 * tf, plain_updates_per_s=1 / tp,
                          plain_ms_per_update=1000 * tp, speedup=tp / tf, gflop_per_update=flops / 1e9,
-                         fraction_of_matmul_peak=flops / tf / 1e9 / peak)
+                         fraction_of_matmul_peak=flops / tf / 1e9 / peak, matmul_ms=mm,
+                         speedup_ceiling=1000 * tp / mm)
     if args.online_steps:
         res["online_loop_env_steps_per_s"] = online_loop_rate(args.online_steps)
         res["online_loop_bf16_env_steps_per_s"] = online_loop_rate(args.online_steps, bf16=True)
@@ -416,13 +434,16 @@ def main():
         print(json.dumps(res))
         return
     print(f"machine: {res['machine']}, matmul peak {peak:.0f} GFLOP/s (fp32, measured now)")
-    print(f"{'update':<16}{'ours upd/s':>12}{'ms':>8}{'plain upd/s':>13}{'ms':>8}{'speedup':>9}{'GFLOP':>8}{'% peak':>8}")
+    print(f"{'update':<16}{'ours upd/s':>12}{'ms':>8}{'plain upd/s':>13}{'ms':>8}{'speedup':>9}{'GFLOP':>8}{'% peak':>8}"
+          f"{'matmul ms':>11}{'ceiling':>9}")
     for name in CASES:
         if name in res:
             r = res[name]
             print(f"{name:<16}{r['updates_per_s']:>12.1f}{r['ms_per_update']:>8.2f}{r['plain_updates_per_s']:>13.1f}"
                   f"{r['plain_ms_per_update']:>8.2f}{r['speedup']:>8.2f}x{r['gflop_per_update']:>8.2f}"
-                  f"{100 * r['fraction_of_matmul_peak']:>7.0f}%")
+                  f"{100 * r['fraction_of_matmul_peak']:>7.0f}%{r['matmul_ms']:>11.2f}{r['speedup_ceiling']:>8.2f}x")
+    print("matmul ms: time inside our update's matmul kernels (profiled); ceiling: plain ms / matmul ms, "
+          "the speedup if all else took no time")
     if "online_loop_env_steps_per_s" in res:
         print(f"online ACA loop: {res['online_loop_env_steps_per_s']:.1f} env steps/s (one update each)")
     if "online_loop_bf16_env_steps_per_s" in res:

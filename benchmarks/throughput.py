@@ -364,16 +364,21 @@ def flops_per_update(fn, b) -> float:
 MATMUL_OPS = ("aten::mm", "aten::addmm", "aten::bmm", "aten::baddbmm")
 
 
-def matmul_ms(fn, bs) -> float:
-    """ms per update spent inside matmul kernels (torch.profiler self time, over `bs`): the part
-    that no amount of overhead removal shrinks. plain ms / this = the speedup if everything else
-    took no time (the profiler's own cost inflates it a little, so the ceiling is, if anything, low)."""
+def matmul_share(fn, bs) -> float:
+    """Fraction of an update's wall time spent inside matmul kernels (torch.profiler self time over
+    the wall time of the same profiled updates, so the VM's drift between rounds cancels). Times
+    the best ms/update, it is the part that no removal of overhead shrinks; the speedup divided by
+    it is the ceiling: the ratio to the plain reference if everything else took no time. The
+    profiler's own per-op cost lengthens the wall time, so the share is if anything low and the
+    ceiling high (an optimistic bound)."""
     from torch.profiler import ProfilerActivity, profile
 
     with profile(activities=[ProfilerActivity.CPU]) as prof:
+        t = time.perf_counter()
         for b in bs:
             fn(b)
-    return sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in MATMUL_OPS) / 1000 / len(bs)
+        wall = time.perf_counter() - t
+    return sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in MATMUL_OPS) / 1e6 / wall
 
 
 def online_loop_rate(steps: int, bf16: bool = False) -> float:
@@ -415,11 +420,11 @@ def main():
             t_plain.append(time_updates(plain, bs[args.warmup:]))
             t_fast.append(time_updates(fast, bs[args.warmup:]))
         tf, tp = min(t_fast) / args.updates, min(t_plain) / args.updates
-        mm = matmul_ms(fast, bs[args.warmup:args.warmup + 20])
+        share = matmul_share(fast, bs[args.warmup:args.warmup + 20])
         res[name] = dict(updates_per_s=1 / tf, ms_per_update=1000 * tf, plain_updates_per_s=1 / tp,
                          plain_ms_per_update=1000 * tp, speedup=tp / tf, gflop_per_update=flops / 1e9,
-                         fraction_of_matmul_peak=flops / tf / 1e9 / peak, matmul_ms=mm,
-                         speedup_ceiling=1000 * tp / mm)
+                         fraction_of_matmul_peak=flops / tf / 1e9 / peak, matmul_ms=1000 * tf * share,
+                         speedup_ceiling=tp / tf / share)
     if args.online_steps:
         res["online_loop_env_steps_per_s"] = online_loop_rate(args.online_steps)
         res["online_loop_bf16_env_steps_per_s"] = online_loop_rate(args.online_steps, bf16=True)
@@ -442,8 +447,8 @@ def main():
             print(f"{name:<16}{r['updates_per_s']:>12.1f}{r['ms_per_update']:>8.2f}{r['plain_updates_per_s']:>13.1f}"
                   f"{r['plain_ms_per_update']:>8.2f}{r['speedup']:>8.2f}x{r['gflop_per_update']:>8.2f}"
                   f"{100 * r['fraction_of_matmul_peak']:>7.0f}%{r['matmul_ms']:>11.2f}{r['speedup_ceiling']:>8.2f}x")
-    print("matmul ms: time inside our update's matmul kernels (profiled); ceiling: plain ms / matmul ms, "
-          "the speedup if all else took no time")
+    print("matmul ms: our ms x the share of its time inside matmul kernels (profiled); ceiling: plain ms / "
+          "matmul ms, the speedup if all else took no time")
     if "online_loop_env_steps_per_s" in res:
         print(f"online ACA loop: {res['online_loop_env_steps_per_s']:.1f} env steps/s (one update each)")
     if "online_loop_bf16_env_steps_per_s" in res:

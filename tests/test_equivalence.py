@@ -65,7 +65,8 @@ def test_benchmark_runs_and_prints_json():
     res = json.loads(p.stdout.strip().splitlines()[-1])
     r = res["sac_ml"]
     assert r["speedup"] > 0 and res["sample_ms"] > 0 and res["evaluation_10_episodes_s"] > 0
-    assert 0 < r["matmul_ms"] and r["speedup_ceiling"] == pytest.approx(r["plain_ms_per_update"] / r["matmul_ms"])
+    assert 0 < r["matmul_ms"] < r["ms_per_update"] and r["speedup_ceiling"] > r["speedup"]
+    assert r["speedup_ceiling"] == pytest.approx(r["plain_ms_per_update"] / r["matmul_ms"])
     assert "protocol_estimate_fp32_s" not in res  # needs sac_ml_bf16 too: only with --which all
 
 

@@ -10,11 +10,12 @@ one nn.Sequential per twin, one default Adam per network, a backward per loss wi
 the critic from the actor loss, a Polyak loop over parameters; for CQL each sampled-action set
 through each Q net separately and the penalty computed again for the Lagrange step, as d3rlpy and
 CORL do) are timed on identical batches and seeds. Reported: updates/s, ms/update, the ratio to
-the reference, matmul FLOPs per update (torch's FlopCounterMode), the fraction of this
-machine's matmul peak measured in the same run, the time our update spends inside matmul kernels
-(profiled) and the speedup ceiling it sets (plain ms / that: the ratio if all else took no time). Also: environment steps/s of a whole online ACA
-loop (env step, action, buffer, update), the cost of one evaluation (10 episodes, batched), of one
-minibatch draw, and from these the paper's protocol for one dataset and seed (fp32 and --bf16).
+the reference, matmul FLOPs per update (torch's FlopCounterMode), the fraction of this machine's
+matmul peak measured in the same run, the time our update spends inside matmul kernels (profiled)
+and the speedup ceiling it sets (plain ms / that: the ratio if all else took no time). Also:
+environment steps/s of a whole online ACA loop (env step, action, buffer, update), the cost of one
+evaluation (10 episodes, batched), of one minibatch draw, and from these the paper's protocol for
+one dataset and seed (fp32 and --bf16).
 """
 
 from __future__ import annotations

@@ -195,11 +195,7 @@ def update(net, opts, batch, args, target_entropy) -> dict:
         q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
         z_loss = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
         pi_loss, ml = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)
-        for o in opts.values():
-            o.zero_grad(set_to_none=True)
-        (a_loss + q_loss + z_loss + pi_loss).backward()
-        for o in opts.values():
-            o.step()
+        step_(a_loss + q_loss + z_loss + pi_loss, *opts)
     else:
         a_loss = alpha_loss_fn(net, pi_s, target_entropy)
         step_(a_loss, "alpha")

@@ -1004,6 +1004,7 @@ class Run:
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
                                  "\n".join(f"|{k}|{v}|" for k, v in cfg.items()))
         self.evals = self._read_evals() if resume else []
+        self.diags = self._read_diagnostics() if resume else []
         if track:
             try:
                 import wandb  # noqa: F401
@@ -1021,10 +1022,39 @@ class Run:
                          return_std=float(r["return_std"]), normalized_score=float(r["normalized_score"]))
                     for r in csv.DictReader(fh)]
 
+    def _read_diagnostics(self) -> list:
+        f = self.dir / "diagnostics.csv"
+        if not f.is_file():
+            return []
+        with f.open() as fh:
+            return [dict(r, step=int(r["step"])) for r in csv.DictReader(fh)]
+
     def truncate_evals(self, phase: str, upto_step: int) -> None:
-        """On resume: drop evaluations past the checkpoint (they will be redone), keep the rest."""
+        """On resume: drop evaluations and diagnostics past the checkpoint (they will be redone)."""
         self.evals = [e for e in self.evals if not (e["phase"] == phase and e["step"] > upto_step)]
         self._write_evals()
+        self.diags = [e for e in self.diags if not (e["phase"] == phase and e["step"] > upto_step)]
+        self._write_diagnostics()
+
+    def log_diagnostics(self, phase: str, step: int, values: dict) -> None:
+        """Append a row of diagnostics (name -> float) to diagnostics.csv (beside evals.csv) and log
+        each as tensorboard `diagnostics/<name>`."""
+        row = dict(phase=phase, step=int(step), **{k: float(v) for k, v in values.items()})
+        self.diags.append(row)
+        self._write_diagnostics()
+        for k, v in values.items():
+            self.log(f"diagnostics/{k}", float(v), step)
+
+    def _write_diagnostics(self) -> None:
+        if not self.diags:
+            return
+        fields = list(dict.fromkeys(k for r in self.diags for k in r))
+        tmp = self.dir / ".diagnostics.csv.tmp"
+        with tmp.open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=fields, restval="")
+            w.writeheader()
+            w.writerows(self.diags)
+        os.replace(tmp, self.dir / "diagnostics.csv")
 
     def _write_evals(self) -> None:
         tmp = self.dir / ".evals.csv.tmp"

@@ -12,6 +12,8 @@ Where the paper and the authors' code differ (see --help of each flag):
              paper     lambda = omega / mean min Q(s,a) at dataset a (Eq. 8)
   --z-target   paper   y_Z = r + g(1-d)(log pi(a'|s') + min Z(s'))  (Eq. 14, default)
                code    ... - alpha log pi(a'|s') as well (authors' code)
+               consistent  y_Z = r + g(1-d) min Z(s'): the online target of Eq. 31 at t=0
+                           (alpha = 1, k = 1, pi = pi0), so the aligned critic starts with no TD bias
   --update-order authors  temperature, critics, Z, actor, each seeing the last one's step (default)
                  paper    temperature, critics, actor, Z (Algorithm 1)
                  joint    every loss on one parameter snapshot, one optimiser step (rlkit's order)
@@ -71,8 +73,8 @@ class Args:
     """omega of Eq. 8 (Table 7)"""
     lambda_form: Literal["code", "paper"] = "code"
     """code: omega/mean|min Q(s,b)|, b~pi (authors); paper: omega/mean min Q(s,a_data) (Eq. 8)"""
-    z_target: Literal["paper", "code"] = "paper"
-    """paper: Eq. 14; code: the authors' target, which also subtracts alpha log pi(a'|s')"""
+    z_target: Literal["paper", "code", "consistent"] = "paper"
+    """paper: Eq. 14; code: also subtracts alpha log pi(a'|s') (authors); consistent: r + g(1-d) min Z(s') (Eq. 31 at t=0)"""
     update_order: Literal["authors", "paper", "joint"] = "authors"
     """authors: alpha, Q, Z, actor; paper: alpha, Q, actor, Z (Alg. 1); joint: one snapshot, one step"""
     log_std_min: float = -20.0
@@ -145,16 +147,21 @@ def critic_loss_fn(net, batch, pi_s2, alpha, gamma):
 
 def z_loss_fn(net, batch, pi_s, pi_s2, alpha, gamma, z_target):
     """Baselines (13)-(15), semi-gradient: sum_i mean((log pi(a|s) + Z_i(s) - y_Z)^2),
-    y_Z = r + gamma (1-d) (log pi(a'|s') + min_j Z_j(s') [- alpha log pi(a'|s') for the code's form])."""
+    y_Z = r + gamma (1-d) (log pi(a'|s') + min_j Z_j(s') [- alpha log pi(a'|s') for the code's form]);
+    `consistent` drops the log pi(a'|s') term (the t=0 online target of Eq. 31). Returns the loss
+    and the residuals (n, B) of Eq. 13."""
     s, a, r, s2, d = batch
     with torch.no_grad():
         logp_data = pi_s.log_prob(a)
-        _, logp2 = pi_s2.sample()
-        v2 = logp2 + net.zf(s2).min(0).values
-        if z_target == "code":
-            v2 = v2 - alpha * logp2
+        v2 = net.zf(s2).min(0).values
+        if z_target != "consistent":
+            _, logp2 = pi_s2.sample()
+            v2 = logp2 + v2
+            if z_target == "code":
+                v2 = v2 - alpha * logp2
         y_z = r + gamma * (1.0 - d) * v2
-    return (logp_data + net.zf(s) - y_z).pow(2).mean(1).sum()
+    resid = logp_data + net.zf(s) - y_z
+    return resid.pow(2).mean(1).sum(), resid
 
 
 def actor_loss_fn(net, pi_s, s, a, alpha, omega, lambda_form):
@@ -168,7 +175,7 @@ def actor_loss_fn(net, pi_s, s, a, alpha, omega, lambda_form):
         with torch.no_grad():
             lam = omega / net.qf(torch.cat([s, a], -1)).min(0).values.mean()
     ml = pi_s.log_prob(a).mean()
-    return lam * (alpha * logp_b - q_b).mean() - ml, ml
+    return lam * (alpha * logp_b - q_b).mean() - ml, ml, lam
 
 
 def update(net, opts, batch, args, target_entropy) -> dict:
@@ -193,8 +200,8 @@ def update(net, opts, batch, args, target_entropy) -> dict:
         alpha = net.log_alpha.detach().exp()
         a_loss = alpha_loss_fn(net, pi_s, target_entropy)
         q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
-        z_loss = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
-        pi_loss, ml = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)
+        z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
+        pi_loss, ml, lam = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)
         step_(a_loss + q_loss + z_loss + pi_loss, *opts)
     else:
         a_loss = alpha_loss_fn(net, pi_s, target_entropy)
@@ -202,20 +209,28 @@ def update(net, opts, batch, args, target_entropy) -> dict:
         alpha = net.log_alpha.detach().exp()
         q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
         if args.update_order == "authors":  # neither loss reads the other's parameters, so one
-            z_loss = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
+            z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
             step_(q_loss + z_loss, "qf", "zf")  # backward is exactly the Q step, then the Z step
         else:
             step_(q_loss, "qf")
-        pi_loss, ml = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)
+        pi_loss, ml, lam = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)
         step_(pi_loss, "actor")
         if args.update_order == "paper":  # Z sees the stepped actor
             with torch.no_grad():
                 pi_s, pi_s2 = dists()
-            z_loss = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
+            z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
             step_(z_loss, "zf")
     with torch.no_grad():  # Polyak on the Q targets
         torch._foreach_lerp_(list(net.qf_target.parameters()), list(net.qf.parameters()), args.tau)
-    return dict(alpha_loss=a_loss, qf_loss=q_loss, q=q, z_loss=z_loss, actor_loss=pi_loss, ml=ml, alpha=alpha)
+    return dict(alpha_loss=a_loss, qf_loss=q_loss, q=q, z_loss=z_loss, z_res=z_res, actor_loss=pi_loss, ml=ml,
+                lam=lam, alpha=alpha)
+
+
+def diagnostics(out: dict) -> dict:
+    """What the last update saw, on its minibatch: lambda of Eq. 8 as used, mean log pi(a_data|s),
+    the temperature, and the Z residual of Eq. 13 (mean and mean square over both Z members)."""
+    return dict(lam=out["lam"].item(), logp_data=out["ml"].item(), alpha=out["alpha"].item(),
+                z_res_mean=out["z_res"].mean().item(), z_res_sq=out["z_res"].pow(2).mean().item())
 
 
 def main():
@@ -255,7 +270,7 @@ def main():
             opt.load_state_dict(st["optimizers"][key])
         torch.set_rng_state(st["rng"]["torch"])
         start = st["step"]
-        run.truncate_evals("offline", start)
+        run.truncate_evals("offline", start)  # diagnostics.csv too
         print(f"resumed {ckpt_path} at iteration {start}", flush=True)
 
     def save(step):
@@ -291,6 +306,7 @@ def main():
                 run.log(k, v, done)
             run.log("charts/SPS", timer.rate(), done)
         if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
+            run.log_diagnostics("offline", done, diagnostics(out))
             row = do_eval(done)
             bar.set_postfix(score=f"{row['normalized_score']:.1f}")
         if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:

@@ -39,7 +39,7 @@ import torch.nn.functional as F  # noqa: E402
 REPO_ROOT = Path(__file__).resolve().parent
 AGENTS_DIR = Path(os.environ.get("ACA_AGENTS_DIR", REPO_ROOT / "agents"))  # committed behaviour agents
 CKPT_FORMAT = "aca-checkpoint"
-CKPT_VERSION = 1
+CKPT_VERSION = 2  # 2: role names (log_temperature, log_lagrange; optimisers keyed by role); 1 is read and upgraded
 
 
 # ----------------------------------------------------------------------------------------------
@@ -314,6 +314,8 @@ def load_checkpoint(path, phases=None, algos=None, instead: str = "") -> dict:
                         "re-run the phase that wrote it, or --resume it") from None
     if not isinstance(blob, dict) or blob.get("format") != CKPT_FORMAT:
         raise UserError(f"{path} is not a checkpoint of this project (no '{CKPT_FORMAT}' header)")
+    if blob.get("version") == 1:
+        blob = upgrade_v1(blob)
     if blob.get("version") != CKPT_VERSION:
         raise UserError(f"checkpoint {path} has format version {blob.get('version')}, this code reads "
                         f"version {CKPT_VERSION}; re-run the phase that wrote it with this code")
@@ -328,6 +330,53 @@ def load_checkpoint(path, phases=None, algos=None, instead: str = "") -> dict:
         if key not in blob:
             raise UserError(f"checkpoint {path} lacks {key!r}; re-run the phase that wrote it")
     return blob
+
+
+OPTIMIZER_ROLES = ("actor", "critic", "temperature")  # what a transfer may carry, by role
+
+
+def upgrade_v1(blob: dict) -> dict:
+    """Version 1 named the temperature `log_alpha` and keyed optimisers by module names, and in a
+    CQL checkpoint the optimiser `alpha` was the Lagrange multiplier's, not the temperature's.
+    Rename everything by role: log_temperature, log_lagrange; optimisers actor, critic,
+    temperature, z, lagrange, density."""
+    blob = dict(blob)
+    if "log_alpha" in blob:
+        blob["log_temperature"] = blob.pop("log_alpha")
+    if "log_cql_alpha" in blob:
+        blob["log_lagrange"] = blob.pop("log_cql_alpha")
+    if blob.get("algo") == "cql":
+        names = {"qf": "critic", "temp": "temperature", "alpha": "lagrange"}
+    else:
+        names = {"qf": "critic", "rf": "critic", "zf": "z", "alpha": "temperature", "w": "density"}
+    if isinstance(blob.get("optimizers"), dict):
+        blob["optimizers"] = {names.get(k, k): v for k, v in blob["optimizers"].items()}
+    blob["version"] = 2
+    return blob
+
+
+def carry_optimizers(opts: dict, states: dict, roles=OPTIMIZER_ROLES) -> list:
+    """Load a previous phase's Adam states into `opts` (both keyed by role), keeping each
+    optimiser's learning rate: restoring a saved optimiser would also restore the saved rates,
+    and the rates are the command line's. Returns the roles carried, in order."""
+    carried = []
+    for role in roles:
+        if role in opts and role in states:
+            lrs = [g["lr"] for g in opts[role].param_groups]
+            opts[role].load_state_dict(states[role])
+            for g, lr in zip(opts[role].param_groups, lrs):
+                g["lr"] = lr
+            carried.append(role)
+    return carried
+
+
+def say_carried(carried: list, flag: str = "--carry-optimizers") -> None:
+    """One line saying which optimiser states a transfer carried."""
+    if carried:
+        print(f"carried the offline Adam states of: {', '.join(carried)} (learning rates from the command line)",
+              flush=True)
+    else:
+        print(f"fresh Adam states (pass {flag} to carry the offline ones, as the authors' code did)", flush=True)
 
 
 def check_ckpt_dims(blob: dict, path, obs_dim: int, act_dim: int, what: str) -> None:
@@ -874,6 +923,14 @@ def concat_levels(parts: list, out_path) -> Path:
 # ----------------------------------------------------------------------------------------------
 # Replay buffer
 # ----------------------------------------------------------------------------------------------
+def diagnostic_states(ds: "Dataset", device, n: int = 2048, seed: int = 0) -> torch.Tensor:
+    """A fixed sample of the dataset's states (the same for every run on that dataset), on which
+    the online phases measure how far the policy drifted from where it started."""
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.randperm(len(ds), generator=g)[:n]
+    return torch.as_tensor(ds.observations[idx.numpy()], device=device)
+
+
 class ReplayBuffer:
     """Ring buffer of tensors on `device`; `sample` draws uniform indices with replacement
     on the device (no host sync). `done` is a true termination only."""
@@ -983,7 +1040,10 @@ class Run:
     `resume` (continue it) or `overwrite` (explicitly replace it) is set."""
 
     def __init__(self, run_dir, args, script: str, resume: bool = False, overwrite: bool = False,
-                 track: bool = False, extra_markers=()):
+                 track: bool = False, extra_markers=(), ckpts=()):
+        """`ckpts`: the checkpoint file names this script resumes from. With `resume` and none of
+        them written yet (a run stopped before its first checkpoint), the run starts again from
+        step 0 and says so; `resuming` tells the script which happened."""
         self.dir = Path(run_dir)
         self.script = script
         held = [m for m in RUN_MARKERS + tuple(extra_markers) if (self.dir / m).exists()]
@@ -993,8 +1053,15 @@ class Run:
                                 "continue it, --overwrite to replace it, or another --run-dir")
             print(f"--overwrite: removing the previous run in {self.dir}", flush=True)
             shutil.rmtree(self.dir)
-        if resume and not held:
-            raise UserError(f"--resume: run dir {self.dir} holds no run to resume; drop --resume")
+        if resume and not self.dir.is_dir():
+            raise UserError(f"--resume: run dir {self.dir} does not exist: no run to resume; drop --resume, or check --run-dir")
+        self.resuming = bool(resume and any((self.dir / c).is_file() for c in ckpts))
+        if resume and not self.resuming:
+            print(f"--resume: {self.dir} has no checkpoint yet (the run stopped before its first one); "
+                  "starting again from step 0", flush=True)
+            for f in ("evals.csv", "diagnostics.csv"):
+                (self.dir / f).unlink(missing_ok=True)
+        resume = self.resuming
         self.dir.mkdir(parents=True, exist_ok=True)
         from torch.utils.tensorboard import SummaryWriter
 

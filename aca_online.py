@@ -142,7 +142,7 @@ class Twin(nn.Module):
         # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous
         h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
         h = torch.relu(torch.baddbmm(b[1], h, w[1]))
-        return torch.baddbmm(b[2], h.float(), w[2]).squeeze(-1)
+        return torch.baddbmm(b[2], h.to(w[2].dtype), w[2]).squeeze(-1)
 
 
 def c_beta(pi0, beta: float) -> torch.Tensor:
@@ -180,9 +180,9 @@ def update(net, opts, batch, k: float, beta: float, args, target_entropy: float)
     with torch.no_grad():
         _, logp_t = pi_s.sample()
     alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()
-    opts["alpha"].zero_grad(set_to_none=True)
+    opts["temperature"].zero_grad(set_to_none=True)
     alpha_loss.backward()
-    opts["alpha"].step()
+    opts["temperature"].step()
     alpha = net.log_alpha.detach().exp()
     aca_critic = args.ablation != "bc-only"
     # critic (30)-(31): y = r + gamma (1-d) (min Rbar(s',a') + k CLIP(log pi0(a'|s')) - alpha log pi(a'|s'))
@@ -196,9 +196,9 @@ def update(net, opts, batch, k: float, beta: float, args, target_entropy: float)
         prior = k * clip_beta(pi0_s.log_prob(a), cb_s) if aca_critic else torch.zeros_like(r)
     q = net.rf(torch.cat([s, a], -1)) + prior  # Q^{k,beta}_i(s,a), Eq. 28
     q_loss = (q - y).pow(2).mean(1).sum()
-    opts["rf"].zero_grad(set_to_none=True)
+    opts["critic"].zero_grad(set_to_none=True)
     q_loss.backward()
-    opts["rf"].step()
+    opts["critic"].step()
     # actor (29): the gradient flows through log pi0(a|s) via a; R's weights detached
     pa, logp, u = pi_s.sample(with_u=True)
     q_pi = k * clip_beta(pi0_s.log_prob_u(u), cb_s) + reduce(net.rf(torch.cat([s, pa], -1), detach=True), args.rho)
@@ -209,8 +209,40 @@ def update(net, opts, batch, k: float, beta: float, args, target_entropy: float)
     opts["actor"].step()
     with torch.no_grad():
         torch._foreach_lerp_(list(net.rf_target.parameters()), list(net.rf.parameters()), args.tau)
-    return dict(alpha_loss=alpha_loss, qf_loss=q_loss, q=q, actor_loss=actor_loss, alpha=alpha,
+    return dict(alpha_loss=alpha_loss, qf_loss=q_loss, q=q, y=y, actor_loss=actor_loss, alpha=alpha,
                 grad_norm=grad_norm, c_beta=cb_s)
+
+
+def diagnostics(net, batch, out: dict, k: float, beta: float, args, diag_states, gen) -> dict:
+    """At an evaluation, on the last update's minibatch (what locates a drop or a stall):
+      td_mean, td_std   the critic's TD error Q^{k,beta}_i(s,a) - y over both critics (Eqs. 30-31)
+      k, alpha          the interpolation weight and the temperature
+      barrier_frac      share of policy actions a ~ pi(s) with log pi0(a|s) < C_beta(s) (the clip active)
+      grad_r_norm       mean norm of the action-gradient of R at policy actions
+      grad_prior_norm   mean norm of the action-gradient of k CLIP_beta(log pi0) at policy actions
+      drift             E ||(mu - mu0) / sigma0||^2 on a fixed sample of dataset states (pre-tanh)
+    Gradients are taken w.r.t. the pre-tanh action u (a = tanh u), the variable the actor's
+    reparameterised gradient moves; the tanh Jacobian multiplies both terms alike. The policy
+    actions use `gen`, so the training's random stream is untouched."""
+    s = batch[0]
+    td = (out["q"] - out["y"]).detach()
+    with torch.no_grad():
+        pi, pi0 = net.actor.dist(s), net.actor0.dist(s)
+        u = pi.mu + pi.log_std.exp() * torch.randn(pi.mu.shape, generator=gen, device=gen.device)
+        cb = c_beta(pi0, beta)
+        barrier = (pi0.log_prob_u(u) < cb).float().mean()
+    u = u.requires_grad_(True)
+    g_r = torch.autograd.grad(reduce(net.rf(torch.cat([s, torch.tanh(u)], -1), detach=True), args.rho).sum(), u)[0]
+    u0 = u.detach().requires_grad_(True)
+    g_p = torch.autograd.grad((k * clip_beta(pi0.log_prob_u(u0), cb)).sum(), u0)[0]
+    diag = dict(td_mean=td.mean().item(), td_std=td.std().item(), k=float(k), alpha=out["alpha"].item(),
+                barrier_frac=barrier.item(), grad_r_norm=g_r.norm(dim=-1).mean().item(),
+                grad_prior_norm=g_p.norm(dim=-1).mean().item())
+    if diag_states is not None:
+        with torch.no_grad():
+            p, p0 = net.actor.dist(diag_states), net.actor0.dist(diag_states)
+            diag["drift"] = ((p.mu - p0.mu) / p0.log_std.exp()).pow(2).sum(-1).mean().item()
+    return diag
 
 
 def main():
@@ -248,7 +280,8 @@ def main():
         C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
     script = "aca_online" if args.ablation == "none" else f"aca_{args.ablation.replace('-', '_')}"
     run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
-    run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track)
+    run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track,
+                ckpts=("online.pt",))
 
     actor = C.actor_from_state(blob["actor_config"], blob["actor"], device)
     actor0 = C.actor_from_state(blob["actor_config"], blob["actor0"], device).requires_grad_(False)  # theta_0
@@ -262,14 +295,11 @@ def main():
         rf.load_state_dict(blob["qf_offline"])  # R_i initialised from the offline Q_mu_i
     rf_target = copy.deepcopy(rf).requires_grad_(False)
     log_alpha = torch.zeros(1, device=device, requires_grad=True)  # alpha reset to 1
-    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),
-                rf=C.Adam(rf.parameters(), lr=args.critic_lr),
-                alpha=C.Adam([log_alpha], lr=args.alpha_lr))
-    carried = blob.get("optimizers", {})  # only with align.py --carry-optimizers (the authors' code)
-    if "actor" in carried:
-        opts["actor"].load_state_dict(carried["actor"])
-    if "qf" in carried:
-        opts["rf"].load_state_dict(carried["qf"])
+    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),  # keyed by role, as checkpoints store them
+                critic=C.Adam(rf.parameters(), lr=args.critic_lr),
+                temperature=C.Adam([log_alpha], lr=args.alpha_lr))
+    if not run.resuming:  # the offline states travel only with align.py --carry-optimizers (the authors' code)
+        C.say_carried(C.carry_optimizers(opts, blob.get("optimizers", {})), "align.py --carry-optimizers")
     target_entropy = -float(act_dim)
     net = SimpleNamespace(actor=actor, actor0=actor0, rf=rf, rf_target=rf_target, log_alpha=log_alpha)
     rb = C.ReplayBuffer(obs_dim, act_dim, args.buffer_size, device)
@@ -282,12 +312,12 @@ def main():
     offline_score = offline_evals[-1]["normalized_score"] if offline_evals else None
     ckpt_path = run.dir / "online.pt"
     k, step0, n_updates = k0, 0, 0
-    if args.resume:
+    if run.resuming:
         st = C.load_checkpoint(ckpt_path, phases=("online",), algos=(script,))
         C.check_ckpt_dims(st, ckpt_path, obs_dim, act_dim, env_id)
         for mod, key in ((actor, "actor"), (rf, "rf"), (rf_target, "rf_target")):
             mod.load_state_dict(st[key])
-        log_alpha.data.copy_(st["log_alpha"])
+        log_alpha.data.copy_(st["log_temperature"])
         for key, opt in opts.items():
             opt.load_state_dict(st["optimizers"][key])
         rb.load_state_dict(st["buffer"])
@@ -304,7 +334,7 @@ def main():
     def save(step):
         C.save_checkpoint(ckpt_path, "online", script, meta, actor_config=actor.config, actor=actor.state_dict(),
                           actor0=blob["actor0"], rf=rf.state_dict(), rf_target=rf_target.state_dict(),
-                          log_alpha=log_alpha.detach().cpu(), optimizers={k_: o.state_dict() for k_, o in opts.items()},
+                          log_temperature=log_alpha.detach().cpu(), optimizers={k_: o.state_dict() for k_, o in opts.items()},
                           buffer=rb.state_dict(), rng=dict(torch=torch.get_rng_state()), k=k, step=step,
                           updates=n_updates, evals=run.evals, offline_evals=offline_evals)
 
@@ -314,6 +344,12 @@ def main():
         run.log("charts/k", k, step)
         return row
 
+    if "diag_states" in blob:  # a fixed sample of dataset states, stored by align.py
+        diag_states = blob["diag_states"].to(device)
+    else:
+        diag_states = C.diagnostic_states(ds, device) if ds is not None else None
+    diag_gen = torch.Generator(device=device)
+    batch, out = None, None
     if step0 == 0:
         do_eval(0)
     obs, _ = env.reset(seed=args.seed + step0)
@@ -336,11 +372,12 @@ def main():
 
         if rb.size > args.batch_size:
             with timer:
-                out = update(net, opts, rb.sample(args.batch_size), k, beta, args, target_entropy)
+                batch = rb.sample(args.batch_size)
+                out = update(net, opts, batch, k, beta, args, target_entropy)
                 k = k_schedule(k, k0, K, k_min)
                 n_updates += 1
             guard.update(n_updates, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"], alpha_loss=out["alpha_loss"])
-            if n_updates % 1000 == 0:
+            if n_updates % 1000 == 0 or n_updates <= 10:
                 logs = {"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
                         "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
                         "losses/alpha_loss": out["alpha_loss"].item(),
@@ -350,6 +387,9 @@ def main():
                     run.log(name, v, step + 1)
         done = step + 1
         if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
+            if out is not None:
+                diag_gen.manual_seed(args.seed * 1_000_003 + done)
+                run.log_diagnostics("online", done, diagnostics(net, batch, out, k, beta, args, diag_states, diag_gen))
             row = do_eval(done)
             bar.set_postfix(score=f"{row['normalized_score']:.1f}", k=f"{k:.2f}")
         if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:

@@ -11,8 +11,9 @@ log pi0 in Eqs. 13-14: section 6.3).
 
 Writes, into the offline run's directory (or --run-dir):
   aligned.pt         the online phase's starting point (python aca_online.py --ckpt .../aligned.pt)
-  align_report.json  max_abs_R_minus_Z; bellman_residual_t0 (the t=0 online critic on dataset
-                     transitions); C_beta_abs_median beside Z_abs_median (Appendix G/H: choose beta
+  align_report.json  max_abs_R_minus_Z; bellman_residual_t0 (the t=0 online critic's mean square
+                     TD error on dataset transitions) and its TD error's mean and std
+                     (td_error_t0_mean/std); C_beta_abs_median beside Z_abs_median (Appendix G/H: choose beta
                      offline: |C_beta| comparable to or slightly above |Z|) and a suggested beta
   align_figure1.png  Figure 1's layout: offline Q vs aligned Q as one action dim is swept over
                      [-1, 1], for an in-distribution state (top) and an out-of-distribution one
@@ -55,8 +56,8 @@ class Args:
     """steps to fit Z from scratch when the checkpoint has none (CQL, section 6.3)"""
     refine_steps: int = 0
     """extra standalone steps of Eq. 13 on a checkpoint that has Z (A.1: 0 by default)"""
-    z_target: Literal["paper", "code"] = "paper"
-    """Z target when fitting here: paper (Eq. 14) or code (also subtracts alpha log pi0(a'|s'))"""
+    z_target: Literal["paper", "code", "consistent"] = "paper"
+    """Z target when fitting here: paper (Eq. 14), code (also subtracts alpha log pi0(a'|s')), consistent (r + g(1-d) min Z(s'), Eq. 31 at t=0)"""
     z_lr: float = 3e-4
     """Z learning rate when fitting here"""
     batch_size: int = 256
@@ -66,7 +67,7 @@ class Args:
     beta: Optional[float] = None
     """beta for the diagnostics (default: the level's beta of Table 8)"""
     carry_optimizers: bool = False
-    """carry the offline Adam states into the online phase, as the authors' code did (default: fresh)"""
+    """carry the offline Adam states (actor, critic, temperature) into the online phase, as the authors' code did (default: fresh)"""
     diag_samples: int = 10_000
     """dataset transitions used for the report's statistics"""
     ood_dataset: Optional[str] = None
@@ -158,7 +159,7 @@ def main():
     out_dir.mkdir(parents=True, exist_ok=True)
 
     actor0 = C.actor_from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)  # theta_0
-    alpha_off = float(blob["log_alpha"].exp().item()) if "log_alpha" in blob else 1.0
+    alpha_off = float(blob["log_temperature"].exp().item()) if "log_temperature" in blob else 1.0
     obs_t = torch.as_tensor(ds.observations, device=device)
     act_t = torch.as_tensor(ds.actions, device=device)
     rew_t = torch.as_tensor(ds.rewards, device=device)
@@ -195,7 +196,9 @@ def main():
             s, a, r, s2, d = obs_t[idx], act_t[idx], rew_t[idx], nxt_t[idx], done_t[idx]
             with torch.no_grad():
                 a2, logp2 = actor0.sample(s2, noise=torch.randn(s2.shape[0], act_dim, device=device, generator=gen))
-                v2 = lp(logp2) + zf(s2).min(0).values
+                v2 = zf(s2).min(0).values
+                if args.z_target != "consistent":  # consistent: the t=0 online target of Eq. 31
+                    v2 = lp(logp2) + v2
                 if args.z_target == "code":
                     v2 = v2 - alpha_off * logp2
                 y = r + args.gamma * (1.0 - d) * v2
@@ -246,7 +249,8 @@ def main():
         # t=0 online critic (k = 1, alpha = 1, pi = pi0), Eqs. 30-31 with CLIP_beta (Eq. 21)
         q_clip = clip_beta(logp_a, cb_s) + r_sa
         y_clip = r + args.gamma * (1 - d) * (r_next + clip_beta(logp0_a2, cb_s2) - logp2)
-        res_clip = (q_clip - y_clip).pow(2).mean().item()
+        td0 = q_clip - y_clip  # (2, n): a constant bias (mean) and noise (std) are different problems
+        res_clip = td0.pow(2).mean().item()
         # the same without clipping (Eqs. 17-18)
         res_raw = ((logp_a + r_sa) - (r + args.gamma * (1 - d) * (r_next + logp0_a2 - logp2))).pow(2).mean().item()
         y_var = y_clip.var().item()
@@ -259,6 +263,8 @@ def main():
         z_source="fitted here (section 6.3, log pi0 clipped at 0)" if from_scratch else "offline checkpoint",
         z_fit_steps=steps, max_abs_R_minus_Z=max_diff, beta=beta,
         bellman_residual_t0=res_clip, bellman_residual_t0_unclipped=res_raw,
+        td_error_t0_mean=td0.mean().item(), td_error_t0_std=td0.std().item(),
+        z_target=args.z_target if steps > 0 else (blob["meta"].get("args") or {}).get("z_target"),
         bellman_residual_t0_relative=res_clip / max(y_var, 1e-12),
         C_beta_abs_median=cb_s.abs().median().item(),
         C_beta_abs_quartiles=[torch.quantile(cb_s.abs(), q).item() for q in (0.25, 0.75)],
@@ -275,12 +281,14 @@ def main():
 
     # ---- the aligned checkpoint -----------------------------------------------------------------
     optimizers = {}
-    if args.carry_optimizers and "optimizers" in blob:  # the authors' code: offline Adam states carried
-        optimizers = {k: v for k, v in blob["optimizers"].items() if k in ("actor", "qf")}
+    if args.carry_optimizers:  # the authors' code: every offline Adam state carried, by role
+        optimizers = {k: v for k, v in blob.get("optimizers", {}).items() if k in C.OPTIMIZER_ROLES}
+        print(f"carrying the offline Adam states of: {', '.join(optimizers) or 'none (the checkpoint has none)'}",
+              flush=True)
     payload = dict(actor_config=blob["actor_config"], actor=blob["actor"], actor0=blob["actor"],
                    rf=rf.state_dict(), rf_target=rf_target.state_dict(), zf=zf.state_dict(),
-                   log_alpha=torch.zeros(1), optimizers=optimizers, offline_evals=blob.get("evals", []),
-                   report=report)
+                   log_temperature=torch.zeros(1), optimizers=optimizers, offline_evals=blob.get("evals", []),
+                   diag_states=C.diagnostic_states(ds, "cpu"), report=report)
     if "qf" in blob:  # kept aside for the ablations (R init by Q, BC only) and Figure 1
         payload.update(qf_offline=blob["qf"], qf_offline_target=blob.get("qf_target", blob["qf"]))
     meta.update(env=env, level=level, dataset=ds.source if dataset is None else dataset, offline_ckpt=str(args.ckpt),

@@ -125,7 +125,7 @@ class Twin(nn.Module):
         # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous
         h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
         h = torch.relu(torch.baddbmm(b[1], h, w[1]))
-        return torch.baddbmm(b[2], h.float(), w[2]).squeeze(-1)
+        return torch.baddbmm(b[2], h.to(w[2].dtype), w[2]).squeeze(-1)
 
 
 def alpha_loss_fn(net, pi_s, target_entropy):
@@ -205,21 +205,21 @@ def update(net, opts, batch, args, target_entropy) -> dict:
         step_(a_loss + q_loss + z_loss + pi_loss, *opts)
     else:
         a_loss = alpha_loss_fn(net, pi_s, target_entropy)
-        step_(a_loss, "alpha")
+        step_(a_loss, "temperature")
         alpha = net.log_alpha.detach().exp()
         q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
         if args.update_order == "authors":  # neither loss reads the other's parameters, so one
             z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
-            step_(q_loss + z_loss, "qf", "zf")  # backward is exactly the Q step, then the Z step
+            step_(q_loss + z_loss, "critic", "z")  # backward is exactly the Q step, then the Z step
         else:
-            step_(q_loss, "qf")
+            step_(q_loss, "critic")
         pi_loss, ml, lam = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)
         step_(pi_loss, "actor")
         if args.update_order == "paper":  # Z sees the stepped actor
             with torch.no_grad():
                 pi_s, pi_s2 = dists()
             z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
-            step_(z_loss, "zf")
+            step_(z_loss, "z")
     with torch.no_grad():  # Polyak on the Q targets
         torch._foreach_lerp_(list(net.qf_target.parameters()), list(net.qf.parameters()), args.tau)
     return dict(alpha_loss=a_loss, qf_loss=q_loss, q=q, z_loss=z_loss, z_res=z_res, actor_loss=pi_loss, ml=ml,
@@ -238,7 +238,8 @@ def main():
     device = C.setup_torch(args.seed, args.threads, args.device)
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
     run_dir = args.run_dir or C.default_run_dir(args.env, args.level, "sac_ml", args.seed, args.dataset)
-    run = C.Run(run_dir, args, "sac_ml", resume=args.resume, overwrite=args.overwrite, track=args.track)
+    run = C.Run(run_dir, args, "sac_ml", resume=args.resume, overwrite=args.overwrite, track=args.track,
+                ckpts=("offline.pt",))
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
 
     actor = C.SquashedGaussianActor(obs_dim, act_dim, log_std_min=args.log_std_min).to(device)
@@ -246,10 +247,10 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     zf = Twin(obs_dim, bf16=args.bf16).to(device)  # Z_1, Z_2 (no target network: semi-gradient, Eq. 14)
     log_alpha = torch.tensor([float(np.log(args.init_alpha))], device=device, requires_grad=True)
-    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),
-                qf=C.Adam(qf.parameters(), lr=args.critic_lr),
-                zf=C.Adam(zf.parameters(), lr=args.z_lr),
-                alpha=C.Adam([log_alpha], lr=args.alpha_lr))
+    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),  # keyed by role, as checkpoints store them
+                critic=C.Adam(qf.parameters(), lr=args.critic_lr),
+                z=C.Adam(zf.parameters(), lr=args.z_lr),
+                temperature=C.Adam([log_alpha], lr=args.alpha_lr))
     target_entropy = -float(act_dim)  # H_bar = |A| (Table 9), standard SAC target entropy -|A|
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, zf=zf, log_alpha=log_alpha)
 
@@ -260,12 +261,12 @@ def main():
                 dataset=args.dataset or ds.source, dataset_info=ds.describe(), seed=args.seed,
                 script="sac_ml.py", args=vars(args))
     start = 0
-    if args.resume:
+    if run.resuming:
         st = C.load_checkpoint(ckpt_path, phases=("offline",), algos=("sac_ml",))
         C.check_ckpt_dims(st, ckpt_path, obs_dim, act_dim, f"dataset {ds.source}")
         for mod, key in ((actor, "actor"), (qf, "qf"), (qf_target, "qf_target"), (zf, "zf")):
             mod.load_state_dict(st[key])
-        log_alpha.data.copy_(st["log_alpha"])
+        log_alpha.data.copy_(st["log_temperature"])
         for key, opt in opts.items():
             opt.load_state_dict(st["optimizers"][key])
         torch.set_rng_state(st["rng"]["torch"])
@@ -276,7 +277,7 @@ def main():
     def save(step):
         C.save_checkpoint(ckpt_path, "offline", "sac_ml", meta, actor_config=actor.config, actor=actor.state_dict(),
                           qf=qf.state_dict(), qf_target=qf_target.state_dict(), zf=zf.state_dict(),
-                          log_alpha=log_alpha.detach().cpu(), optimizers={k: o.state_dict() for k, o in opts.items()},
+                          log_temperature=log_alpha.detach().cpu(), optimizers={k: o.state_dict() for k, o in opts.items()},
                           rng=dict(torch=torch.get_rng_state()), step=step, total_steps=args.total_steps,
                           evals=run.evals)
 

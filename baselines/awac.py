@@ -142,7 +142,8 @@ def main():
     device = C.setup_torch(args.seed, args.threads, args.device)
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
     run_dir = args.run_dir or C.default_run_dir(args.env, args.level, "awac", args.seed, args.dataset)
-    run = C.Run(run_dir, args, "awac", resume=args.resume, overwrite=args.overwrite, track=args.track)
+    run = C.Run(run_dir, args, "awac", resume=args.resume, overwrite=args.overwrite, track=args.track,
+                ckpts=("offline.pt", "online.pt"))
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
     env = C.make_env(ds.env_id)
 
@@ -150,7 +151,7 @@ def main():
     qf = Twin(obs_dim + act_dim).to(device)
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),
-                qf=C.Adam(qf.parameters(), lr=args.critic_lr))
+                critic=C.Adam(qf.parameters(), lr=args.critic_lr))  # keyed by role, as checkpoints store them
     rb = C.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) + args.total_steps), device)
     rb.add_dataset(ds)  # offline: the dataset; online: prefilled with ALL of it
     off_path, on_path = run.dir / "offline.pt", run.dir / "online.pt"
@@ -164,7 +165,7 @@ def main():
                     **(dict(buffer_online=rb.state_dict()) if phase == "online" else {}))
 
     off_start, on_start = 0, 0
-    if args.resume:
+    if run.resuming:
         on = on_path.is_file()
         st = C.load_checkpoint(on_path if on else off_path, phases=("online",) if on else ("offline",), algos=("awac",))
         actor.load_state_dict(st["actor"])
@@ -192,9 +193,9 @@ def main():
             y = r + args.gamma * (1 - d) * qf_target(torch.cat([s2, actor.sample(s2)], -1)).min(0).values
         q = qf(torch.cat([s, a], -1))
         q_loss = (q - y).pow(2).mean(1).sum()
-        opts["qf"].zero_grad(set_to_none=True)
+        opts["critic"].zero_grad(set_to_none=True)
         q_loss.backward()
-        opts["qf"].step()
+        opts["critic"].step()
         with torch.no_grad():  # advantage weights at the updated critic
             w = awac_weights(qf(torch.cat([s, a], -1)).min(0).values,
                              qf(torch.cat([s, actor.sample(s)], -1)).min(0).values, args.lam)

@@ -7,10 +7,14 @@ original's ensemble of 5 and epoch loop are not used).
   online (cap 2.5e5). w = ReLU(MLP [obs+act, 256, 256, 1]), last layer U(+-3e-3) with bias 1, so
   w starts near 1; trained each update on 256 offline + 256 online samples with
       L_w = mean(-log(2 / (w_off + 1) + 1e-10)) + mean(-log(2 w_on / (w_on + 1) + 1e-10)).
-  After each update the sampled RL indices get priority w^(1/T) / mean(w_off^(1/T)), T = 5,
-  clamped to [1e-3, 1e3]. Dataset samples start at priority 1; new online samples enter at the
+  After each update the sampled RL indices get priority w^(1/T) / (mean(w_off^(1/T)) + 1e-10),
+  T = 5, clamped to [1e-3, 1e3] (Off2OnRL's constant: a density net at 0 on every offline sample
+  gives 1e3, not 0/0); a non-finite priority stops the run (exit 3) with its step. Dataset samples start at priority 1; new online samples enter at the
   running max priority, which never decreases and is preset to M f / ((1 - f) N) (f = 0.5,
   N = 1000, M = dataset size) before going online.
+The policy, twin Q (+targets) and the temperature's value come from the checkpoint, with fresh
+Adam states, as in every transfer of this project (--carry-optimizers carries the actor's,
+critic's and temperature's; Off2OnRL restarts its temperature at 1, which we do not).
 Balanced replay needs the offline data: --no-offline-data is refused.
 
     python baselines/balanced_replay.py --ckpt runs/hopper-medium__cql__1/offline.pt
@@ -19,6 +23,7 @@ Balanced replay needs the offline data: --no-offline-data is refused.
 from __future__ import annotations
 
 import copy
+import math
 import sys
 import time
 from dataclasses import dataclass
@@ -64,6 +69,8 @@ class Args:
     """Q learning rate"""
     alpha_lr: float = 3e-4
     """temperature learning rate"""
+    carry_optimizers: bool = False
+    """carry the offline Adam states (actor, critic, temperature) as the authors' code did (default: fresh)"""
     density_lr: float = 3e-4
     """density-ratio net learning rate"""
     temperature: float = 5.0
@@ -137,9 +144,9 @@ def density_loss(w_off: torch.Tensor, w_on: torch.Tensor) -> torch.Tensor:
 
 
 def priorities(w_batch: torch.Tensor, w_off: torch.Tensor, temperature: float) -> torch.Tensor:
-    """w^(1/T) / mean(w_off^(1/T)), clamped to [1e-3, 1e3]."""
+    """w^(1/T) / (mean(w_off^(1/T)) + 1e-10), clamped to [1e-3, 1e3] (Off2OnRL's form)."""
     t = 1.0 / temperature
-    return (w_batch.pow(t) / w_off.pow(t).mean()).clamp(1e-3, 1e3)
+    return (w_batch.pow(t) / (w_off.pow(t).mean() + 1e-10)).clamp(1e-3, 1e3)
 
 
 class FIFO:
@@ -179,19 +186,23 @@ def main():
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
     script = f"br_from_{blob['algo']}"
     run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
-    run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track)
+    run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track,
+                ckpts=("online.pt",))
 
     actor = C.actor_from_state(blob["actor_config"], blob["actor"], device)
     qf = Twin(obs_dim + act_dim).to(device)
     qf.load_state_dict(blob["qf"])
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     qf_target.load_state_dict(blob.get("qf_target", blob["qf"]))
-    log_alpha = blob["log_alpha"].clone().to(device).requires_grad_(True)
+    log_alpha = blob["log_temperature"].clone().to(device).requires_grad_(True)
     wnet = DensityRatio(obs_dim + act_dim).to(device)
-    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),
-                qf=C.Adam(qf.parameters(), lr=args.critic_lr),
-                alpha=C.Adam([log_alpha], lr=args.alpha_lr),
-                w=C.Adam(wnet.parameters(), lr=args.density_lr))
+    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),  # keyed by role, as checkpoints store them
+                critic=C.Adam(qf.parameters(), lr=args.critic_lr),
+                temperature=C.Adam([log_alpha], lr=args.alpha_lr),
+                density=C.Adam(wnet.parameters(), lr=args.density_lr))
+    if not run.resuming:
+        carried = C.carry_optimizers(opts, blob.get("optimizers", {})) if args.carry_optimizers else []
+        C.say_carried(carried)
     target_entropy = -float(act_dim)
 
     # the prioritised RL buffer: dataset (priority 1) followed by every online sample
@@ -207,11 +218,11 @@ def main():
 
     ckpt_path = run.dir / "online.pt"
     step0, n_updates = 0, 0
-    if args.resume:
+    if run.resuming:
         st = C.load_checkpoint(ckpt_path, phases=("online",), algos=(script,))
         for mod, key in ((actor, "actor"), (qf, "qf"), (qf_target, "qf_target"), (wnet, "wnet")):
             mod.load_state_dict(st[key])
-        log_alpha.data.copy_(st["log_alpha"])
+        log_alpha.data.copy_(st["log_temperature"])
         for key, opt in opts.items():
             opt.load_state_dict(st["optimizers"][key])
         online = st["online"]
@@ -233,7 +244,7 @@ def main():
         online = {k: getattr(rb, k)[n0:rb.size].clone().cpu() for k in ("obs", "act", "rew", "next_obs", "done")}
         C.save_checkpoint(ckpt_path, "online", script, meta, actor_config=actor.config, actor=actor.state_dict(),
                           qf=qf.state_dict(), qf_target=qf_target.state_dict(), wnet=wnet.state_dict(),
-                          log_alpha=log_alpha.detach().cpu(), optimizers={k: o.state_dict() for k, o in opts.items()},
+                          log_temperature=log_alpha.detach().cpu(), optimizers={k: o.state_dict() for k, o in opts.items()},
                           online=online, priorities=prio[:rb.size].clone().cpu(), max_prio=max_prio,
                           rng=dict(torch=torch.get_rng_state()), step=step, updates=n_updates, evals=run.evals,
                           offline_evals=offline_evals)
@@ -276,14 +287,14 @@ def main():
             with torch.no_grad():
                 _, logp_t = actor.sample(s)
             alpha_loss = -(log_alpha * (logp_t + target_entropy)).mean()
-            step_(alpha_loss, "alpha")
+            step_(alpha_loss, "temperature")
             alpha = log_alpha.detach().exp()
             with torch.no_grad():
                 a2, logp2 = actor.sample(s2)
                 y = r + args.gamma * (1 - d) * (qf_target(torch.cat([s2, a2], -1)).min(0).values - alpha * logp2)
             q = qf(torch.cat([s, a], -1))
             q_loss = (q - y).pow(2).mean(1).sum()
-            step_(q_loss, "qf")
+            step_(q_loss, "critic")
             pa, logp = actor.sample(s)
             actor_loss = (alpha * logp - qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
             step_(actor_loss, "actor")
@@ -294,11 +305,16 @@ def main():
             s_on, a_on = on_fifo.sample(args.batch_size)
             w_off, w_on = wnet(s_off, a_off), wnet(s_on, a_on)
             w_loss = density_loss(w_off, w_on)
-            step_(w_loss, "w")
+            step_(w_loss, "density")
             with torch.no_grad():
                 new_p = priorities(wnet(s, a), wnet(s_off, a_off), args.temperature)
+                top = float(new_p.max())  # NaN if any is NaN (torch's max propagates it)
+                if not math.isfinite(top):  # torch.multinomial would raise on the next draw
+                    raise C.NonFiniteError(
+                        f"non-finite balanced-replay priority at step {step + 1}; stopped, the last good checkpoint "
+                        f"is {ckpt_path if ckpt_path.exists() else 'none written yet'} (check the density-ratio net)")
                 prio[idx] = new_p
-                max_prio = max(max_prio, float(new_p.max()))
+                max_prio = max(max_prio, top)
             n_updates += 1
         guard.update(n_updates, qf_loss=q_loss, actor_loss=actor_loss, alpha_loss=alpha_loss, density_loss=w_loss)
         if n_updates % 1000 == 0:

@@ -6,7 +6,8 @@ CQL->BR and ACA-from-CQL (section 6.3).
           loss = sum_i mean((Q_i(s,a) - y)^2) + conservative loss
   CQL(H): 10 actions from each of uniform, pi(s) and pi(s'), all scored at Q_i(s, .) and
           importance-corrected (minus log 0.5^|A|, minus log pi), logsumexp over the 30,
-          minus Q_i(s, a_data); summed over i, meaned over the batch; times the conservative
+          minus Q_i(s, a_data); averaged over i and the batch (d3rlpy), while the TD loss is
+          summed over i; times the conservative
           weight 10, times a learned Lagrange multiplier on (penalty - threshold 10):
           alpha' = exp(log alpha') clamped to [0, 1e6], initial 1, lr 1e-4, maximising
           alpha' (penalty - threshold).
@@ -152,7 +153,8 @@ class Twin(nn.Module):
 
 
 def cql_penalty(qf, pi_s, pi_s2, s, a, n_samples: int, act_dim: int, bf16: bool = False):
-    """The CQL(H) penalty before weighting: sum_i mean_b [logsumexp_30 (Q_i(s, a~) - log q(a~)) - Q_i(s, a)].
+    """The CQL(H) penalty before weighting: mean_i mean_b [logsumexp_30 (Q_i(s, a~) - log q(a~)) - Q_i(s, a)]
+    (d3rlpy 1.1: logsumexp.mean(dim=0).mean() - data_values.mean(dim=0).mean()).
     Returns (penalty, q_data) with q_data = Q_i(s, a) of shape (n, B). `bf16`: the 30 sampled actions
     per state (97% of the rows) go through the Q nets' hidden layers in bf16; Q(s, a_data), which the
     TD loss also uses, stays fp32. pi_s, pi_s2: the policy at s and s' (`actor.dist`), each
@@ -181,7 +183,7 @@ def cql_penalty(qf, pi_s, pi_s2, s, a, n_samples: int, act_dim: int, bf16: bool 
     corr = torch.stack([pi_logp.view(B, n_samples), pi2_logp.view(B, n_samples),
                         torch.full((B, n_samples), rand_logp, device=s.device)])  # (3, B, n_samples)
     scored = (q_s - corr).permute(0, 2, 1, 3).reshape(qf.n, B, 3 * n_samples)
-    penalty = (torch.logsumexp(scored, -1) - q_data).mean(1).sum()
+    penalty = (torch.logsumexp(scored, -1) - q_data).mean()  # mean over critics and batch
     return penalty, q_data
 
 
@@ -202,7 +204,7 @@ def update(net, opts, batch, args) -> dict:
     with torch.no_grad():
         _, logp_t = pi_s.sample()
     temp_loss = -(net.log_temp * (logp_t - act_dim)).mean()
-    step_(temp_loss, "temp")
+    step_(temp_loss, "temperature")
     temp = net.log_temp.detach().exp()
     # critic: TD to the deterministic next action, no entropy term, plus the CQL penalty
     with torch.no_grad():
@@ -213,12 +215,12 @@ def update(net, opts, batch, args) -> dict:
     # Lagrange multiplier, before the critic step as in d3rlpy: maximise alpha' (w penalty - threshold).
     # d3rlpy recomputes the penalty with fresh samples at the same Q; we reuse this one (detached).
     if args.alpha_lr > 0:
-        alpha_loss = -(net.log_alpha.exp().clamp(0.0, 1e6) *
+        alpha_loss = -(net.log_lagrange.exp().clamp(0.0, 1e6) *
                        (args.conservative_weight * penalty.detach() - args.alpha_threshold))
-        step_(alpha_loss, "alpha")
-    cql_alpha = net.log_alpha.detach().exp().clamp(0.0, 1e6)
+        step_(alpha_loss, "lagrange")
+    cql_alpha = net.log_lagrange.detach().exp().clamp(0.0, 1e6)
     q_loss = td + cql_alpha * (args.conservative_weight * penalty - args.alpha_threshold)
-    step_(q_loss, "qf")
+    step_(q_loss, "critic")
     # actor: SAC's, Q weights detached
     pa, logp = pi_s.sample()
     actor_loss = (temp * logp - qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
@@ -234,19 +236,20 @@ def main():
     device = C.setup_torch(args.seed, args.threads, args.device)
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
     run_dir = args.run_dir or C.default_run_dir(args.env, args.level, "cql", args.seed, args.dataset)
-    run = C.Run(run_dir, args, "cql", resume=args.resume, overwrite=args.overwrite, track=args.track)
+    run = C.Run(run_dir, args, "cql", resume=args.resume, overwrite=args.overwrite, track=args.track,
+                ckpts=("offline.pt",))
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
 
     actor = C.SquashedGaussianActor(obs_dim, act_dim).to(device)
     qf = Twin(obs_dim + act_dim).to(device)
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     log_temp = torch.tensor([math.log(args.init_temperature)], device=device, requires_grad=True)
-    log_alpha = torch.tensor([math.log(args.init_alpha)], device=device, requires_grad=True)  # Lagrange
-    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),
-                qf=C.Adam(qf.parameters(), lr=args.critic_lr),
-                temp=C.Adam([log_temp], lr=args.temp_lr),
-                alpha=C.Adam([log_alpha], lr=max(args.alpha_lr, 1e-12)))
-    net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, log_temp=log_temp, log_alpha=log_alpha)
+    log_lagrange = torch.tensor([math.log(args.init_alpha)], device=device, requires_grad=True)  # multiplier
+    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),  # keyed by role, as checkpoints store them
+                critic=C.Adam(qf.parameters(), lr=args.critic_lr),
+                temperature=C.Adam([log_temp], lr=args.temp_lr),
+                lagrange=C.Adam([log_lagrange], lr=max(args.alpha_lr, 1e-12)))
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, log_temp=log_temp, log_lagrange=log_lagrange)
     rb = C.ReplayBuffer(obs_dim, act_dim, len(ds), device)
     rb.add_dataset(ds)
     ckpt_path = run.dir / "offline.pt"
@@ -254,13 +257,13 @@ def main():
                 dataset=args.dataset or ds.source, dataset_info=ds.describe(), seed=args.seed,
                 script="baselines/cql.py", args=vars(args))
     start = 0
-    if args.resume:
+    if run.resuming:
         st = C.load_checkpoint(ckpt_path, phases=("offline",), algos=("cql",))
         C.check_ckpt_dims(st, ckpt_path, obs_dim, act_dim, f"dataset {ds.source}")
         for mod, key in ((actor, "actor"), (qf, "qf"), (qf_target, "qf_target")):
             mod.load_state_dict(st[key])
-        log_temp.data.copy_(st["log_alpha"])
-        log_alpha.data.copy_(st["log_cql_alpha"])
+        log_temp.data.copy_(st["log_temperature"])
+        log_lagrange.data.copy_(st["log_lagrange"])
         for key, opt in opts.items():
             opt.load_state_dict(st["optimizers"][key])
         torch.set_rng_state(st["rng"]["torch"])
@@ -268,10 +271,10 @@ def main():
         run.truncate_evals("offline", start)
         print(f"resumed {ckpt_path} at iteration {start}", flush=True)
 
-    def save(step):  # log_alpha = the SAC temperature, as in every checkpoint of this project
+    def save(step):
         C.save_checkpoint(ckpt_path, "offline", "cql", meta, actor_config=actor.config, actor=actor.state_dict(),
-                          qf=qf.state_dict(), qf_target=qf_target.state_dict(), log_alpha=log_temp.detach().cpu(),
-                          log_cql_alpha=log_alpha.detach().cpu(),
+                          qf=qf.state_dict(), qf_target=qf_target.state_dict(), log_temperature=log_temp.detach().cpu(),
+                          log_lagrange=log_lagrange.detach().cpu(),
                           optimizers={k: o.state_dict() for k, o in opts.items()},
                           rng=dict(torch=torch.get_rng_state()), step=step, total_steps=args.total_steps,
                           evals=run.evals)

@@ -3,8 +3,10 @@
 
 Standard SAC (Haarnoja et al. 2018) with twin Q, target entropy -|A|, one update per environment
 step as soon as the buffer holds more than one batch. From a checkpoint: load the policy, twin Q
-(+targets), temperature and optimiser states (as d3rlpy's load_model did), prefill the buffer with
-ALL dataset transitions, then plain SAC.
+(+targets) and temperature, prefill the buffer with ALL dataset transitions, then plain SAC. The
+Adam states start fresh, as in every transfer of this project; --carry-optimizers carries the
+offline actor's, critic's and temperature's states by role (as d3rlpy's load_model did), with
+the command line's learning rates.
 
 With --snapshot-dir it also keeps policy snapshots with their evaluation returns: these are the
 behaviour agents from which make_dataset.py builds the built-in D4RL-style datasets.
@@ -21,6 +23,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Optional
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -67,8 +70,8 @@ class Args:
     """temperature learning rate"""
     init_alpha: float = 1.0
     """initial temperature (from scratch)"""
-    load_optimizers: bool = True
-    """with --ckpt: carry the offline Adam states over (as d3rlpy's load_model did)"""
+    carry_optimizers: bool = False
+    """with --ckpt: carry the offline Adam states (actor, critic, temperature) as the authors' code did (default: fresh)"""
     snapshot_dir: Optional[str] = None
     """keep policy snapshots + eval returns here (behaviour agents for make_dataset.py)"""
     snapshot_every: int = 10_000
@@ -118,6 +121,60 @@ class Twin(nn.Module):
         return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
 
 
+def update(net, opts, batch, args, target_entropy: float) -> dict:
+    """One SAC update: temperature (11), critic (9)-(10), actor, Polyak; returns the losses."""
+    s, a, r, s2, d = batch
+    # temperature (11): minimise -log_alpha * (log pi(a~|s) - H_bar), H_bar = -|A|
+    with torch.no_grad():
+        _, logp_t = net.actor.sample(s)
+    alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()
+    opts["temperature"].zero_grad(set_to_none=True)
+    alpha_loss.backward()
+    opts["temperature"].step()
+    alpha = net.log_alpha.detach().exp()
+    # critic: y = r + gamma (1-d) (min_i Qbar_i(s',a') - alpha log pi(a'|s')), a' ~ pi(s')
+    with torch.no_grad():
+        next_a, next_logp = net.actor.sample(s2)
+        q_next = net.qf_target(torch.cat([s2, next_a], -1)).min(0).values - alpha * next_logp
+        y = r + args.gamma * (1.0 - d) * q_next
+    q = net.qf(torch.cat([s, a], -1))
+    q_loss = (q - y).pow(2).mean(1).sum()
+    opts["critic"].zero_grad(set_to_none=True)
+    q_loss.backward()
+    opts["critic"].step()
+    # actor: mean(alpha log pi(a|s) - min_i Q_i(s,a)), a ~ pi(s) reparameterised
+    pi_a, logp = net.actor.sample(s)
+    q_pi = net.qf(torch.cat([s, pi_a], -1), detach=True).min(0).values
+    actor_loss = (alpha * logp - q_pi).mean()
+    opts["actor"].zero_grad(set_to_none=True)
+    actor_loss.backward()
+    opts["actor"].step()
+    with torch.no_grad():
+        torch._foreach_lerp_(list(net.qf_target.parameters()), list(net.qf.parameters()), args.tau)
+    return dict(alpha_loss=alpha_loss, qf_loss=q_loss, q=q, y=y, actor_loss=actor_loss, alpha=alpha)
+
+
+def diagnostics(net, batch, out: dict, diag_states, gen) -> dict:
+    """At an evaluation, on the last update's minibatch: the TD error's mean and std (both
+    critics), alpha, the norm of the action-gradient of min Q at policy actions (taken w.r.t. the
+    pre-tanh action u, which the actor's reparameterised gradient moves), and, from a checkpoint,
+    the drift from the starting policy on dataset states, E ||(mu - mu0) / sigma0||^2 (pre-tanh)."""
+    s = batch[0]
+    td = (out["q"] - out["y"]).detach()
+    with torch.no_grad():
+        pi = net.actor.dist(s)
+        u = pi.mu + pi.log_std.exp() * torch.randn(pi.mu.shape, generator=gen, device=gen.device)
+    u = u.requires_grad_(True)
+    g_q = torch.autograd.grad(net.qf(torch.cat([s, torch.tanh(u)], -1), detach=True).min(0).values.sum(), u)[0]
+    diag = dict(td_mean=td.mean().item(), td_std=td.std().item(), alpha=out["alpha"].item(),
+                grad_q_norm=g_q.norm(dim=-1).mean().item())
+    if net.actor0 is not None:
+        with torch.no_grad():
+            p, p0 = net.actor.dist(diag_states), net.actor0.dist(diag_states)
+            diag["drift"] = ((p.mu - p0.mu) / p0.log_std.exp()).pow(2).sum(-1).mean().item()
+    return diag
+
+
 def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
@@ -139,7 +196,8 @@ def main():
         env_id, ref_min, ref_max = info.env_id, info.ref_min, info.ref_max
         script = "sac_scratch"
     run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
-    run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track)
+    run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track,
+                ckpts=("online.pt",))
 
     env = C.make_env(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -149,21 +207,23 @@ def main():
     actor = C.SquashedGaussianActor(obs_dim, act_dim).to(device)
     qf = Twin(obs_dim + act_dim).to(device)
     log_alpha = torch.tensor([float(np.log(args.init_alpha))], device=device, requires_grad=True)
+    actor0 = None  # the starting policy, for the drift diagnostic
     if blob is not None:
         actor = C.actor_from_state(blob["actor_config"], blob["actor"], device)
+        actor0 = C.actor_from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)
         qf.load_state_dict(blob["qf"])
-        log_alpha.data.copy_(blob["log_alpha"].to(device))
+        log_alpha.data.copy_(blob["log_temperature"].to(device))
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     if blob is not None and "qf_target" in blob:
         qf_target.load_state_dict(blob["qf_target"])
-    actor_opt = C.Adam(actor.parameters(), lr=args.actor_lr)
-    q_opt = C.Adam(qf.parameters(), lr=args.critic_lr)
-    alpha_opt = C.Adam([log_alpha], lr=args.alpha_lr)
-    if blob is not None and args.load_optimizers and "optimizers" in blob:
-        for opt, key in ((actor_opt, "actor"), (q_opt, "qf"), (alpha_opt, "alpha")):
-            if key in blob["optimizers"]:
-                opt.load_state_dict(blob["optimizers"][key])
+    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),  # keyed by role, as checkpoints store them
+                critic=C.Adam(qf.parameters(), lr=args.critic_lr),
+                temperature=C.Adam([log_alpha], lr=args.alpha_lr))
+    if blob is not None and not run.resuming:
+        carried = C.carry_optimizers(opts, blob.get("optimizers", {})) if args.carry_optimizers else []
+        C.say_carried(carried)
     target_entropy = -float(act_dim)
+    net = SimpleNamespace(actor=actor, actor0=actor0, qf=qf, qf_target=qf_target, log_alpha=log_alpha)
 
     rb = C.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) if ds is not None else 0), device)
     if ds is not None:
@@ -182,19 +242,22 @@ def main():
 
     ckpt_path = run.dir / "online.pt"
     start_step, global_update = 0, 0
-    if args.resume:
+    if run.resuming:
         st = C.load_checkpoint(ckpt_path, phases=("online",), algos=(script,))
         actor.load_state_dict(st["actor"])
         qf.load_state_dict(st["qf"])
         qf_target.load_state_dict(st["qf_target"])
-        log_alpha.data.copy_(st["log_alpha"])
-        for opt, key in ((actor_opt, "actor"), (q_opt, "qf"), (alpha_opt, "alpha")):
+        log_alpha.data.copy_(st["log_temperature"])
+        for key, opt in opts.items():
             opt.load_state_dict(st["optimizers"][key])
         rb.load_state_dict(st["buffer"])
         torch.set_rng_state(st["rng"]["torch"])
         start_step, global_update = st["step"], st["updates"]
         run.truncate_evals("online", start_step)
         print(f"resumed {ckpt_path} at step {start_step}", flush=True)
+    diag_states = C.diagnostic_states(ds, device) if ds is not None else None
+    diag_gen = torch.Generator(device=device)
+    batch, out = None, None
 
     meta = dict(env=env_name, env_id=env_id, level=level, dataset=ds.source if ds is not None else None,
                 seed=args.seed, script="baselines/sac.py")
@@ -202,8 +265,8 @@ def main():
     def save(step):
         C.save_checkpoint(
             ckpt_path, "online", script, meta, actor_config=actor.config, actor=actor.state_dict(),
-            qf=qf.state_dict(), qf_target=qf_target.state_dict(), log_alpha=log_alpha.detach().cpu(),
-            optimizers=dict(actor=actor_opt.state_dict(), qf=q_opt.state_dict(), alpha=alpha_opt.state_dict()),
+            qf=qf.state_dict(), qf_target=qf_target.state_dict(), log_temperature=log_alpha.detach().cpu(),
+            optimizers={k: o.state_dict() for k, o in opts.items()},
             buffer=rb.state_dict(), rng=dict(torch=torch.get_rng_state()), step=step, updates=global_update,
             evals=run.evals)
 
@@ -254,47 +317,25 @@ def main():
 
         if rb.size > args.batch_size:
             with timer:
-                b_obs, b_act, b_rew, b_next, b_done = rb.sample(args.batch_size)
-                # temperature (11): minimise -log_alpha * (log pi(a~|s) - H_bar), H_bar = -|A|
-                with torch.no_grad():
-                    _, logp_t = actor.sample(b_obs)
-                alpha_loss = -(log_alpha * (logp_t + target_entropy)).mean()
-                alpha_opt.zero_grad(set_to_none=True)
-                alpha_loss.backward()
-                alpha_opt.step()
-                alpha = log_alpha.detach().exp()
-                # critic: y = r + gamma (1-d) (min_i Qbar_i(s',a') - alpha log pi(a'|s')), a' ~ pi(s')
-                with torch.no_grad():
-                    next_a, next_logp = actor.sample(b_next)
-                    q_next = qf_target(torch.cat([b_next, next_a], -1)).min(0).values - alpha * next_logp
-                    y = b_rew + args.gamma * (1.0 - b_done) * q_next
-                q = qf(torch.cat([b_obs, b_act], -1))
-                q_loss = (q - y).pow(2).mean(1).sum()
-                q_opt.zero_grad(set_to_none=True)
-                q_loss.backward()
-                q_opt.step()
-                # actor: mean(alpha log pi(a|s) - min_i Q_i(s,a)), a ~ pi(s) reparameterised
-                pi_a, logp = actor.sample(b_obs)
-                q_pi = qf(torch.cat([b_obs, pi_a], -1), detach=True).min(0).values
-                actor_loss = (alpha * logp - q_pi).mean()
-                actor_opt.zero_grad(set_to_none=True)
-                actor_loss.backward()
-                actor_opt.step()
-                with torch.no_grad():
-                    torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
+                batch = rb.sample(args.batch_size)
+                out = update(net, opts, batch, args, target_entropy)
                 global_update += 1
-            guard.update(global_update, qf_loss=q_loss, actor_loss=actor_loss, alpha_loss=alpha_loss)
-            if global_update % 1000 == 0:
-                run.log("losses/qf_loss", q_loss.item() / 2, step)
-                run.log("losses/qf_values", q.mean().item(), step)
-                run.log("losses/actor_loss", actor_loss.item(), step)
-                run.log("losses/alpha", alpha.item(), step)
-                run.log("losses/alpha_loss", alpha_loss.item(), step)
+            guard.update(global_update, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"],
+                         alpha_loss=out["alpha_loss"])
+            if global_update % 1000 == 0 or global_update <= 10:
+                run.log("losses/qf_loss", out["qf_loss"].item() / 2, step)
+                run.log("losses/qf_values", out["q"].mean().item(), step)
+                run.log("losses/actor_loss", out["actor_loss"].item(), step)
+                run.log("losses/alpha", out["alpha"].item(), step)
+                run.log("losses/alpha_loss", out["alpha_loss"].item(), step)
                 run.log("charts/SPS", timer.rate(), step)
 
         done_steps = step + 1
         evaluated = (args.eval_every and done_steps % args.eval_every == 0) or done_steps == args.total_steps
         if evaluated:
+            if out is not None:
+                diag_gen.manual_seed(args.seed * 1_000_003 + done_steps)
+                run.log_diagnostics("online", done_steps, diagnostics(net, batch, out, diag_states, diag_gen))
             rets, last_score = do_eval(done_steps)
             bar.set_postfix(score=f"{last_score:.1f}", ret=f"{rets.mean():.0f}")
         if snap_dir is not None and (done_steps % args.snapshot_every == 0 or done_steps == args.total_steps):

@@ -212,7 +212,7 @@ def plain_cql_update(ref, batch, n=10, gamma=0.99, tau=0.005, w=10.0, thr=10.0, 
                     q(torch.cat([s_rep, pa2], -1)).view(B, n) - plp2.view(B, n),
                     q(torch.cat([s_rep, ra], -1)).view(B, n) - ACT * np.log(0.5)]
             tot = tot + (torch.logsumexp(torch.cat(sets, 1), 1) - q(torch.cat([s, a], -1)).squeeze(-1)).mean()
-        return tot
+        return tot / 2  # averaged over the two critics, as d3rlpy 1.1
 
     with torch.no_grad():
         _, logp = ref.actor.sample(s)
@@ -258,9 +258,9 @@ def fast_sac_ml(seed=0, order="authors", bf16=False):
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=sac_ml.Twin(OBS, bf16=bf16),
                           log_alpha=torch.zeros(1, requires_grad=True))
     opts = dict(actor=C.Adam(actor.parameters(), lr=3e-4),
-                qf=C.Adam(qf.parameters(), lr=3e-4),
-                zf=C.Adam(net.zf.parameters(), lr=3e-4),
-                alpha=C.Adam([net.log_alpha], lr=3e-4))
+                critic=C.Adam(qf.parameters(), lr=3e-4),
+                z=C.Adam(net.zf.parameters(), lr=3e-4),
+                temperature=C.Adam([net.log_alpha], lr=3e-4))
     args = sac_ml.Args(update_order=order)
     return net, (lambda batch: sac_ml.update(net, opts, batch, args, -float(ACT)))
 
@@ -274,8 +274,8 @@ def fast_aca(seed=0, bf16=False):
     net = SimpleNamespace(actor=actor, actor0=copy.deepcopy(actor).requires_grad_(False), rf=rf,
                           rf_target=copy.deepcopy(rf).requires_grad_(False), log_alpha=torch.zeros(1, requires_grad=True))
     opts = dict(actor=C.Adam(actor.parameters(), lr=3e-4),
-                rf=C.Adam(rf.parameters(), lr=3e-4),
-                alpha=C.Adam([net.log_alpha], lr=3e-4))
+                critic=C.Adam(rf.parameters(), lr=3e-4),
+                temperature=C.Adam([net.log_alpha], lr=3e-4))
     args = aca_online.Args(ckpt="")
     return net, (lambda batch: aca_online.update(net, opts, batch, 1.0, 7.0, args, -float(ACT)))
 
@@ -288,11 +288,11 @@ def fast_cql(seed=0, bf16=False):
     actor = C.SquashedGaussianActor(OBS, ACT)
     qf = cql.Twin(OBS + ACT)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False),
-                          log_temp=torch.zeros(1, requires_grad=True), log_alpha=torch.zeros(1, requires_grad=True))
+                          log_temp=torch.zeros(1, requires_grad=True), log_lagrange=torch.zeros(1, requires_grad=True))
     opts = dict(actor=C.Adam(actor.parameters(), lr=1e-4),
-                qf=C.Adam(qf.parameters(), lr=3e-4),
-                temp=C.Adam([net.log_temp], lr=1e-4),
-                alpha=C.Adam([net.log_alpha], lr=1e-4))
+                critic=C.Adam(qf.parameters(), lr=3e-4),
+                temperature=C.Adam([net.log_temp], lr=1e-4),
+                lagrange=C.Adam([net.log_lagrange], lr=1e-4))
     args = cql.Args(bf16=bf16)
     return net, (lambda batch: cql.update(net, opts, batch, args))
 
@@ -301,7 +301,7 @@ def make_plain_cql(fast):
     q1, q2 = plain_pair(fast.qf)
     ref = SimpleNamespace(actor=copy.deepcopy(fast.actor), q1=q1, q2=q2, q1t=copy.deepcopy(q1), q2t=copy.deepcopy(q2),
                           log_temp=fast.log_temp.detach().clone().requires_grad_(True),
-                          log_alpha=fast.log_alpha.detach().clone().requires_grad_(True))
+                          log_alpha=fast.log_lagrange.detach().clone().requires_grad_(True))
     ref.opts = dict(actor=torch.optim.Adam(ref.actor.parameters(), lr=1e-4),
                     qf=torch.optim.Adam(list(q1.parameters()) + list(q2.parameters()), lr=3e-4),
                     temp=torch.optim.Adam([ref.log_temp], lr=1e-4), alpha=torch.optim.Adam([ref.log_alpha], lr=1e-4))

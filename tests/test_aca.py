@@ -145,7 +145,7 @@ def test_chain_sac_ml_align_online(tiny_data, tmp_path):
         assert np.isfinite(rep[key])
     assert rep["max_abs_R_minus_Z"] <= 1e-4 and (off / "align_figure1.png").stat().st_size > 10_000
     al = C.load_checkpoint(off / "aligned.pt", phases=("aligned",))
-    assert float(al["log_alpha"]) == 0.0 and "qf_offline" in al
+    assert float(al["log_temperature"]) == 0.0 and "qf_offline" in al
     on = tmp_path / "on"
     p = run_script("aca_online.py", "--ckpt", off / "aligned.pt", "--total-steps", 300, "--eval-every", 150,
                    "--eval-episodes", 2, "--run-dir", on, "--top-n", 2)

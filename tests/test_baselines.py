@@ -42,7 +42,9 @@ def test_cql_penalty_against_direct_formula():
                     vals.append(qf(torch.cat([s[b], act])[None])[i, 0] - lp)
             per_b.append(torch.logsumexp(torch.stack(vals), 0) - qf(torch.cat([s[b], a[b]])[None])[i, 0])
         total = total + torch.stack(per_b).mean()
-    torch.testing.assert_close(pen, total, rtol=1e-5, atol=1e-5)
+    # d3rlpy 1.1: logsumexp.mean(dim=0).mean() - data_values.mean(dim=0).mean(), i.e. the mean
+    # over the two critics (the TD loss is their sum); a sum would double the conservative weight
+    torch.testing.assert_close(pen, total / 2, rtol=1e-5, atol=1e-5)
     torch.testing.assert_close(q_data, qf(torch.cat([s, a], -1)))
 
 

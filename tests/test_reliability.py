@@ -96,6 +96,50 @@ def test_kill9_then_resume(phase, tiny_data, offline_ckpts, tmp_path):
         assert steps == list(range(0, n + 1, every)), (ph, steps)  # no duplicates, no gaps
 
 
+def kill_when_rows(cmd, run_dir, rows, env, timeout=300):
+    """Start cmd; kill -9 it once evals.csv holds `rows` evaluations (before any checkpoint)."""
+    proc = subprocess.Popen(cmd, cwd=str(ROOT), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            start_new_session=True)
+    t0 = time.time()
+    while not ((run_dir / "evals.csv").is_file() and len(evals(run_dir)) >= rows):
+        assert proc.poll() is None, f"finished before it could be killed: {proc.stderr.read()[-2000:]}"
+        assert time.time() - t0 < timeout
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+
+
+@pytest.mark.parametrize("phase", ["sac_ml", "cql", "aca_online", "sac_from_ckpt", "br", "awac"])
+def test_kill9_before_first_checkpoint_then_resume_starts_over(phase, tiny_data, offline_ckpts, tmp_path):
+    """--resume after a crash before the first checkpoint starts again from step 0, says so in one
+    line, and evals.csv holds only the new attempt's rows."""
+    script, args, ckpt_name, ckpt_phase = _phases(tiny_data, offline_ckpts)[phase]
+    args = list(args)
+    args[args.index("--ckpt-every") + 1] = 0  # no periodic checkpoint: killed before any
+    i = args.index("--total-steps") + 1
+    total = int(args[i])
+    run = tmp_path / "run"
+    env = dict(os.environ, ACA_NO_PROGRESS="1", PYTHONWARNINGS="ignore")
+    long = list(args)
+    long[i] = 100_000
+    if phase == "awac":
+        long[long.index("--offline-steps") + 1] = 100_000
+    cmd = [sys.executable, str(ROOT / script), *map(str, long), *QUICK, "--run-dir", str(run)]
+    kill_when_rows(cmd, run, 2, env)
+    assert not (run / ckpt_name).exists() and len(evals(run)) >= 2
+    cmd = [sys.executable, str(ROOT / script), *map(str, args), *QUICK, "--run-dir", str(run), "--resume"]
+    p = subprocess.run(cmd, cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=600)
+    assert p.returncode == 0, p.stderr[-3000:]
+    assert "starting again from step 0" in p.stdout, p.stdout
+    assert C.load_checkpoint(run / ckpt_name, phases=(ckpt_phase,))["step"] == total
+    every = int(args[args.index("--eval-every") + 1])
+    rows = evals(run)
+    for ph in {r[0] for r in rows}:
+        steps = [r[1] for r in rows if r[0] == ph]
+        n = total if ph == ckpt_phase or phase != "awac" else int(args[args.index("--offline-steps") + 1])
+        assert steps == list(range(0, n + 1, every)), (ph, steps)
+
+
 def test_align_zfit_kill9_then_resume(offline_ckpts, tmp_path):
     env = dict(os.environ, ACA_NO_PROGRESS="1", PYTHONWARNINGS="ignore")
     cmd = [sys.executable, str(ROOT / "align.py"), "--ckpt", str(offline_ckpts / "cql" / "offline.pt"), "--z-steps",

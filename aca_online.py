@@ -401,6 +401,9 @@ def main():
     final = run.evals[-1]
     method = {"none": "ACA", "bc-only": "ACA (BC only)", "r-init-by-q": "ACA (R init by Q)"}[args.ablation]
     method = ("CQL->" if meta.get("offline_algo") == "cql" else "SAC->") + method
+    variants = [v for v, on in (("consistent Z", (blob.get("report") or {}).get("z_target") == "consistent"),
+                                ("carried Adam", bool(blob.get("optimizers")))) if on]
+    method += f" [{', '.join(variants)}]" if variants else ""  # variants of the paper's defaults stay apart
     run.write_summary(script="aca_online.py", method=method, env=env_name, level=level,
                       env_id=env_id, dataset=meta.get("dataset"), seed=args.seed, steps=args.total_steps,
                       final_return=final["return_mean"], final_normalized_score=final["normalized_score"],

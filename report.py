@@ -11,6 +11,9 @@ offline run each one started from) and writes into --out:
   curves.csv               the numbers behind figure2.png
   transfer_drop.md / .csv  min normalised score over the first 20 online evaluations minus the
                            last offline score, per method and dataset (negative = a drop)
+  runs.md / runs.csv       per run (dataset, method, seed): the last offline score, the minimum
+                           over the first 20 online evaluations, the final score and the delta
+A cell over one seed says n=1 instead of a standard deviation of 0.
 """
 
 from __future__ import annotations
@@ -112,7 +115,7 @@ def table2(recs, out: Path) -> str:
             final = np.array([r["final"] for r in rs])
             deltas = np.array([r["final"] - r["offline_score"] for r in rs if r["offline_score"] is not None])
             d_txt = f" ({deltas.mean():+.2f})" if len(deltas) else ""
-            row.append(f"{final.mean():.2f}±{final.std():.2f}{d_txt}")
+            row.append(f"{final.mean():.2f}{spread(final)}{d_txt}")
             totals[m][0] += final.mean()
             totals[m][1] += deltas.mean() if len(deltas) else 0.0
             totals[m][2] += 1
@@ -131,6 +134,43 @@ def table2(recs, out: Path) -> str:
     return md
 
 
+def spread(v) -> str:
+    """'±std' over seeds, or ' (n=1)' where one seed leaves no spread to report."""
+    return f"±{np.std(v):.2f}" if len(v) > 1 else " (n=1)"
+
+
+def per_run(recs, out: Path, first: int) -> str:
+    """One row per run: last offline, min over the first `first` online evaluations, final, delta."""
+    fields = ["dataset", "method", "seed", "last_offline", f"min_first_{first}", "final", "delta", "drop"]
+    rows = []
+    for r in recs:
+        off = r["offline_score"]
+        mn = min(e["score"] for e in r["online"][:first]) if r["online"] else None
+        rows.append(dict(dataset=r["dataset"], method=r["method"], seed=r["seed"], last_offline=off,
+                         **{f"min_first_{first}": mn}, final=r["final"],
+                         delta=None if off is None else r["final"] - off,
+                         drop=None if off is None or mn is None else mn - off))
+    rows.sort(key=lambda x: (x["dataset"], METHOD_ORDER.index(x["method"]) if x["method"] in METHOD_ORDER else 99,
+                             x["method"], x["seed"]))
+
+    def fmt(v, sign=False):
+        return "-" if v is None else (f"{v:+.2f}" if sign else f"{v:.2f}")
+
+    lines = ["| dataset | method | seed | last offline | min of first %d online | final | delta | drop |" % first,
+             "|---|---|---|---|---|---|---|---|"]
+    for x in rows:
+        lines.append(f"| {x['dataset']} | {x['method']} | {x['seed']} | {fmt(x['last_offline'])} | "
+                     f"{fmt(x[f'min_first_{first}'])} | {fmt(x['final'])} | {fmt(x['delta'], True)} | "
+                     f"{fmt(x['drop'], True)} |")
+    md = "\n".join(lines) + "\n"
+    (out / "runs.md").write_text(md)
+    with (out / "runs.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=fields)
+        w.writeheader()
+        w.writerows(rows)
+    return md
+
+
 def transfer_drop(recs, out: Path, first: int) -> str:
     cells = defaultdict(list)
     for r in recs:
@@ -141,7 +181,7 @@ def transfer_drop(recs, out: Path, first: int) -> str:
     rows = []
     for (ds, m), v in sorted(cells.items()):
         v = np.array(v)
-        lines.append(f"| {ds} | {m} | {len(v)} | {v.mean():+.2f}±{v.std():.2f} |")
+        lines.append(f"| {ds} | {m} | {len(v)} | {v.mean():+.2f}{spread(v)} |")
         rows.append(dict(dataset=ds, method=m, seeds=len(v), drop_mean=v.mean(), drop_std=v.std()))
     md = "\n".join(lines) + "\n"
     (out / "transfer_drop.md").write_text(md)
@@ -206,7 +246,8 @@ def main():
     print("Table 2 (final online score, change against the last offline score):\n" + table2(recs, out))
     print(f"Transfer drop (min over the first {args.first_evals} online evaluations - last offline):\n"
           + transfer_drop(recs, out, args.first_evals))
-    print(f"wrote {figure2(recs, out)}, curves.csv, table2.md/csv, transfer_drop.md/csv in {out}")
+    print(f"Per run:\n" + per_run(recs, out, args.first_evals))
+    print(f"wrote {figure2(recs, out)}, curves.csv, table2.md/csv, transfer_drop.md/csv, runs.md/csv in {out}")
 
 
 if __name__ == "__main__":

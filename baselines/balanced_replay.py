@@ -335,7 +335,7 @@ def main():
     guard.check(n_updates)
     save(args.total_steps)
     final = run.evals[-1]
-    run.write_summary(script="baselines/balanced_replay.py", method={"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]],
+    run.write_summary(script="baselines/balanced_replay.py", method={"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]] + (" [carried Adam]" if args.carry_optimizers else ""),
                       env=env_name, level=level, env_id=ds.env_id,
                       dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
                       final_return=final["return_mean"], final_normalized_score=final["normalized_score"],

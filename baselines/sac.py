@@ -350,6 +350,7 @@ def main():
     offline_evals = blob.get("evals", []) if blob is not None else []
     offline_score = offline_evals[-1]["normalized_score"] if offline_evals else None
     method = {"sac_scratch": "SAC", "sac_from_sac_ml": "SAC->SAC", "sac_from_cql": "CQL->SAC"}[script]
+    method += " [carried Adam]" if blob is not None and args.carry_optimizers else ""
     run.write_summary(script=f"baselines/sac.py ({script})", method=method, env=env_name, level=level, env_id=env_id, dataset=meta["dataset"],
                       seed=args.seed, steps=args.total_steps, final_return=final["return_mean"],
                       final_normalized_score=final["normalized_score"], offline_normalized_score=offline_score,

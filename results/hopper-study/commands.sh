@@ -7,7 +7,7 @@ set -euo pipefail
 python sweep.py --envs hopper --levels medium expert --seeds 1 2 3 \
     --methods SAC-ACA SAC-SAC CQL-SAC CQL-BR AWAC --offline-steps 5000 --online-steps 5000 \
     --eval-every 250 --workers 2 --root runs/study-hopper --extra=--ckpt-every=2500
-# keep everything but the checkpoints (evals.csv, summary.json, tensorboard events, align reports)
+# keep everything but the checkpoints and tensorboard events (evals.csv, summary.json, align reports)
 mkdir -p results/hopper-study/runs
-tar -C runs/study-hopper --exclude='*.pt' --exclude='submitit' -cf - . | tar -C results/hopper-study/runs -xf -
+tar -C runs/study-hopper --exclude='*.pt' --exclude='events.out.*' --exclude='submitit' -cf - . | tar -C results/hopper-study/runs -xf -
 python report.py results/hopper-study/runs --out results/hopper-study/report

@@ -246,7 +246,7 @@ def main():
     print("Table 2 (final online score, change against the last offline score):\n" + table2(recs, out))
     print(f"Transfer drop (min over the first {args.first_evals} online evaluations - last offline):\n"
           + transfer_drop(recs, out, args.first_evals))
-    print(f"Per run:\n" + per_run(recs, out, args.first_evals))
+    print("Per run:\n" + per_run(recs, out, args.first_evals))
     print(f"wrote {figure2(recs, out)}, curves.csv, table2.md/csv, transfer_drop.md/csv, runs.md/csv in {out}")
 
 

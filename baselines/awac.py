@@ -20,6 +20,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Optional
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -137,6 +138,29 @@ def awac_weights(q_data: torch.Tensor, v: torch.Tensor, lam: float) -> torch.Ten
     return F.softmax(adv / lam, dim=0) * adv.numel()
 
 
+def update(net, opts, batch, args) -> dict:
+    """One AWAC update (d3rlpy 1.1's order): critic, then the actor on weights from the updated
+    critic, then Polyak; returns the losses."""
+    s, a, r, s2, d = batch
+    with torch.no_grad():  # critic target: no entropy term (temperature ~0)
+        y = r + args.gamma * (1 - d) * net.qf_target(torch.cat([s2, net.actor.sample(s2)], -1)).min(0).values
+    q = net.qf(torch.cat([s, a], -1))
+    q_loss = (q - y).pow(2).mean(1).sum()
+    opts["critic"].zero_grad(set_to_none=True)
+    q_loss.backward()
+    opts["critic"].step()
+    with torch.no_grad():  # advantage weights at the updated critic
+        w = awac_weights(net.qf(torch.cat([s, a], -1)).min(0).values,
+                         net.qf(torch.cat([s, net.actor.sample(s)], -1)).min(0).values, args.lam)
+    actor_loss = -(w * net.actor.log_prob(s, a)).sum()
+    opts["actor"].zero_grad(set_to_none=True)
+    actor_loss.backward()
+    opts["actor"].step()
+    with torch.no_grad():
+        torch._foreach_lerp_(list(net.qf_target.parameters()), list(net.qf.parameters()), args.tau)
+    return dict(qf_loss=q_loss, actor_loss=actor_loss, q=q)
+
+
 def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
@@ -152,6 +176,7 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),
                 critic=C.Adam(qf.parameters(), lr=args.critic_lr))  # keyed by role, as checkpoints store them
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target)
     rb = C.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) + args.total_steps), device)
     rb.add_dataset(ds)  # offline: the dataset; online: prefilled with ALL of it
     off_path, on_path = run.dir / "offline.pt", run.dir / "online.pt"
@@ -188,25 +213,6 @@ def main():
         rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
         return run.log_eval(phase, step, rets, ds.score(rets.mean()), (ds.own_ref_min, ds.own_ref_max))
 
-    def update(s, a, r, s2, d):
-        with torch.no_grad():  # critic target: no entropy term (temperature ~0)
-            y = r + args.gamma * (1 - d) * qf_target(torch.cat([s2, actor.sample(s2)], -1)).min(0).values
-        q = qf(torch.cat([s, a], -1))
-        q_loss = (q - y).pow(2).mean(1).sum()
-        opts["critic"].zero_grad(set_to_none=True)
-        q_loss.backward()
-        opts["critic"].step()
-        with torch.no_grad():  # advantage weights at the updated critic
-            w = awac_weights(qf(torch.cat([s, a], -1)).min(0).values,
-                             qf(torch.cat([s, actor.sample(s)], -1)).min(0).values, args.lam)
-        actor_loss = -(w * actor.log_prob(s, a)).sum()
-        opts["actor"].zero_grad(set_to_none=True)
-        actor_loss.backward()
-        opts["actor"].step()
-        with torch.no_grad():
-            torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
-        return q_loss, actor_loss, q
-
     def check(logs, step):
         for name, v in logs.items():
             run.log(name, v, step)
@@ -221,7 +227,8 @@ def main():
         bar = C.progress(args.offline_steps, off_start, desc="awac offline")
         for it in range(off_start, args.offline_steps):
             with timer:
-                q_loss, actor_loss, q = update(*rb.sample(args.batch_size))
+                out = update(net, opts, rb.sample(args.batch_size), args)
+            q_loss, actor_loss, q = out["qf_loss"], out["actor_loss"], out["q"]
             done = it + 1
             guard.update(done, qf_loss=q_loss, actor_loss=actor_loss)
             if done % 1000 == 0:
@@ -253,7 +260,8 @@ def main():
             obs, _ = env.reset()
             ep_ret = 0.0
         with timer_on:
-            q_loss, actor_loss, q = update(*rb.sample(args.batch_size))
+            out = update(net, opts, rb.sample(args.batch_size), args)
+        q_loss, actor_loss = out["qf_loss"], out["actor_loss"]
         done = step + 1
         guard.update(args.offline_steps + done, qf_loss=q_loss, actor_loss=actor_loss)
         if done % 1000 == 0:

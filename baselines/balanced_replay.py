@@ -9,9 +9,10 @@ original's ensemble of 5 and epoch loop are not used).
       L_w = mean(-log(2 / (w_off + 1) + 1e-10)) + mean(-log(2 w_on / (w_on + 1) + 1e-10)).
   After each update the sampled RL indices get priority w^(1/T) / (mean(w_off^(1/T)) + 1e-10),
   T = 5, clamped to [1e-3, 1e3] (Off2OnRL's constant: a density net at 0 on every offline sample
-  gives 1e3, not 0/0); a non-finite priority stops the run (exit 3) with its step. Dataset samples start at priority 1; new online samples enter at the
-  running max priority, which never decreases and is preset to M f / ((1 - f) N) (f = 0.5,
-  N = 1000, M = dataset size) before going online.
+  gives 1e3, not 0/0); a non-finite priority stops the run (exit 3) with its step. Dataset
+  samples start at priority 1; new online samples enter at the running max priority, which never
+  decreases and is preset to M f / ((1 - f) N) (f = 0.5, N = 1000, M = dataset size) before
+  going online.
 The policy, twin Q (+targets) and the temperature's value come from the checkpoint, with fresh
 Adam states, as in every transfer of this project (--carry-optimizers carries the actor's,
 critic's and temperature's; Off2OnRL restarts its temperature at 1, which we do not).
@@ -28,6 +29,7 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Optional
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -168,6 +170,79 @@ class FIFO:
         return self.s[idx], self.a[idx]
 
 
+class Prioritised:
+    """Balanced replay's RL buffer on top of a ReplayBuffer: the dataset rows at priority 1, then
+    every online sample, which enters at the running max priority; minibatch indices are drawn
+    with replacement in proportion to priority; after an update the drawn rows get new priorities,
+    and the running max (preset before going online) never decreases."""
+
+    def __init__(self, rb, n_offline: int, max_prio: float):
+        self.rb, self.max_prio = rb, float(max_prio)
+        self.prio = torch.zeros(rb.capacity, device=rb.obs.device)
+        self.prio[:n_offline] = 1.0
+
+    def add(self, obs, act, rew, next_obs, done) -> int:
+        i = self.rb.ptr
+        self.rb.add(obs, act, rew, next_obs, done)
+        self.prio[i] = self.max_prio  # new online samples enter at the running max priority
+        return i
+
+    def draw(self, n: int) -> torch.Tensor:
+        return torch.multinomial(self.prio[:self.rb.size], n, replacement=True)
+
+    def batch(self, idx):
+        rb = self.rb
+        return rb.obs[idx], rb.act[idx], rb.rew[idx], rb.next_obs[idx], rb.done[idx]
+
+    def set(self, idx, new_p) -> None:
+        """Write the drawn rows' priorities; a non-finite one is a NonFiniteError (multinomial
+        would raise on the next draw)."""
+        top = float(new_p.max())  # NaN if any is NaN (torch's max propagates it)
+        if not math.isfinite(top):
+            raise C.NonFiniteError("non-finite balanced-replay priority")
+        self.prio[idx] = new_p
+        self.max_prio = max(self.max_prio, top)
+
+
+def update(net, opts, batch, off_fifo, on_fifo, args, target_entropy: float) -> dict:
+    """One CQL->BR update: SAC on the prioritised minibatch (temperature (11), critic, actor,
+    Polyak), then the density-ratio net on `batch_size` offline + `batch_size` online samples,
+    then the new priorities of the minibatch's rows (returned as `priorities`)."""
+    s, a, r, s2, d = batch
+
+    def step_(loss, key):
+        opts[key].zero_grad(set_to_none=True)
+        loss.backward()
+        opts[key].step()
+
+    with torch.no_grad():
+        _, logp_t = net.actor.sample(s)
+    alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()
+    step_(alpha_loss, "temperature")
+    alpha = net.log_alpha.detach().exp()
+    with torch.no_grad():
+        a2, logp2 = net.actor.sample(s2)
+        y = r + args.gamma * (1 - d) * (net.qf_target(torch.cat([s2, a2], -1)).min(0).values - alpha * logp2)
+    q = net.qf(torch.cat([s, a], -1))
+    q_loss = (q - y).pow(2).mean(1).sum()
+    step_(q_loss, "critic")
+    pa, logp = net.actor.sample(s)
+    actor_loss = (alpha * logp - net.qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
+    step_(actor_loss, "actor")
+    with torch.no_grad():
+        torch._foreach_lerp_(list(net.qf_target.parameters()), list(net.qf.parameters()), args.tau)
+    # density-ratio net on offline + online samples, then the new priorities
+    s_off, a_off = off_fifo.sample(args.batch_size)
+    s_on, a_on = on_fifo.sample(args.batch_size)
+    w_off, w_on = net.wnet(s_off, a_off), net.wnet(s_on, a_on)
+    w_loss = density_loss(w_off, w_on)
+    step_(w_loss, "density")
+    with torch.no_grad():
+        new_p = priorities(net.wnet(s, a), net.wnet(s_off, a_off), args.temperature)
+    return dict(alpha_loss=alpha_loss, qf_loss=q_loss, q=q, actor_loss=actor_loss, alpha=alpha,
+                density_loss=w_loss, priorities=new_p)
+
+
 def main():
     args = C.cli(Args, description=__doc__)
     if args.no_offline_data:
@@ -204,14 +279,13 @@ def main():
         carried = C.carry_optimizers(opts, blob.get("optimizers", {})) if args.carry_optimizers else []
         C.say_carried(carried)
     target_entropy = -float(act_dim)
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, log_alpha=log_alpha, wnet=wnet)
 
     # the prioritised RL buffer: dataset (priority 1) followed by every online sample
     cap = len(ds) + args.total_steps
     rb = C.ReplayBuffer(obs_dim, act_dim, cap, device)
     rb.add_dataset(ds)
-    prio = torch.zeros(cap, device=device)
-    prio[:len(ds)] = 1.0
-    max_prio = len(ds) * args.f / ((1.0 - args.f) * args.n_prior)
+    pb = Prioritised(rb, len(ds), len(ds) * args.f / ((1.0 - args.f) * args.n_prior))
     off_fifo = FIFO(obs_dim, act_dim, min(args.offline_cap, len(ds)), device)
     off_fifo.add(rb.obs[:min(len(ds), args.offline_cap)], rb.act[:min(len(ds), args.offline_cap)])
     on_fifo = FIFO(obs_dim, act_dim, args.online_cap, device)
@@ -228,8 +302,8 @@ def main():
         online = st["online"]
         rb.add_batch(*(online[k].numpy() for k in ("obs", "act", "rew", "next_obs", "done")))
         on_fifo.add(online["obs"].to(device), online["act"].to(device))
-        prio[:rb.size] = st["priorities"].to(device)
-        max_prio, step0, n_updates = st["max_prio"], st["step"], st["updates"]
+        pb.prio[:rb.size] = st["priorities"].to(device)
+        pb.max_prio, step0, n_updates = st["max_prio"], st["step"], st["updates"]
         torch.set_rng_state(st["rng"]["torch"])
         run.truncate_evals("online", step0)
         print(f"resumed {ckpt_path} at step {step0}", flush=True)
@@ -245,7 +319,7 @@ def main():
         C.save_checkpoint(ckpt_path, "online", script, meta, actor_config=actor.config, actor=actor.state_dict(),
                           qf=qf.state_dict(), qf_target=qf_target.state_dict(), wnet=wnet.state_dict(),
                           log_temperature=log_alpha.detach().cpu(), optimizers={k: o.state_dict() for k, o in opts.items()},
-                          online=online, priorities=prio[:rb.size].clone().cpu(), max_prio=max_prio,
+                          online=online, priorities=pb.prio[:rb.size].clone().cpu(), max_prio=pb.max_prio,
                           rng=dict(torch=torch.get_rng_state()), step=step, updates=n_updates, evals=run.evals,
                           offline_evals=offline_evals)
 
@@ -253,11 +327,6 @@ def main():
         rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
         return run.log_eval("online", step, rets, C.normalized_score(rets.mean(), info.ref_min, info.ref_max),
                             (ds.own_ref_min, ds.own_ref_max))
-
-    def step_(loss, key):
-        opts[key].zero_grad(set_to_none=True)
-        loss.backward()
-        opts[key].step()
 
     if step0 == 0:
         do_eval(0)
@@ -271,9 +340,7 @@ def main():
         action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None],
                            deterministic=False)[0].cpu().numpy()
         next_obs, reward, term, trunc, _ = env.step(action)
-        i_new = rb.ptr
-        rb.add(obs, action, reward, next_obs, term)
-        prio[i_new] = max_prio  # new online samples enter at the running max priority
+        i_new = pb.add(obs, action, reward, next_obs, term)
         on_fifo.add(rb.obs[i_new:i_new + 1], rb.act[i_new:i_new + 1])
         ep_ret, obs = ep_ret + reward, next_obs
         if term or trunc:
@@ -281,46 +348,21 @@ def main():
             obs, _ = env.reset()
             ep_ret = 0.0
         with timer:
-            idx = torch.multinomial(prio[:rb.size], args.batch_size, replacement=True)
-            s, a, r, s2, d = rb.obs[idx], rb.act[idx], rb.rew[idx], rb.next_obs[idx], rb.done[idx]
-            # SAC: temperature (11), critic, actor
-            with torch.no_grad():
-                _, logp_t = actor.sample(s)
-            alpha_loss = -(log_alpha * (logp_t + target_entropy)).mean()
-            step_(alpha_loss, "temperature")
-            alpha = log_alpha.detach().exp()
-            with torch.no_grad():
-                a2, logp2 = actor.sample(s2)
-                y = r + args.gamma * (1 - d) * (qf_target(torch.cat([s2, a2], -1)).min(0).values - alpha * logp2)
-            q = qf(torch.cat([s, a], -1))
-            q_loss = (q - y).pow(2).mean(1).sum()
-            step_(q_loss, "critic")
-            pa, logp = actor.sample(s)
-            actor_loss = (alpha * logp - qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
-            step_(actor_loss, "actor")
-            with torch.no_grad():
-                torch._foreach_lerp_(list(qf_target.parameters()), list(qf.parameters()), args.tau)
-            # density-ratio net on 256 offline + 256 online samples, then the new priorities
-            s_off, a_off = off_fifo.sample(args.batch_size)
-            s_on, a_on = on_fifo.sample(args.batch_size)
-            w_off, w_on = wnet(s_off, a_off), wnet(s_on, a_on)
-            w_loss = density_loss(w_off, w_on)
-            step_(w_loss, "density")
-            with torch.no_grad():
-                new_p = priorities(wnet(s, a), wnet(s_off, a_off), args.temperature)
-                top = float(new_p.max())  # NaN if any is NaN (torch's max propagates it)
-                if not math.isfinite(top):  # torch.multinomial would raise on the next draw
-                    raise C.NonFiniteError(
-                        f"non-finite balanced-replay priority at step {step + 1}; stopped, the last good checkpoint "
-                        f"is {ckpt_path if ckpt_path.exists() else 'none written yet'} (check the density-ratio net)")
-                prio[idx] = new_p
-                max_prio = max(max_prio, top)
+            idx = pb.draw(args.batch_size)
+            out = update(net, opts, pb.batch(idx), off_fifo, on_fifo, args, target_entropy)
+            try:
+                pb.set(idx, out["priorities"])
+            except C.NonFiniteError as e:
+                raise C.NonFiniteError(f"{e} at step {step + 1}; stopped, the last good checkpoint is "
+                                       f"{ckpt_path if ckpt_path.exists() else 'none written yet'} "
+                                       "(check the density-ratio net)") from None
             n_updates += 1
-        guard.update(n_updates, qf_loss=q_loss, actor_loss=actor_loss, alpha_loss=alpha_loss, density_loss=w_loss)
-        if n_updates % 1000 == 0:
-            logs = {"losses/qf_loss": q_loss.item() / 2, "losses/qf_values": q.mean().item(),
-                    "losses/actor_loss": actor_loss.item(), "losses/alpha": alpha.item(),
-                    "losses/density_loss": w_loss.item(), "charts/max_priority": max_prio,
+        guard.update(n_updates, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"], alpha_loss=out["alpha_loss"],
+                     density_loss=out["density_loss"])
+        if n_updates % 1000 == 0 or n_updates <= 10:
+            logs = {"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
+                    "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
+                    "losses/density_loss": out["density_loss"].item(), "charts/max_priority": pb.max_prio,
                     "charts/online_fraction": float((idx >= len(ds)).float().mean()), "charts/SPS": timer.rate()}
             for name, v in logs.items():
                 run.log(name, v, step + 1)

@@ -1,4 +1,4 @@
-"""Issue 3: the ACA pipeline's pieces against their formulas, and the three scripts chained."""
+"""The ACA pipeline's pieces against their formulas, and the three scripts chained."""
 
 import math
 

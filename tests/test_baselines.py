@@ -1,4 +1,4 @@
-"""Issue 5: each baseline's loss against a direct computation of its formula; the scripts chained."""
+"""Each baseline's loss against a direct computation of its formula; the scripts chained."""
 
 import math
 import sys
@@ -154,7 +154,10 @@ def test_cql_chain(tiny_data, tmp_path):
     _ok(run_script("baselines/balanced_replay.py", "--ckpt", off / "offline.pt", "--total-steps", 30, *STEPS,
                    "--run-dir", tmp_path / "br"))
     st = C.load_checkpoint(tmp_path / "br" / "online.pt", phases=("online",), algos=("br_from_cql",))
-    assert st["priorities"].shape[0] == 800 + 30 and st["max_prio"] >= 800 * 0.5 / (0.5 * 1000)
+    prio = st["priorities"]
+    assert prio.shape[0] == 800 + 30
+    assert (prio[:800] != 1.0).any()  # drawn dataset rows got their priorities written back
+    assert st["max_prio"] >= float(prio.max())  # the running max covers every stored priority
 
 
 def test_sac_ml_to_sac_and_ablations(tiny_data, tmp_path):

@@ -1,4 +1,4 @@
-"""Issue 2: reading D4RL / Minari / built-in data, validation, and one-line errors."""
+"""Reading D4RL / Minari / built-in data, validation, and one-line errors."""
 
 import json
 

@@ -1,4 +1,4 @@
-"""Issue 4: the fast updates equal the plain reference implementations (fp32, same seed, same batches)."""
+"""The fast updates equal the plain reference implementations (fp32, same seed, same batches)."""
 
 import importlib.util
 import sys

@@ -1,4 +1,4 @@
-"""Issue 7: bad input, interruption (kill -9 then --resume), the non-finite guard, determinism."""
+"""Bad input, interruption (kill -9 then --resume), the non-finite guard, determinism."""
 
 import csv
 import os

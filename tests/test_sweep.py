@@ -1,4 +1,4 @@
-"""Issue 6: a tiny grid end to end (local processes and submitit's local executor), then the report."""
+"""A tiny grid end to end (local processes and submitit's local executor), then the report."""
 
 import csv
 import json

@@ -1,0 +1,162 @@
+"""Published constants and the rules around the updates: D4RL's reference returns and the
+normalised score, episode boundaries, medium-replay's proportions, the k schedule as the online
+loop applies it, App. F's beta x 1.5, and report.py's statistics on a synthetic grid."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from conftest import C, run_script
+
+# D4RL's infos.py REF_MIN_SCORE / REF_MAX_SCORE for the -v2 MuJoCo datasets
+D4RL_REFS = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0), "walker2d": (1.629008, 4592.3)}
+
+
+@pytest.mark.parametrize("env", sorted(D4RL_REFS))
+def test_reference_returns_and_normalised_score(env):
+    info = C.check_env_level(env, "medium")
+    lo, hi = D4RL_REFS[env]
+    assert (info.ref_min, info.ref_max) == (lo, hi)
+    ret = 1234.5
+    assert C.normalized_score(ret, info.ref_min, info.ref_max) == pytest.approx(100 * (ret - lo) / (hi - lo))
+    assert C.normalized_score(hi, lo, hi) == pytest.approx(100.0) and C.normalized_score(lo, lo, hi) == 0.0
+
+
+def _dataset(obs, nxt, term, tout, rew):
+    n = len(obs)
+    return C.Dataset(observations=np.asarray(obs, np.float32), actions=np.zeros((n, 1), np.float32),
+                     rewards=np.asarray(rew, np.float32), next_observations=np.asarray(nxt, np.float32),
+                     terminals=np.asarray(term, bool), timeouts=np.asarray(tout, bool), env_id="Hopper-v4",
+                     ref_min=0.0, ref_max=1.0, source="test", path="")
+
+
+def test_episode_bounds_split_where_next_observation_does_not_continue():
+    """Rows 0-1 chain, row 2 starts elsewhere (no terminal, no timeout); row 3 terminal; row 5 timeout."""
+    obs = [[0], [1], [5], [6], [7], [8], [9]]
+    nxt = [[1], [2], [6], [7], [8], [9], [10]]
+    term = [0, 0, 0, 1, 0, 0, 0]
+    tout = [0, 0, 0, 0, 0, 1, 0]
+    ds = _dataset(obs, nxt, term, tout, [1, 2, 3, 4, 5, 6, 7])
+    assert ds.episode_bounds() == [(0, 2), (2, 4), (4, 6), (6, 7)]
+    np.testing.assert_allclose(ds.episode_returns(), [3, 7, 11, 7])
+    np.testing.assert_array_equal(np.sort(ds.top_episodes(1)), [4, 5])
+
+
+def test_medium_replay_proportions_follow_training_steps(tiny_data, tiny_agent):
+    """Medium-replay rolls out every snapshot before the medium one for the training steps it
+    stood for: tiny agent at steps 0, 1000, 2000 (medium), 3000 -> snapshots 0 and 1000, half each."""
+    import h5py
+
+    with h5py.File(tiny_data / "hopper-medium-replay.hdf5", "r") as f:
+        prov = json.loads(f["metadata"].attrs["provenance"])
+        n = len(f["rewards"])
+    assert prov["snapshots"] == ["policy_0000000.pt", "policy_0001000.pt"]
+    assert prov["steps"] == [n // 2, n - n // 2] and n == 800
+
+
+def test_medium_replay_proportions_with_random_warmup(tiny_agent, tmp_path):
+    """With 500 uniform-random warm-up steps, spans are random 500, snapshot 0 for 1000 - 500,
+    snapshot 1000 for 1000: proportions 1 : 1 : 2."""
+    import shutil
+
+    import h5py
+
+    agent = tmp_path / "hopper"
+    shutil.copytree(tiny_agent, agent)
+    man = json.loads((agent / "manifest.json").read_text())
+    man["random_steps"] = 500
+    (agent / "manifest.json").write_text(json.dumps(man))
+    p = run_script("make_dataset.py", "--env", "hopper", "--out", tmp_path / "d", "--steps-per-level", 800,
+                   "--snapshots", agent, "--levels", "medium-replay")
+    assert p.returncode == 0, p.stderr[-2000:]
+    with h5py.File(tmp_path / "d" / "hopper-medium-replay.hdf5", "r") as f:
+        prov = json.loads(f["metadata"].attrs["provenance"])
+    assert prov["snapshots"] == [None, "policy_0000000.pt", "policy_0001000.pt"]
+    assert prov["steps"] == [200, 200, 400]
+
+
+@pytest.fixture(scope="module")
+def aligned(tiny_data, tmp_path_factory):
+    root = tmp_path_factory.mktemp("aligned")
+    p = run_script("sac_ml.py", "--dataset", tiny_data / "hopper-medium-replay.hdf5", "--env", "hopper", "--level",
+                   "medium-replay", "--total-steps", 20, "--eval-every", 0, "--eval-episodes", 1, "--run-dir", root)
+    assert p.returncode == 0, p.stderr[-2000:]
+    p = run_script("align.py", "--ckpt", root / "offline.pt", "--diag-samples", 200, "--no-figure")
+    assert p.returncode == 0, p.stderr[-2000:]
+    return root / "aligned.pt"
+
+
+def test_k_decays_once_per_update_in_the_loop(aligned, tmp_path):
+    """k <- max(k - k0 / (K * 1000), k_min) once per update: after U updates, k = k0 - U k0/(K 1000)."""
+    p = run_script("aca_online.py", "--ckpt", aligned, "--total-steps", 300, "--eval-every", 0, "--eval-episodes", 1,
+                   "--top-n", 3, "--k0", 1.0, "--k-decay-k", 1.0, "--k-min", 0.0, "--run-dir", tmp_path / "on")
+    assert p.returncode == 0, p.stderr[-2000:]
+    st = C.load_checkpoint(tmp_path / "on" / "online.pt")
+    u = st["updates"]
+    assert 0 < u <= 300
+    assert st["k"] == pytest.approx(1.0 - u * 1.0 / 1000.0, abs=1e-9)
+
+
+@pytest.mark.parametrize("level,expect", [("expert", 22.5), ("medium-expert", 22.5), ("medium-replay", 10.5),
+                                          ("medium", 7.0)])
+def test_no_offline_data_raises_beta_by_half_where_appendix_f_says(aligned, tmp_path, level, expect):
+    p = run_script("aca_online.py", "--ckpt", aligned, "--level", level, "--no-offline-data", "--total-steps", 2,
+                   "--eval-every", 0, "--eval-episodes", 1, "--run-dir", tmp_path / level)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert f"beta {expect}," in p.stdout and "top-0 episodes" in p.stdout, p.stdout
+
+
+def _fake_run(root, name, method, seed, offline, online, level="medium"):
+    d = root / name
+    d.mkdir(parents=True)
+    with (d / "evals.csv").open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(C.EVAL_FIELDS)
+        for i, v in enumerate(online):
+            w.writerow(["online", i * 1000, v * 10, 0.0, v])
+    (d / "summary.json").write_text(json.dumps(dict(method=method, env="hopper", level=level, seed=seed,
+                                                    final_normalized_score=online[-1],
+                                                    offline_normalized_score=offline)))
+
+
+def test_report_statistics_on_a_synthetic_grid(tmp_path):
+    """Two methods, two seeds, known numbers: every cell of table2 and of the transfer drop."""
+    runs = tmp_path / "runs"
+    _fake_run(runs, "a1", "SAC->ACA", 1, 50.0, [50, 40, 60, 70])
+    _fake_run(runs, "a2", "SAC->ACA", 2, 40.0, [40, 45, 50, 90])
+    _fake_run(runs, "s1", "SAC->SAC", 1, 50.0, [50, 5, 10, 20])
+    p = run_script("report.py", runs, "--out", tmp_path / "rep", "--first-evals", 3)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rows = {r["method"]: r for r in csv.DictReader((tmp_path / "rep" / "table2.csv").open())}
+    # SAC->ACA finals 70, 90: mean 80, population std 10; deltas 20, 50: mean 35, std 15
+    assert float(rows["SAC->ACA"]["final_mean"]) == pytest.approx(80.0)
+    assert float(rows["SAC->ACA"]["final_std"]) == pytest.approx(10.0)
+    assert float(rows["SAC->ACA"]["delta_mean"]) == pytest.approx(35.0)
+    assert float(rows["SAC->ACA"]["delta_std"]) == pytest.approx(15.0)
+    assert float(rows["SAC->SAC"]["final_mean"]) == pytest.approx(20.0)
+    md = (tmp_path / "rep" / "table2.md").read_text()
+    assert "80.00±10.00 (+35.00)" in md and "20.00 (n=1) (-30.00)" in md
+    drops = {r["method"]: r for r in csv.DictReader((tmp_path / "rep" / "transfer_drop.csv").open())}
+    # min over the first 3 online evaluations minus the last offline: ACA 40-50=-10, 40-40=0; SAC 5-50=-45
+    assert float(drops["SAC->ACA"]["drop_mean"]) == pytest.approx(-5.0)
+    assert float(drops["SAC->ACA"]["drop_std"]) == pytest.approx(5.0)
+    assert float(drops["SAC->SAC"]["drop_mean"]) == pytest.approx(-45.0)
+    per_run = list(csv.DictReader((tmp_path / "rep" / "runs.csv").open()))
+    got = {(r["method"], r["seed"]): (float(r["min_first_3"]), float(r["delta"])) for r in per_run}
+    assert got == {("SAC->ACA", "1"): (40.0, 20.0), ("SAC->ACA", "2"): (40.0, 50.0), ("SAC->SAC", "1"): (5.0, -30.0)}
+
+
+@pytest.mark.parametrize("ablation,source", [("none", "rf"), ("r-init-by-q", "qf_offline"), ("bc-only", "qf_offline")])
+def test_online_critic_starts_from_z_or_from_the_offline_q(aligned, tmp_path, ablation, source):
+    """ACA's R starts as R = Z (Algorithm 2); both ablations of section 6.5 start R from the
+    offline Q. One step without offline data makes no update, so online.pt holds the start."""
+    p = run_script("aca_online.py", "--ckpt", aligned, "--ablation", ablation, "--no-offline-data", "--total-steps", 1,
+                   "--eval-every", 0, "--eval-episodes", 1, "--run-dir", tmp_path / "on")
+    assert p.returncode == 0, p.stderr[-2000:]
+    st, al = C.load_checkpoint(tmp_path / "on" / "online.pt"), C.load_checkpoint(aligned)
+    assert st["updates"] == 0
+    for k, v in al[source].items():
+        assert torch.equal(st["rf"][k], v), k

@@ -85,60 +85,6 @@ def setup_torch(seed: int, threads: int, device: str) -> torch.device:
     return dev
 
 
-class Adam(torch.optim.Adam):
-    """torch.optim.Adam, fused where the device has the kernel (cpu, cuda), with a lean step().
-
-    After the first step (which torch's own code takes, creating the state), step() calls the
-    same fused kernel on the same state tensors directly, skipping torch.optim's per-call
-    grouping, hooks and checks: 0.05-0.13 ms per call on one CPU core, and an SAC+ML update makes
-    four. Results and state_dict are torch's own (tests/test_equivalence.py); any case the lean
-    path does not cover (several groups or dtypes, a parameter without a gradient, amsgrad, a
-    device without the fused kernel) takes torch's step().
-    """
-
-    def __init__(self, params, lr: float):
-        params = list(params)
-        dev = params[0]["params"][0].device if isinstance(params[0], dict) else params[0].device
-        super().__init__(params, lr=lr, fused=dev.type in ("cpu", "cuda"))
-        self._lean = None  # (params, exp_avgs, exp_avg_sqs, steps), built after the first step
-
-    def load_state_dict(self, state_dict):
-        super().load_state_dict(state_dict)
-        self._lean = None
-
-    def zero_grad(self, set_to_none: bool = True):
-        if self._lean is None or not set_to_none:
-            return super().zero_grad(set_to_none)
-        for p in self._lean[0]:
-            p.grad = None
-
-    def _build_lean(self):
-        g = self.param_groups
-        ps = g[0]["params"]
-        st = [self.state.get(p, {}) for p in ps]
-        ok = (len(g) == 1 and g[0]["fused"] and not g[0]["amsgrad"] and not g[0]["maximize"]
-              and not g[0]["differentiable"] and not g[0].get("decoupled_weight_decay", False)
-              and not torch.is_tensor(g[0]["lr"])
-              and all("exp_avg" in s for s in st)
-              and len({(p.device, p.dtype) for p in ps}) == 1 and hasattr(torch, "_fused_adam_"))
-        return (ps, [s["exp_avg"] for s in st], [s["exp_avg_sq"] for s in st], [s["step"] for s in st]) if ok else None
-
-    @torch.no_grad()
-    def step(self, closure=None):
-        lean = self._lean
-        grads = None if lean is None or closure is not None else [p.grad for p in lean[0]]
-        if grads is None or any(x is None for x in grads):
-            loss = super().step(closure)
-            self._lean = self._build_lean()
-            return loss
-        ps, m, v, steps = lean
-        g = self.param_groups[0]
-        torch._foreach_add_(steps, 1)
-        torch._fused_adam_(ps, grads, m, v, [], steps, amsgrad=False, lr=g["lr"], beta1=g["betas"][0],
-                           beta2=g["betas"][1], weight_decay=g["weight_decay"], eps=g["eps"], maximize=False)
-        return None
-
-
 # ----------------------------------------------------------------------------------------------
 # Environments and normalised scores
 # ----------------------------------------------------------------------------------------------

@@ -208,7 +208,8 @@ def update(net, opts, batch, k: float, beta: float, args, target_entropy: float)
     grad_norm = nn.utils.clip_grad_norm_(net.actor.parameters(), args.actor_grad_clip)
     opts["actor"].step()
     with torch.no_grad():
-        torch._foreach_lerp_(list(net.rf_target.parameters()), list(net.rf.parameters()), args.tau)
+        for t, p in zip(net.rf_target.parameters(), net.rf.parameters()):
+            t.lerp_(p, args.tau)
     return dict(alpha_loss=alpha_loss, qf_loss=q_loss, q=q, y=y, actor_loss=actor_loss, alpha=alpha,
                 grad_norm=grad_norm, c_beta=cb_s)
 
@@ -295,9 +296,9 @@ def main():
         rf.load_state_dict(blob["qf_offline"])  # R_i initialised from the offline Q_mu_i
     rf_target = copy.deepcopy(rf).requires_grad_(False)
     log_alpha = torch.zeros(1, device=device, requires_grad=True)  # alpha reset to 1
-    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),  # keyed by role, as checkpoints store them
-                critic=C.Adam(rf.parameters(), lr=args.critic_lr),
-                temperature=C.Adam([log_alpha], lr=args.alpha_lr))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
+                critic=torch.optim.Adam(rf.parameters(), lr=args.critic_lr, fused=True),
+                temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
     if not run.resuming:  # the offline states travel only with align.py --carry-optimizers (the authors' code)
         C.say_carried(C.carry_optimizers(opts, blob.get("optimizers", {})), "align.py --carry-optimizers")
     target_entropy = -float(act_dim)

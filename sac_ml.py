@@ -221,7 +221,8 @@ def update(net, opts, batch, args, target_entropy) -> dict:
             z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
             step_(z_loss, "z")
     with torch.no_grad():  # Polyak on the Q targets
-        torch._foreach_lerp_(list(net.qf_target.parameters()), list(net.qf.parameters()), args.tau)
+        for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
+            t.lerp_(p, args.tau)
     return dict(alpha_loss=a_loss, qf_loss=q_loss, q=q, z_loss=z_loss, z_res=z_res, actor_loss=pi_loss, ml=ml,
                 lam=lam, alpha=alpha)
 
@@ -247,10 +248,10 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     zf = Twin(obs_dim, bf16=args.bf16).to(device)  # Z_1, Z_2 (no target network: semi-gradient, Eq. 14)
     log_alpha = torch.tensor([float(np.log(args.init_alpha))], device=device, requires_grad=True)
-    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),  # keyed by role, as checkpoints store them
-                critic=C.Adam(qf.parameters(), lr=args.critic_lr),
-                z=C.Adam(zf.parameters(), lr=args.z_lr),
-                temperature=C.Adam([log_alpha], lr=args.alpha_lr))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
+                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
+                z=torch.optim.Adam(zf.parameters(), lr=args.z_lr, fused=True),
+                temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
     target_entropy = -float(act_dim)  # H_bar = |A| (Table 9), standard SAC target entropy -|A|
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, zf=zf, log_alpha=log_alpha)
 

@@ -157,7 +157,8 @@ def update(net, opts, batch, args) -> dict:
     actor_loss.backward()
     opts["actor"].step()
     with torch.no_grad():
-        torch._foreach_lerp_(list(net.qf_target.parameters()), list(net.qf.parameters()), args.tau)
+        for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
+            t.lerp_(p, args.tau)
     return dict(qf_loss=q_loss, actor_loss=actor_loss, q=q)
 
 
@@ -174,8 +175,8 @@ def main():
     actor = AWACPolicy(obs_dim, act_dim).to(device)
     qf = Twin(obs_dim + act_dim).to(device)
     qf_target = copy.deepcopy(qf).requires_grad_(False)
-    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),
-                critic=C.Adam(qf.parameters(), lr=args.critic_lr))  # keyed by role, as checkpoints store them
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),
+                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True))  # keyed by role, as checkpoints store them
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target)
     rb = C.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) + args.total_steps), device)
     rb.add_dataset(ds)  # offline: the dataset; online: prefilled with ALL of it

@@ -230,7 +230,8 @@ def update(net, opts, batch, off_fifo, on_fifo, args, target_entropy: float) -> 
     actor_loss = (alpha * logp - net.qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
     step_(actor_loss, "actor")
     with torch.no_grad():
-        torch._foreach_lerp_(list(net.qf_target.parameters()), list(net.qf.parameters()), args.tau)
+        for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
+            t.lerp_(p, args.tau)
     # density-ratio net on offline + online samples, then the new priorities
     s_off, a_off = off_fifo.sample(args.batch_size)
     s_on, a_on = on_fifo.sample(args.batch_size)
@@ -271,10 +272,10 @@ def main():
     qf_target.load_state_dict(blob.get("qf_target", blob["qf"]))
     log_alpha = blob["log_temperature"].clone().to(device).requires_grad_(True)
     wnet = DensityRatio(obs_dim + act_dim).to(device)
-    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),  # keyed by role, as checkpoints store them
-                critic=C.Adam(qf.parameters(), lr=args.critic_lr),
-                temperature=C.Adam([log_alpha], lr=args.alpha_lr),
-                density=C.Adam(wnet.parameters(), lr=args.density_lr))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
+                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
+                temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True),
+                density=torch.optim.Adam(wnet.parameters(), lr=args.density_lr, fused=True))
     if not run.resuming:
         carried = C.carry_optimizers(opts, blob.get("optimizers", {})) if args.carry_optimizers else []
         C.say_carried(carried)

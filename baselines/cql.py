@@ -226,7 +226,8 @@ def update(net, opts, batch, args) -> dict:
     actor_loss = (temp * logp - qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
     step_(actor_loss, "actor")
     with torch.no_grad():
-        torch._foreach_lerp_(list(net.qf_target.parameters()), list(qf.parameters()), args.tau)
+        for t, p in zip(net.qf_target.parameters(), qf.parameters()):
+            t.lerp_(p, args.tau)
     return dict(temp_loss=temp_loss, qf_loss=q_loss, td=td, penalty=penalty, q=q_data, actor_loss=actor_loss,
                 temp=temp, cql_alpha=cql_alpha)
 
@@ -245,10 +246,10 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     log_temp = torch.tensor([math.log(args.init_temperature)], device=device, requires_grad=True)
     log_lagrange = torch.tensor([math.log(args.init_alpha)], device=device, requires_grad=True)  # multiplier
-    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),  # keyed by role, as checkpoints store them
-                critic=C.Adam(qf.parameters(), lr=args.critic_lr),
-                temperature=C.Adam([log_temp], lr=args.temp_lr),
-                lagrange=C.Adam([log_lagrange], lr=max(args.alpha_lr, 1e-12)))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
+                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
+                temperature=torch.optim.Adam([log_temp], lr=args.temp_lr, fused=True),
+                lagrange=torch.optim.Adam([log_lagrange], lr=max(args.alpha_lr, 1e-12), fused=True))
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, log_temp=log_temp, log_lagrange=log_lagrange)
     rb = C.ReplayBuffer(obs_dim, act_dim, len(ds), device)
     rb.add_dataset(ds)

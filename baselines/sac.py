@@ -150,7 +150,8 @@ def update(net, opts, batch, args, target_entropy: float) -> dict:
     actor_loss.backward()
     opts["actor"].step()
     with torch.no_grad():
-        torch._foreach_lerp_(list(net.qf_target.parameters()), list(net.qf.parameters()), args.tau)
+        for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
+            t.lerp_(p, args.tau)
     return dict(alpha_loss=alpha_loss, qf_loss=q_loss, q=q, y=y, actor_loss=actor_loss, alpha=alpha)
 
 
@@ -216,9 +217,9 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     if blob is not None and "qf_target" in blob:
         qf_target.load_state_dict(blob["qf_target"])
-    opts = dict(actor=C.Adam(actor.parameters(), lr=args.actor_lr),  # keyed by role, as checkpoints store them
-                critic=C.Adam(qf.parameters(), lr=args.critic_lr),
-                temperature=C.Adam([log_alpha], lr=args.alpha_lr))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
+                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
+                temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
     if blob is not None and not run.resuming:
         carried = C.carry_optimizers(opts, blob.get("optimizers", {})) if args.carry_optimizers else []
         C.say_carried(carried)

@@ -257,10 +257,10 @@ def fast_sac_ml(seed=0, order="authors", bf16=False):
     qf = sac_ml.Twin(OBS + ACT, bf16=bf16)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=sac_ml.Twin(OBS, bf16=bf16),
                           log_alpha=torch.zeros(1, requires_grad=True))
-    opts = dict(actor=C.Adam(actor.parameters(), lr=3e-4),
-                critic=C.Adam(qf.parameters(), lr=3e-4),
-                z=C.Adam(net.zf.parameters(), lr=3e-4),
-                temperature=C.Adam([net.log_alpha], lr=3e-4))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
+                critic=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
+                z=torch.optim.Adam(net.zf.parameters(), lr=3e-4, fused=True),
+                temperature=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
     args = sac_ml.Args(update_order=order)
     return net, (lambda batch: sac_ml.update(net, opts, batch, args, -float(ACT)))
 
@@ -273,9 +273,9 @@ def fast_aca(seed=0, bf16=False):
     rf = aca_online.Twin(OBS + ACT, bf16=bf16)
     net = SimpleNamespace(actor=actor, actor0=copy.deepcopy(actor).requires_grad_(False), rf=rf,
                           rf_target=copy.deepcopy(rf).requires_grad_(False), log_alpha=torch.zeros(1, requires_grad=True))
-    opts = dict(actor=C.Adam(actor.parameters(), lr=3e-4),
-                critic=C.Adam(rf.parameters(), lr=3e-4),
-                temperature=C.Adam([net.log_alpha], lr=3e-4))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
+                critic=torch.optim.Adam(rf.parameters(), lr=3e-4, fused=True),
+                temperature=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
     args = aca_online.Args(ckpt="")
     return net, (lambda batch: aca_online.update(net, opts, batch, 1.0, 7.0, args, -float(ACT)))
 
@@ -289,10 +289,10 @@ def fast_cql(seed=0, bf16=False):
     qf = cql.Twin(OBS + ACT)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False),
                           log_temp=torch.zeros(1, requires_grad=True), log_lagrange=torch.zeros(1, requires_grad=True))
-    opts = dict(actor=C.Adam(actor.parameters(), lr=1e-4),
-                critic=C.Adam(qf.parameters(), lr=3e-4),
-                temperature=C.Adam([net.log_temp], lr=1e-4),
-                lagrange=C.Adam([net.log_lagrange], lr=1e-4))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=1e-4, fused=True),
+                critic=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
+                temperature=torch.optim.Adam([net.log_temp], lr=1e-4, fused=True),
+                lagrange=torch.optim.Adam([net.log_lagrange], lr=1e-4, fused=True))
     args = cql.Args(bf16=bf16)
     return net, (lambda batch: cql.update(net, opts, batch, args))
 

@@ -86,33 +86,3 @@ def test_sac_ml_update_orders():
     assert a["qf_loss"] == pytest.approx(p["qf_loss"], rel=1e-6)  # both after the temperature step
     assert j["z_loss"] == pytest.approx(a["z_loss"], rel=1e-6)
     assert p["z_loss"] != pytest.approx(a["z_loss"], rel=1e-6)
-
-
-def test_lean_adam_equals_torch_fused_adam(tmp_path):
-    """C.Adam's lean step is torch's fused Adam exactly: same parameters and state after steps
-    with fresh gradients, a step where one parameter has no gradient (torch's own step), and a
-    state_dict round trip (what a resumed run loads)."""
-    import aca_common as C
-
-    torch.manual_seed(0)
-    ps_a = [torch.randn(5, 4, requires_grad=True), torch.randn(4, requires_grad=True)]
-    ps_b = [p.detach().clone().requires_grad_() for p in ps_a]
-    ours, theirs = C.Adam(ps_a, lr=1e-2), torch.optim.Adam(ps_b, lr=1e-2, fused=True)
-    g = torch.Generator().manual_seed(1)
-    for i in range(12):
-        grads = [torch.randn(p.shape, generator=g) for p in ps_a]
-        for opt, ps in ((ours, ps_a), (theirs, ps_b)):
-            opt.zero_grad(set_to_none=True)
-            for p, gr in zip(ps, grads):
-                p.grad = None if (i == 5 and p.dim() == 1) else gr.clone()
-            opt.step()
-        if i == 7:  # resume from a saved state
-            torch.save(ours.state_dict(), tmp_path / "opt.pt")
-            ours = C.Adam(ps_a, lr=1e-2)
-            ours.load_state_dict(torch.load(tmp_path / "opt.pt"))
-    assert ours._lean is not None  # the lean path did run
-    for pa, pb in zip(ps_a, ps_b):
-        assert torch.equal(pa, pb)
-        for k in ("exp_avg", "exp_avg_sq", "step"):
-            assert torch.equal(ours.state[pa][k], theirs.state[pb][k]), k
-    assert ours.state_dict()["param_groups"] == theirs.state_dict()["param_groups"]

@@ -146,7 +146,7 @@ def make_twin(mod, in_dim, seed):
 
 
 def adam(params):
-    return C.Adam(params, lr=LR)
+    return torch.optim.Adam(params, lr=LR, fused=True)
 
 
 # ---- SAC+ML (Algorithm 1, the authors' order) --------------------------------------------------
@@ -339,8 +339,8 @@ def test_cql_update(noise):
     log_temp = torch.tensor([math.log(0.7)], dtype=DT, requires_grad=True)
     log_lag = torch.tensor([math.log(1.5)], dtype=DT, requires_grad=True)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_t, log_temp=log_temp, log_lagrange=log_lag)
-    opts = dict(actor=C.Adam(actor.parameters(), lr=1e-4), critic=adam(qf.parameters()),
-                temperature=C.Adam([log_temp], lr=1e-4), lagrange=C.Adam([log_lag], lr=1e-4))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=1e-4, fused=True), critic=adam(qf.parameters()),
+                temperature=torch.optim.Adam([log_temp], lr=1e-4, fused=True), lagrange=torch.optim.Adam([log_lag], lr=1e-4, fused=True))
     P, Q, Qt = (leaves(m.state_dict()) for m in (actor, qf, qf_t))
     lt, ll = (x.detach().clone().requires_grad_(True) for x in (log_temp, log_lag))
     b_ = batch(4)

@@ -23,6 +23,7 @@ Writes, into the offline run's directory (or --run-dir):
 from __future__ import annotations
 
 import copy
+import math
 import json
 import time
 from dataclasses import dataclass
@@ -90,13 +91,82 @@ class Args:
     """torch CPU threads"""
 
 
-class Twin(nn.Module):
-    """Twin MLPs [in, 256, 256, 1] as one batched ensemble (same layout as sac_ml.py's Q and Z)."""
+LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
 
-    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+
+def squashed_log_prob(mu: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """log pi(tanh u) for pre-tanh u ~ N(mu, exp(log_std)^2), summed over action dims; the tanh
+    correction in the stable form log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))."""
+    z = (u - mu) * torch.exp(-log_std)
+    gauss = (-0.5 * z.pow(2) - log_std - LOG_SQRT_2PI).sum(-1)
+    return gauss - (2.0 * (LOG_2 - u - F.softplus(-2.0 * u))).sum(-1)
+
+
+class SquashedGaussian:
+    """pi(.|s) for a batch of states, a = tanh(u), u ~ N(mu, sigma^2): one policy forward serves
+    every sample and log-prob of an update."""
+
+    def __init__(self, mu: torch.Tensor, log_std: torch.Tensor):
+        self.mu, self.log_std = mu, log_std
+
+    def sample(self, noise: Optional[torch.Tensor] = None, with_u: bool = False):
+        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u (`with_u`: u too)."""
+        u = self.mu + self.log_std.exp() * (torch.randn_like(self.mu) if noise is None else noise)
+        a, logp = torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
+        return (a, logp, u) if with_u else (a, logp)
+
+    def log_prob_u(self, u: torch.Tensor) -> torch.Tensor:
+        """log pi(tanh(u)|s) from the pre-tanh u (exact and differentiable in u)."""
+        return squashed_log_prob(self.mu, self.log_std, u)
+
+    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
+        """log pi(a|s) of given actions in [-1, 1] (dataset actions, another policy's)."""
+        return squashed_log_prob(self.mu, self.log_std, torch.atanh(actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6)))
+
+
+class Actor(nn.Module):
+    """tanh-squashed Gaussian policy: trunk [obs, 256, 256] ReLU, heads for mean and log_std
+    (clamped). Its checkpoint entries (actor_config, actor) are the interface between phases."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, log_std_min: float = -20.0,
+                 log_std_max: float = 2.0):
+        super().__init__()
+        self.config = dict(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden, log_std_min=log_std_min,
+                           log_std_max=log_std_max)
+        self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        self.mu, self.log_std = nn.Linear(hidden, act_dim), nn.Linear(hidden, act_dim)
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+
+    def forward(self, obs: torch.Tensor):
+        h = self.trunk(obs)
+        return self.mu(h), self.log_std(h).clamp(self.log_std_min, self.log_std_max)
+
+    def dist(self, obs: torch.Tensor) -> SquashedGaussian:
+        return SquashedGaussian(*self(obs))
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        mu, log_std = self(obs)
+        return torch.tanh(mu if deterministic else mu + log_std.exp() * torch.randn_like(mu))
+
+    @staticmethod
+    def from_state(config: dict, state: dict, device) -> "Actor":
+        """An actor from a checkpoint's actor_config and actor entries."""
+        actor = Actor(**config).to(device)
+        actor.load_state_dict(state)
+        return actor
+
+
+class Twin(nn.Module):
+    """Twin MLPs [in, 256, 256, 1] as one batched ensemble: each layer is one batched matmul over
+    both members, with nn.Linear's default init per member. `detach=True` uses detached weights
+    (the actor's view of the critic). `bf16` runs the two hidden layers in bf16 (gradients reach
+    the fp32 weights; the output layer and all that follows stay fp32)."""
+
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2, bf16: bool = False):
         super().__init__()
         dims = [in_dim, hidden, hidden, 1]
-        self.n, self.hidden = n, hidden
+        self.n, self.hidden, self.bf16 = n, hidden, bf16
         self.w = nn.ParameterList()
         self.b = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:]):
@@ -104,12 +174,16 @@ class Twin(nn.Module):
             self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """x: (B, in) -> (n, B)."""
-        w0 = self.w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)
-        h = torch.relu((x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + self.b[0])
-        h = torch.relu(torch.baddbmm(self.b[1], h, self.w[1]))
-        return torch.baddbmm(self.b[2], h, self.w[2]).squeeze(-1)
+    def forward(self, x: torch.Tensor, detach: bool = False, bf16: Optional[bool] = None) -> torch.Tensor:
+        """x: (B, in) -> (n, B); `bf16` overrides the module's choice for this call."""
+        w = [p.detach() for p in self.w] if detach else list(self.w)
+        b = [p.detach() for p in self.b] if detach else list(self.b)
+        if self.bf16 if bf16 is None else bf16:
+            x, w[:2], b[:2] = x.bfloat16(), [p.bfloat16() for p in w[:2]], [p.bfloat16() for p in b[:2]]
+        # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous
+        h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
+        h = torch.relu(torch.baddbmm(b[1], h, w[1]))
+        return torch.baddbmm(b[2], h.to(w[2].dtype), w[2]).squeeze(-1)
 
 
 def r_from_z(zf: Twin, act_dim: int) -> Twin:
@@ -158,7 +232,7 @@ def main():
         raise C.UserError(f"{out} already exists; pass --overwrite to replace it, or --run-dir elsewhere")
     out_dir.mkdir(parents=True, exist_ok=True)
 
-    actor0 = C.actor_from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)  # theta_0
+    actor0 = Actor.from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)  # theta_0
     alpha_off = float(blob["log_temperature"].exp().item()) if "log_temperature" in blob else 1.0
     obs_t = torch.as_tensor(ds.observations, device=device)
     act_t = torch.as_tensor(ds.actions, device=device)
@@ -195,14 +269,14 @@ def main():
             idx = torch.randint(0, len(ds), (args.batch_size,), device=device, generator=gen)
             s, a, r, s2, d = obs_t[idx], act_t[idx], rew_t[idx], nxt_t[idx], done_t[idx]
             with torch.no_grad():
-                a2, logp2 = actor0.sample(s2, noise=torch.randn(s2.shape[0], act_dim, device=device, generator=gen))
+                a2, logp2 = actor0.dist(s2).sample(noise=torch.randn(s2.shape[0], act_dim, device=device, generator=gen))
                 v2 = zf(s2).min(0).values
                 if args.z_target != "consistent":  # consistent: the t=0 online target of Eq. 31
                     v2 = lp(logp2) + v2
                 if args.z_target == "code":
                     v2 = v2 - alpha_off * logp2
                 y = r + args.gamma * (1.0 - d) * v2
-                logp0 = lp(actor0.log_prob(s, a))
+                logp0 = lp(actor0.dist(s).log_prob(a))
             loss = (logp0 + zf(s) - y).pow(2).mean(1).sum()  # Eq. 13, semi-gradient
             opt.zero_grad(set_to_none=True)
             loss.backward()

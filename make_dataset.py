@@ -14,11 +14,15 @@ next_observations, terminals, timeouts, infos/qpos, infos/qvel, infos/action_log
 Actions are SAMPLED from the stochastic policy, as D4RL did. The metadata holds the env id, the
 provenance, and the reference returns of a random and of the expert policy.
 The snapshots come from `python baselines/sac.py --snapshot-dir DIR` (agents/<env> by default).
-Existing files are never overwritten unless --overwrite.
+Existing files are never overwritten unless --overwrite. With --cache the levels go into the
+built-in cache under their cache-key names: what a script does on the first use of builtin:<env>-<level>.
 """
 
 from __future__ import annotations
 
+import json
+import math
+import os
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -26,6 +30,12 @@ from pathlib import Path
 from typing import Optional
 
 import aca_common as C
+
+import h5py
+import numpy as np
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
 
 
 @dataclass
@@ -46,12 +56,261 @@ class Args:
     """episodes for the random / expert reference returns"""
     overwrite: bool = False
     """replace existing files"""
+    cache: bool = False
+    """build into the built-in cache ($ACA_DATA_DIR or ~/.cache/aca/datasets) under its cache-key names (--out unused)"""
     threads: int = 1
     """torch CPU threads"""
 
 
+LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
+
+
+def squashed_log_prob(mu: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """log pi(tanh u) for pre-tanh u ~ N(mu, exp(log_std)^2), summed over action dims; the tanh
+    correction in the stable form log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))."""
+    z = (u - mu) * torch.exp(-log_std)
+    gauss = (-0.5 * z.pow(2) - log_std - LOG_SQRT_2PI).sum(-1)
+    return gauss - (2.0 * (LOG_2 - u - F.softplus(-2.0 * u))).sum(-1)
+
+
+class SquashedGaussian:
+    """pi(.|s) for a batch of states, a = tanh(u), u ~ N(mu, sigma^2): one policy forward serves
+    every sample and log-prob of an update."""
+
+    def __init__(self, mu: torch.Tensor, log_std: torch.Tensor):
+        self.mu, self.log_std = mu, log_std
+
+    def sample(self, noise: Optional[torch.Tensor] = None, with_u: bool = False):
+        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u (`with_u`: u too)."""
+        u = self.mu + self.log_std.exp() * (torch.randn_like(self.mu) if noise is None else noise)
+        a, logp = torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
+        return (a, logp, u) if with_u else (a, logp)
+
+    def log_prob_u(self, u: torch.Tensor) -> torch.Tensor:
+        """log pi(tanh(u)|s) from the pre-tanh u (exact and differentiable in u)."""
+        return squashed_log_prob(self.mu, self.log_std, u)
+
+    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
+        """log pi(a|s) of given actions in [-1, 1] (dataset actions, another policy's)."""
+        return squashed_log_prob(self.mu, self.log_std, torch.atanh(actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6)))
+
+
+class Actor(nn.Module):
+    """tanh-squashed Gaussian policy: trunk [obs, 256, 256] ReLU, heads for mean and log_std
+    (clamped). Its checkpoint entries (actor_config, actor) are the interface between phases."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, log_std_min: float = -20.0,
+                 log_std_max: float = 2.0):
+        super().__init__()
+        self.config = dict(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden, log_std_min=log_std_min,
+                           log_std_max=log_std_max)
+        self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        self.mu, self.log_std = nn.Linear(hidden, act_dim), nn.Linear(hidden, act_dim)
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+
+    def forward(self, obs: torch.Tensor):
+        h = self.trunk(obs)
+        return self.mu(h), self.log_std(h).clamp(self.log_std_min, self.log_std_max)
+
+    def dist(self, obs: torch.Tensor) -> SquashedGaussian:
+        return SquashedGaussian(*self(obs))
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        mu, log_std = self(obs)
+        return torch.tanh(mu if deterministic else mu + log_std.exp() * torch.randn_like(mu))
+
+    @staticmethod
+    def from_state(config: dict, state: dict, device) -> "Actor":
+        """An actor from a checkpoint's actor_config and actor entries."""
+        actor = Actor(**config).to(device)
+        actor.load_state_dict(state)
+        return actor
+
+
+def rollout(policy, env_id: str, steps: int, seed: int, num_envs: int = 16, random_actions: bool = False,
+            max_episode_steps: int = 1000) -> dict:
+    """Collect exactly `steps` transitions with actions SAMPLED from the stochastic policy (as D4RL),
+    in `num_envs` envs stepped together (one batched policy forward per step). Records qpos/qvel and
+    the action log-probs; `timeouts` marks the 1000-step limit, `terminals` a true termination."""
+    gym = C.gym_module()
+    envs = [gym.make(env_id, max_episode_steps=max_episode_steps) for _ in range(num_envs)]
+    gen = torch.Generator().manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]).astype(np.float32)
+    per_env = [dict(o=[], a=[], r=[], no=[], d=[], t=[], qp=[], qv=[], lp=[]) for _ in envs]
+    total = 0
+    act_dim = envs[0].action_space.shape[0]
+    while total < steps:
+        if random_actions:
+            act = rng.uniform(-1, 1, size=(num_envs, act_dim)).astype(np.float32)
+            logp = np.full(num_envs, -act_dim * math.log(2.0), dtype=np.float32)
+        else:
+            with torch.no_grad():
+                o = torch.as_tensor(obs)
+                mu, log_std = policy(o)
+                u = mu + log_std.exp() * torch.randn(mu.shape, generator=gen)
+                act_t = torch.tanh(u)
+                logp = squashed_log_prob(mu, log_std, u).numpy()
+                act = act_t.numpy()
+        for i, e in enumerate(envs):
+            buf = per_env[i]
+            data = e.unwrapped.data
+            buf["qp"].append(data.qpos.copy())
+            buf["qv"].append(data.qvel.copy())
+            nobs, r, term, trunc, _ = e.step(act[i])
+            buf["o"].append(obs[i].copy())
+            buf["a"].append(act[i])
+            buf["r"].append(r)
+            buf["no"].append(nobs.astype(np.float32))
+            buf["d"].append(term)
+            buf["t"].append(trunc and not term)
+            buf["lp"].append(logp[i])
+            if term or trunc:
+                nobs, _ = e.reset()
+            obs[i] = nobs
+        total += num_envs
+    for e in envs:
+        e.close()
+    # interleave per-env streams episode-wise: concatenate env 0's steps, then env 1's, ...;
+    # a cut stream's last row is marked a timeout so episodes never run into each other
+    out = {k: [] for k in ("observations", "actions", "rewards", "next_observations", "terminals", "timeouts",
+                           "qpos", "qvel", "logp")}
+    for buf in per_env:
+        if buf["d"] and not buf["d"][-1]:
+            buf["t"][-1] = True
+        for k, src in (("observations", "o"), ("actions", "a"), ("rewards", "r"), ("next_observations", "no"),
+                       ("terminals", "d"), ("timeouts", "t"), ("qpos", "qp"), ("qvel", "qv"), ("logp", "lp")):
+            out[k].append(np.asarray(buf[src]))
+    out = {k: np.concatenate(v)[:steps] for k, v in out.items()}
+    if len(out["timeouts"]):
+        out["timeouts"][-1] |= not out["terminals"][-1]
+    return out
+
+
+def load_snapshot_policy(env: str, snap: dict, snapshots_dir: Path) -> Actor:
+    f = Path(snapshots_dir) / snap["file"]
+    try:
+        blob = torch.load(f, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise C.UserError(f"behaviour snapshot {f} cannot be read ({type(e).__name__}); re-train or re-checkout it") from None
+    actor = Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
+    actor.eval()
+    return actor
+
+
+def reference_returns(env: str, snapshots_dir: Path, episodes: int = 20, seed: int = 10_000) -> tuple:
+    """(random-policy return, expert-policy return), each averaged over `episodes` episodes."""
+    man = C.load_manifest(snapshots_dir)
+    expert = load_snapshot_policy(env, C.pick_snapshots(man)["expert"], snapshots_dir)
+    env_id = C.ENVS[env].env_id
+    r_rand = C.evaluate(None, env_id, episodes, seed, random_actions=True)[0].mean()
+    r_exp = C.evaluate(expert, env_id, episodes, seed)[0].mean()
+    return float(r_rand), float(r_exp)
+
+
+def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level: Optional[int] = None,
+                seed: int = 0, refs: Optional[tuple] = None) -> Path:
+    """Write one D4RL-layout HDF5 file for env/level built from the behaviour snapshots."""
+    info = C.check_env_level(env, level)
+    snapshots = Path(snapshots) if snapshots is not None else C.AGENTS_DIR / env
+    if not (snapshots / "manifest.json").is_file():
+        raise C.UserError(f"no manifest.json in snapshot dir {snapshots}; train with `python baselines/sac.py "
+                        f"--env {env} --random-steps 5000 --snapshot-dir {snapshots}`")
+    man = C.load_manifest(snapshots)
+    picks = C.pick_snapshots(man)
+    n = C.level_size(env, level, steps_per_level)
+    if level == "random":
+        parts = [(None, n, True)]
+    elif level in ("medium", "expert"):
+        parts = [(picks[level], n, False)]
+    elif level == "medium-expert":
+        parts = [(picks["medium"], n // 2, False), (picks["expert"], n - n // 2, False)]
+    else:  # medium-replay: the training run up to medium; snapshot i stands for steps [s_i, s_i+1)
+        replay = picks["replay"]
+        steps = [s["step"] for s in replay]
+        spans = [(None, man.get("random_steps", 0))] if man.get("random_steps", 0) else []
+        for i, snap in enumerate(replay[:-1]):
+            lo = max(steps[i], man.get("random_steps", 0))
+            spans.append((snap, max(steps[i + 1] - lo, 0)))
+        spans = [sp for sp in spans if sp[1] > 0] or [(replay[-1], 1)]
+        total = sum(c for _, c in spans)
+        counts = [int(c / total * n) for _, c in spans]
+        counts[-1] += n - sum(counts)
+        parts = [(snap, c, snap is None) for (snap, _), c in zip(spans, counts) if c > 0]
+    chunks = []
+    for j, (snap, count, rand) in enumerate(parts):
+        pol = None if rand else load_snapshot_policy(env, snap, snapshots)
+        chunks.append(rollout(pol, info.env_id, count, seed=seed + 1000 * j, random_actions=rand))
+    data = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    if refs is None:
+        refs = tuple(man["reference_returns"]) if "reference_returns" in man else reference_returns(env, snapshots)
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_path.with_name(f".{out_path.name}.tmp{os.getpid()}")
+    with h5py.File(tmp, "w") as f:
+        kw = dict(compression="gzip")
+        f.create_dataset("observations", data=data["observations"].astype(np.float32), **kw)
+        f.create_dataset("actions", data=data["actions"].astype(np.float32), **kw)
+        f.create_dataset("rewards", data=data["rewards"].astype(np.float32), **kw)
+        f.create_dataset("next_observations", data=data["next_observations"].astype(np.float32), **kw)
+        f.create_dataset("terminals", data=data["terminals"].astype(bool), **kw)
+        f.create_dataset("timeouts", data=data["timeouts"].astype(bool), **kw)
+        f.create_dataset("infos/qpos", data=data["qpos"].astype(np.float32), **kw)
+        f.create_dataset("infos/qvel", data=data["qvel"].astype(np.float32), **kw)
+        f.create_dataset("infos/action_log_probs", data=data["logp"].astype(np.float32), **kw)
+        md = f.create_group("metadata")
+        md.attrs["env_id"] = info.env_id
+        md.attrs["env_name"] = env
+        md.attrs["level"] = level
+        md.attrs["ref_min_score"] = refs[0]
+        md.attrs["ref_max_score"] = refs[1]
+        md.attrs["provenance"] = json.dumps(dict(
+            builder="aca make_dataset", snapshots=[None if s is None else s["file"] for s, _, _ in parts],
+            steps=[c for _, c, _ in parts], seed=seed, d4rl_procedure=True, actions="sampled from stochastic policy"))
+    install(tmp, out_path, env, level)
+    return out_path
+
+
+def concat_levels(parts: list, out_path) -> Path:
+    """medium-expert = medium followed by expert (D4RL), from two built files; metadata merged."""
+
+    out_path = Path(out_path)
+    tmp = out_path.with_name(f".{out_path.name}.tmp{os.getpid()}")
+    with h5py.File(tmp, "w") as f:
+        srcs = [h5py.File(p.path, "r") for p in parts]
+        try:
+            for key in C.D4RL_KEYS + ("next_observations", "infos/qpos", "infos/qvel", "infos/action_log_probs"):
+                f.create_dataset(key, data=np.concatenate([g[key][()] for g in srcs]), compression="gzip")
+            md = f.create_group("metadata")
+            for k, v in srcs[0]["metadata"].attrs.items():
+                md.attrs[k] = v
+            md.attrs["level"] = "medium-expert"
+            md.attrs["provenance"] = json.dumps(dict(concatenation_of=[p.path for p in parts], d4rl_procedure=True))
+        finally:
+            for g in srcs:
+                g.close()
+    install(tmp, out_path, parts[0].env_name, "medium-expert")
+    return out_path
+
+
+def install(tmp: Path, out_path: Path, env: str, level: str) -> None:
+    """Validate a written file as every script reads it, then rename it into place; a file that
+    fails validation is removed, never left where the next run would find it."""
+    try:
+        C.read_d4rl_hdf5(tmp, env, level)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    os.replace(tmp, out_path)
+
+
 def main():
     args = C.cli(Args, description=__doc__)
+    if args.steps_per_level is not None and args.steps_per_level < 1:
+        raise C.UserError(f"--steps-per-level must be >= 1, got {args.steps_per_level}")
+    if args.ref_episodes < 1:
+        raise C.UserError(f"--ref-episodes must be >= 1, got {args.ref_episodes}")
     C.setup_torch(args.seed, args.threads, "cpu")
     C.check_env_level(args.env, "medium")
     for level in args.levels:
@@ -62,31 +321,47 @@ def main():
     elif not (snaps / "manifest.json").is_file():
         raise C.UserError(f"no manifest.json in {snaps}; train with `python baselines/sac.py --snapshot-dir {snaps}`")
     out = Path(args.out)
-    targets = {lv: out / f"{args.env}-{lv}.hdf5" for lv in args.levels}
+    if args.cache:  # the built-in cache, under the names scripts look for; present levels are kept
+        if args.snapshots is not None or args.steps_per_level is not None:
+            raise C.UserError("--cache builds the committed agent's levels at D4RL sizes; drop --snapshots / "
+                              "--steps-per-level, or build into --out instead")
+        levels = set(args.levels) | ({"medium", "expert"} if "medium-expert" in args.levels else set())
+        targets = {lv: C.builtin_path(args.env, lv) for lv in sorted(levels) if not C.builtin_path(args.env, lv).is_file()}
+        for p in targets.values():
+            p.parent.mkdir(parents=True, exist_ok=True)
+    else:
+        targets = {lv: out / f"{args.env}-{lv}.hdf5" for lv in args.levels}
     existing = [str(p) for p in targets.values() if p.exists()]
     if existing and not args.overwrite:
         raise C.UserError(f"{', '.join(existing)} already exist; pass --overwrite or another --out")
     man = C.load_manifest(snaps)
     refs = tuple(man["reference_returns"]) if "reference_returns" in man else \
-        C.reference_returns(args.env, snaps, episodes=args.ref_episodes)
+        reference_returns(args.env, snaps, episodes=args.ref_episodes)
     print(f"reference returns: random {refs[0]:.1f}, expert {refs[1]:.1f}", flush=True)
     picks = C.pick_snapshots(man)
     print(f"medium = {picks['medium']['file']} (eval {picks['medium']['eval_return']:.0f}), "
           f"expert = {picks['expert']['file']} (eval {picks['expert']['eval_return']:.0f})", flush=True)
     tmpdir = None
     for level, path in sorted(targets.items(), key=lambda kv: kv[0] == "medium-expert"):
+        if args.cache and level not in args.levels:
+            print(f"building builtin:{args.env}-{level} into {path} (medium-expert is medium followed by expert)",
+                  flush=True)
         if level == "medium-expert":  # D4RL's medium-expert: medium followed by expert
             parts = []
             for lv in ("medium", "expert"):
-                if lv not in targets:
+                if lv in targets:  # built above (levels are built in order, medium-expert last)
+                    src = targets[lv]
+                elif args.cache:  # already in the cache
+                    src = C.builtin_path(args.env, lv)
+                else:
                     tmpdir = tmpdir or Path(tempfile.mkdtemp(prefix="aca-mx-"))
-                    C.build_level(args.env, lv, tmpdir / f"{lv}.hdf5", snaps, args.steps_per_level, args.seed, refs)
-                src = targets.get(lv, (tmpdir / f"{lv}.hdf5") if tmpdir else None)
+                    src = build_level(args.env, lv, tmpdir / f"{lv}.hdf5", snaps, args.steps_per_level, args.seed,
+                                      refs)
                 parts.append(C.read_d4rl_hdf5(src, args.env, lv))
-            C.concat_levels(parts, path)
+            concat_levels(parts, path)
         else:
-            C.build_level(args.env, level, path, snapshots=snaps, steps_per_level=args.steps_per_level,
-                          seed=args.seed, refs=refs)
+            build_level(args.env, level, path, snapshots=snaps, steps_per_level=args.steps_per_level,
+                        seed=args.seed, refs=refs)
         ds = C.read_d4rl_hdf5(path, args.env, level)  # the file as every script reads it
         rets = ds.episode_returns()
         score, own = ds.score(rets.mean()), ds.own_score(rets.mean())

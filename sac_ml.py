@@ -23,6 +23,7 @@ Transitions: the dataset's next_observations; timeouts are not terminals (we boo
 from __future__ import annotations
 
 import copy
+import math
 import time
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -33,6 +34,7 @@ import aca_common as C
 import numpy as np
 import torch
 import torch.nn as nn
+import torch.nn.functional as F
 
 
 @dataclass
@@ -99,10 +101,77 @@ class Args:
     """log to Weights & Biases (needs wandb)"""
 
 
+LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
+
+
+def squashed_log_prob(mu: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """log pi(tanh u) for pre-tanh u ~ N(mu, exp(log_std)^2), summed over action dims; the tanh
+    correction in the stable form log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))."""
+    z = (u - mu) * torch.exp(-log_std)
+    gauss = (-0.5 * z.pow(2) - log_std - LOG_SQRT_2PI).sum(-1)
+    return gauss - (2.0 * (LOG_2 - u - F.softplus(-2.0 * u))).sum(-1)
+
+
+class SquashedGaussian:
+    """pi(.|s) for a batch of states, a = tanh(u), u ~ N(mu, sigma^2): one policy forward serves
+    every sample and log-prob of an update."""
+
+    def __init__(self, mu: torch.Tensor, log_std: torch.Tensor):
+        self.mu, self.log_std = mu, log_std
+
+    def sample(self, noise: Optional[torch.Tensor] = None, with_u: bool = False):
+        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u (`with_u`: u too)."""
+        u = self.mu + self.log_std.exp() * (torch.randn_like(self.mu) if noise is None else noise)
+        a, logp = torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
+        return (a, logp, u) if with_u else (a, logp)
+
+    def log_prob_u(self, u: torch.Tensor) -> torch.Tensor:
+        """log pi(tanh(u)|s) from the pre-tanh u (exact and differentiable in u)."""
+        return squashed_log_prob(self.mu, self.log_std, u)
+
+    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
+        """log pi(a|s) of given actions in [-1, 1] (dataset actions, another policy's)."""
+        return squashed_log_prob(self.mu, self.log_std, torch.atanh(actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6)))
+
+
+class Actor(nn.Module):
+    """tanh-squashed Gaussian policy: trunk [obs, 256, 256] ReLU, heads for mean and log_std
+    (clamped). Its checkpoint entries (actor_config, actor) are the interface between phases."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, log_std_min: float = -20.0,
+                 log_std_max: float = 2.0):
+        super().__init__()
+        self.config = dict(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden, log_std_min=log_std_min,
+                           log_std_max=log_std_max)
+        self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        self.mu, self.log_std = nn.Linear(hidden, act_dim), nn.Linear(hidden, act_dim)
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+
+    def forward(self, obs: torch.Tensor):
+        h = self.trunk(obs)
+        return self.mu(h), self.log_std(h).clamp(self.log_std_min, self.log_std_max)
+
+    def dist(self, obs: torch.Tensor) -> SquashedGaussian:
+        return SquashedGaussian(*self(obs))
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        mu, log_std = self(obs)
+        return torch.tanh(mu if deterministic else mu + log_std.exp() * torch.randn_like(mu))
+
+    @staticmethod
+    def from_state(config: dict, state: dict, device) -> "Actor":
+        """An actor from a checkpoint's actor_config and actor entries."""
+        actor = Actor(**config).to(device)
+        actor.load_state_dict(state)
+        return actor
+
+
 class Twin(nn.Module):
-    """Twin MLPs [in, 256, 256, 1] as one batched ensemble (Q: in = obs+act; Z: in = obs): each layer
-    is one batched matmul over both members. nn.Linear's default init per member. `detach=True` uses
-    detached weights (the actor's view of the critic)."""
+    """Twin MLPs [in, 256, 256, 1] as one batched ensemble: each layer is one batched matmul over
+    both members, with nn.Linear's default init per member. `detach=True` uses detached weights
+    (the actor's view of the critic). `bf16` runs the two hidden layers in bf16 (gradients reach
+    the fp32 weights; the output layer and all that follows stay fp32)."""
 
     def __init__(self, in_dim: int, hidden: int = 256, n: int = 2, bf16: bool = False):
         super().__init__()
@@ -115,12 +184,11 @@ class Twin(nn.Module):
             self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
-        """x: (B, in) -> (n, B). With `bf16` the two hidden layers run in bf16 (gradients reach the
-        fp32 weights); the output layer is always fp32."""
+    def forward(self, x: torch.Tensor, detach: bool = False, bf16: Optional[bool] = None) -> torch.Tensor:
+        """x: (B, in) -> (n, B); `bf16` overrides the module's choice for this call."""
         w = [p.detach() for p in self.w] if detach else list(self.w)
         b = [p.detach() for p in self.b] if detach else list(self.b)
-        if self.bf16:
+        if self.bf16 if bf16 is None else bf16:
             x, w[:2], b[:2] = x.bfloat16(), [p.bfloat16() for p in w[:2]], [p.bfloat16() for p in b[:2]]
         # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous
         h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
@@ -243,7 +311,7 @@ def main():
                 ckpts=("offline.pt",))
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
 
-    actor = C.SquashedGaussianActor(obs_dim, act_dim, log_std_min=args.log_std_min).to(device)
+    actor = Actor(obs_dim, act_dim, log_std_min=args.log_std_min).to(device)
     qf = Twin(obs_dim + act_dim, bf16=args.bf16).to(device)
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     zf = Twin(obs_dim, bf16=args.bf16).to(device)  # Z_1, Z_2 (no target network: semi-gradient, Eq. 14)
@@ -261,26 +329,13 @@ def main():
     meta = dict(env=ds.env_name or args.env, env_id=ds.env_id, level=ds.level or args.level,
                 dataset=args.dataset or ds.source, dataset_info=ds.describe(), seed=args.seed,
                 script="sac_ml.py", args=vars(args))
-    start = 0
-    if run.resuming:
-        st = C.load_checkpoint(ckpt_path, phases=("offline",), algos=("sac_ml",))
-        C.check_ckpt_dims(st, ckpt_path, obs_dim, act_dim, f"dataset {ds.source}")
-        for mod, key in ((actor, "actor"), (qf, "qf"), (qf_target, "qf_target"), (zf, "zf")):
-            mod.load_state_dict(st[key])
-        log_alpha.data.copy_(st["log_temperature"])
-        for key, opt in opts.items():
-            opt.load_state_dict(st["optimizers"][key])
-        torch.set_rng_state(st["rng"]["torch"])
-        start = st["step"]
-        run.truncate_evals("offline", start)  # diagnostics.csv too
-        print(f"resumed {ckpt_path} at iteration {start}", flush=True)
+    modules = dict(actor=actor, qf=qf, qf_target=qf_target, zf=zf, log_temperature=log_alpha)
+    st = run.restore(ckpt_path, "offline", "sac_ml", modules, opts, (obs_dim, act_dim, f"dataset {ds.source}"))
+    start = st["step"] if st else 0
 
     def save(step):
-        C.save_checkpoint(ckpt_path, "offline", "sac_ml", meta, actor_config=actor.config, actor=actor.state_dict(),
-                          qf=qf.state_dict(), qf_target=qf_target.state_dict(), zf=zf.state_dict(),
-                          log_temperature=log_alpha.detach().cpu(), optimizers={k: o.state_dict() for k, o in opts.items()},
-                          rng=dict(torch=torch.get_rng_state()), step=step, total_steps=args.total_steps,
-                          evals=run.evals)
+        run.save(ckpt_path, "offline", "sac_ml", meta, modules, opts, actor_config=actor.config, step=step,
+                 total_steps=args.total_steps)
 
     def do_eval(step):
         rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)

@@ -112,12 +112,15 @@ class AWACPolicy(nn.Module):
 
 
 class Twin(nn.Module):
-    """Twin Q networks [obs+act, 256, 256, 1] as one batched ensemble."""
+    """Twin MLPs [in, 256, 256, 1] as one batched ensemble: each layer is one batched matmul over
+    both members, with nn.Linear's default init per member. `detach=True` uses detached weights
+    (the actor's view of the critic). `bf16` runs the two hidden layers in bf16 (gradients reach
+    the fp32 weights; the output layer and all that follows stay fp32)."""
 
-    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2, bf16: bool = False):
         super().__init__()
         dims = [in_dim, hidden, hidden, 1]
-        self.n, self.hidden = n, hidden
+        self.n, self.hidden, self.bf16 = n, hidden, bf16
         self.w = nn.ParameterList()
         self.b = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:]):
@@ -125,11 +128,16 @@ class Twin(nn.Module):
             self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        w0 = self.w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)
-        h = torch.relu((x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + self.b[0])
-        h = torch.relu(torch.baddbmm(self.b[1], h, self.w[1]))
-        return torch.baddbmm(self.b[2], h, self.w[2]).squeeze(-1)
+    def forward(self, x: torch.Tensor, detach: bool = False, bf16: Optional[bool] = None) -> torch.Tensor:
+        """x: (B, in) -> (n, B); `bf16` overrides the module's choice for this call."""
+        w = [p.detach() for p in self.w] if detach else list(self.w)
+        b = [p.detach() for p in self.b] if detach else list(self.b)
+        if self.bf16 if bf16 is None else bf16:
+            x, w[:2], b[:2] = x.bfloat16(), [p.bfloat16() for p in w[:2]], [p.bfloat16() for p in b[:2]]
+        # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous
+        h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
+        h = torch.relu(torch.baddbmm(b[1], h, w[1]))
+        return torch.baddbmm(b[2], h.to(w[2].dtype), w[2]).squeeze(-1)
 
 
 def awac_weights(q_data: torch.Tensor, v: torch.Tensor, lam: float) -> torch.Tensor:
@@ -184,31 +192,19 @@ def main():
     meta = dict(env=ds.env_name or args.env, env_id=ds.env_id, level=ds.level or args.level,
                 dataset=args.dataset or ds.source, seed=args.seed, script="baselines/awac.py", args=vars(args))
 
-    def state(step, phase):
-        return dict(actor_config=actor.config, actor=actor.state_dict(), qf=qf.state_dict(),
-                    qf_target=qf_target.state_dict(), optimizers={k: o.state_dict() for k, o in opts.items()},
-                    rng=dict(torch=torch.get_rng_state()), step=step, evals=run.evals,
-                    **(dict(buffer_online=rb.state_dict()) if phase == "online" else {}))
+    def modules(phase):  # an online checkpoint also holds the online part of the buffer
+        return dict(actor=actor, qf=qf, qf_target=qf_target, **(dict(buffer_online=rb) if phase == "online" else {}))
 
-    off_start, on_start = 0, 0
-    if run.resuming:
-        on = on_path.is_file()
-        st = C.load_checkpoint(on_path if on else off_path, phases=("online",) if on else ("offline",), algos=("awac",))
-        actor.load_state_dict(st["actor"])
-        qf.load_state_dict(st["qf"])
-        qf_target.load_state_dict(st["qf_target"])
-        for key, opt in opts.items():
-            opt.load_state_dict(st["optimizers"][key])
-        torch.set_rng_state(st["rng"]["torch"])
-        if on:
-            rb.load_state_dict(st["buffer_online"])
-            off_start, on_start = args.offline_steps, st["step"]
-            run.truncate_evals("online", on_start)
-        else:
-            off_start = st["step"]
-            run.truncate_evals("offline", off_start)
-            run.evals = [e for e in run.evals if e["phase"] == "offline"]
-        print(f"resumed at {'online step' if on else 'offline iteration'} {st['step']}", flush=True)
+    def save(step, phase):
+        run.save(on_path if phase == "online" else off_path, phase, "awac", meta, modules(phase), opts,
+                 actor_config=actor.config, step=step)
+
+    on = run.resuming and on_path.is_file()
+    st = run.restore(on_path if on else off_path, "online" if on else "offline", "awac",
+                     modules("online" if on else "offline"), opts)
+    off_start, on_start = (args.offline_steps, st["step"]) if on else (st["step"] if st else 0, 0)
+    if st and not on:
+        run.evals = [e for e in run.evals if e["phase"] == "offline"]
 
     def do_eval(phase, step):
         rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
@@ -238,7 +234,7 @@ def main():
             if (args.eval_every and done % args.eval_every == 0) or done == args.offline_steps:
                 bar.set_postfix(score=f"{do_eval('offline', done)['normalized_score']:.1f}")
             if args.ckpt_every and done % args.ckpt_every == 0 or done == args.offline_steps:
-                C.save_checkpoint(off_path, "offline", "awac", meta, **state(done, "offline"))
+                save(done, "offline")
             bar.update(1)
         bar.close()
     guard.check(args.offline_steps)
@@ -271,11 +267,11 @@ def main():
         if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
             bar.set_postfix(score=f"{do_eval('online', done)['normalized_score']:.1f}")
         if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
-            C.save_checkpoint(on_path, "online", "awac", meta, **state(done, "online"))
+            save(done, "online")
         bar.update(1)
     bar.close()
     guard.check(args.offline_steps + args.total_steps)
-    C.save_checkpoint(on_path, "online", "awac", meta, **state(args.total_steps, "online"))
+    save(args.total_steps, "online")
     final = run.evals[-1]
     run.write_summary(script="baselines/awac.py", method="AWAC", env=meta["env"], level=meta["level"], env_id=ds.env_id, dataset=ds.source, seed=args.seed,
                       steps=args.total_steps, offline_steps=args.offline_steps, final_return=final["return_mean"],

@@ -36,7 +36,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import aca_common as C  # noqa: E402
 
 import torch  # noqa: E402
-import torch.nn as nn  # noqa: E402
+import torch.nn as nn
+import torch.nn.functional as F  # noqa: E402
 
 
 @dataclass
@@ -103,13 +104,82 @@ class Args:
     """log to Weights & Biases (needs wandb)"""
 
 
-class Twin(nn.Module):
-    """Twin Q networks [obs+act, 256, 256, 1] as one batched ensemble (the offline checkpoint's layout)."""
+LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
 
-    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+
+def squashed_log_prob(mu: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """log pi(tanh u) for pre-tanh u ~ N(mu, exp(log_std)^2), summed over action dims; the tanh
+    correction in the stable form log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))."""
+    z = (u - mu) * torch.exp(-log_std)
+    gauss = (-0.5 * z.pow(2) - log_std - LOG_SQRT_2PI).sum(-1)
+    return gauss - (2.0 * (LOG_2 - u - F.softplus(-2.0 * u))).sum(-1)
+
+
+class SquashedGaussian:
+    """pi(.|s) for a batch of states, a = tanh(u), u ~ N(mu, sigma^2): one policy forward serves
+    every sample and log-prob of an update."""
+
+    def __init__(self, mu: torch.Tensor, log_std: torch.Tensor):
+        self.mu, self.log_std = mu, log_std
+
+    def sample(self, noise: Optional[torch.Tensor] = None, with_u: bool = False):
+        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u (`with_u`: u too)."""
+        u = self.mu + self.log_std.exp() * (torch.randn_like(self.mu) if noise is None else noise)
+        a, logp = torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
+        return (a, logp, u) if with_u else (a, logp)
+
+    def log_prob_u(self, u: torch.Tensor) -> torch.Tensor:
+        """log pi(tanh(u)|s) from the pre-tanh u (exact and differentiable in u)."""
+        return squashed_log_prob(self.mu, self.log_std, u)
+
+    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
+        """log pi(a|s) of given actions in [-1, 1] (dataset actions, another policy's)."""
+        return squashed_log_prob(self.mu, self.log_std, torch.atanh(actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6)))
+
+
+class Actor(nn.Module):
+    """tanh-squashed Gaussian policy: trunk [obs, 256, 256] ReLU, heads for mean and log_std
+    (clamped). Its checkpoint entries (actor_config, actor) are the interface between phases."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, log_std_min: float = -20.0,
+                 log_std_max: float = 2.0):
+        super().__init__()
+        self.config = dict(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden, log_std_min=log_std_min,
+                           log_std_max=log_std_max)
+        self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        self.mu, self.log_std = nn.Linear(hidden, act_dim), nn.Linear(hidden, act_dim)
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+
+    def forward(self, obs: torch.Tensor):
+        h = self.trunk(obs)
+        return self.mu(h), self.log_std(h).clamp(self.log_std_min, self.log_std_max)
+
+    def dist(self, obs: torch.Tensor) -> SquashedGaussian:
+        return SquashedGaussian(*self(obs))
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        mu, log_std = self(obs)
+        return torch.tanh(mu if deterministic else mu + log_std.exp() * torch.randn_like(mu))
+
+    @staticmethod
+    def from_state(config: dict, state: dict, device) -> "Actor":
+        """An actor from a checkpoint's actor_config and actor entries."""
+        actor = Actor(**config).to(device)
+        actor.load_state_dict(state)
+        return actor
+
+
+class Twin(nn.Module):
+    """Twin MLPs [in, 256, 256, 1] as one batched ensemble: each layer is one batched matmul over
+    both members, with nn.Linear's default init per member. `detach=True` uses detached weights
+    (the actor's view of the critic). `bf16` runs the two hidden layers in bf16 (gradients reach
+    the fp32 weights; the output layer and all that follows stay fp32)."""
+
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2, bf16: bool = False):
         super().__init__()
         dims = [in_dim, hidden, hidden, 1]
-        self.n, self.hidden = n, hidden
+        self.n, self.hidden, self.bf16 = n, hidden, bf16
         self.w = nn.ParameterList()
         self.b = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:]):
@@ -117,13 +187,16 @@ class Twin(nn.Module):
             self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+    def forward(self, x: torch.Tensor, detach: bool = False, bf16: Optional[bool] = None) -> torch.Tensor:
+        """x: (B, in) -> (n, B); `bf16` overrides the module's choice for this call."""
         w = [p.detach() for p in self.w] if detach else list(self.w)
         b = [p.detach() for p in self.b] if detach else list(self.b)
-        w0 = w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)
-        h = torch.relu((x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + b[0])
+        if self.bf16 if bf16 is None else bf16:
+            x, w[:2], b[:2] = x.bfloat16(), [p.bfloat16() for p in w[:2]], [p.bfloat16() for p in b[:2]]
+        # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous
+        h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
         h = torch.relu(torch.baddbmm(b[1], h, w[1]))
-        return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
+        return torch.baddbmm(b[2], h.to(w[2].dtype), w[2]).squeeze(-1)
 
 
 class DensityRatio(nn.Module):
@@ -216,17 +289,17 @@ def update(net, opts, batch, off_fifo, on_fifo, args, target_entropy: float) -> 
         opts[key].step()
 
     with torch.no_grad():
-        _, logp_t = net.actor.sample(s)
+        _, logp_t = net.actor.dist(s).sample()
     alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()
     step_(alpha_loss, "temperature")
     alpha = net.log_alpha.detach().exp()
     with torch.no_grad():
-        a2, logp2 = net.actor.sample(s2)
+        a2, logp2 = net.actor.dist(s2).sample()
         y = r + args.gamma * (1 - d) * (net.qf_target(torch.cat([s2, a2], -1)).min(0).values - alpha * logp2)
     q = net.qf(torch.cat([s, a], -1))
     q_loss = (q - y).pow(2).mean(1).sum()
     step_(q_loss, "critic")
-    pa, logp = net.actor.sample(s)
+    pa, logp = net.actor.dist(s).sample()
     actor_loss = (alpha * logp - net.qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
     step_(actor_loss, "actor")
     with torch.no_grad():
@@ -265,7 +338,7 @@ def main():
     run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track,
                 ckpts=("online.pt",))
 
-    actor = C.actor_from_state(blob["actor_config"], blob["actor"], device)
+    actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
     qf = Twin(obs_dim + act_dim).to(device)
     qf.load_state_dict(blob["qf"])
     qf_target = copy.deepcopy(qf).requires_grad_(False)
@@ -292,22 +365,15 @@ def main():
     on_fifo = FIFO(obs_dim, act_dim, args.online_cap, device)
 
     ckpt_path = run.dir / "online.pt"
-    step0, n_updates = 0, 0
-    if run.resuming:
-        st = C.load_checkpoint(ckpt_path, phases=("online",), algos=(script,))
-        for mod, key in ((actor, "actor"), (qf, "qf"), (qf_target, "qf_target"), (wnet, "wnet")):
-            mod.load_state_dict(st[key])
-        log_alpha.data.copy_(st["log_temperature"])
-        for key, opt in opts.items():
-            opt.load_state_dict(st["optimizers"][key])
+    modules = dict(actor=actor, qf=qf, qf_target=qf_target, wnet=wnet, log_temperature=log_alpha)
+    st = run.restore(ckpt_path, "online", script, modules, opts, (obs_dim, act_dim, f"dataset {ds.source}"))
+    step0, n_updates = (st["step"], st["updates"]) if st else (0, 0)
+    if st:  # the online rows, their priorities and the running max (the dataset is read again)
         online = st["online"]
         rb.add_batch(*(online[k].numpy() for k in ("obs", "act", "rew", "next_obs", "done")))
         on_fifo.add(online["obs"].to(device), online["act"].to(device))
         pb.prio[:rb.size] = st["priorities"].to(device)
-        pb.max_prio, step0, n_updates = st["max_prio"], st["step"], st["updates"]
-        torch.set_rng_state(st["rng"]["torch"])
-        run.truncate_evals("online", step0)
-        print(f"resumed {ckpt_path} at step {step0}", flush=True)
+        pb.max_prio = st["max_prio"]
     meta.update(env=env_name, level=level, dataset=ds.source if dataset is None else dataset, seed=args.seed,
                 script="baselines/balanced_replay.py", offline_ckpt=str(args.ckpt),
                 offline_run_dir=str(Path(args.ckpt).resolve().parent))
@@ -315,14 +381,10 @@ def main():
     offline_score = offline_evals[-1]["normalized_score"] if offline_evals else None
 
     def save(step):
-        n0 = len(ds)
-        online = {k: getattr(rb, k)[n0:rb.size].clone().cpu() for k in ("obs", "act", "rew", "next_obs", "done")}
-        C.save_checkpoint(ckpt_path, "online", script, meta, actor_config=actor.config, actor=actor.state_dict(),
-                          qf=qf.state_dict(), qf_target=qf_target.state_dict(), wnet=wnet.state_dict(),
-                          log_temperature=log_alpha.detach().cpu(), optimizers={k: o.state_dict() for k, o in opts.items()},
-                          online=online, priorities=pb.prio[:rb.size].clone().cpu(), max_prio=pb.max_prio,
-                          rng=dict(torch=torch.get_rng_state()), step=step, updates=n_updates, evals=run.evals,
-                          offline_evals=offline_evals)
+        online = {k: getattr(rb, k)[len(ds):rb.size].clone().cpu() for k in ("obs", "act", "rew", "next_obs", "done")}
+        run.save(ckpt_path, "online", script, meta, modules, opts, actor_config=actor.config, online=online,
+                 priorities=pb.prio[:rb.size].clone().cpu(), max_prio=pb.max_prio, step=step, updates=n_updates,
+                 offline_evals=offline_evals)
 
     def do_eval(step):
         rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)

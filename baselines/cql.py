@@ -33,7 +33,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import aca_common as C  # noqa: E402
 
 import torch  # noqa: E402
-import torch.nn as nn  # noqa: E402
+import torch.nn as nn
+import torch.nn.functional as F  # noqa: E402
 
 
 @dataclass
@@ -98,36 +99,82 @@ class Args:
     """log to Weights & Biases (needs wandb)"""
 
 
-class Bf16HiddenOutputLayer(torch.autograd.Function):
-    """The fp32 output layer y = b + h w on bf16 hidden activations h (n, B, hidden), as
-    baddbmm(b, h.float(), w), with a hand-written backward: autograd's would form dL/dh as a
-    rank-1 (K = 1) fp32 bmm and then cast it to bf16, the slowest two ops of a --bf16 update
-    (profiled). Here dL/dh = dL/dy * w^T is one broadcast multiply written in bf16, as the cast
-    would leave it; dL/dw = h^T dL/dy and dL/db stay fp32."""
+LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
+
+
+def squashed_log_prob(mu: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """log pi(tanh u) for pre-tanh u ~ N(mu, exp(log_std)^2), summed over action dims; the tanh
+    correction in the stable form log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))."""
+    z = (u - mu) * torch.exp(-log_std)
+    gauss = (-0.5 * z.pow(2) - log_std - LOG_SQRT_2PI).sum(-1)
+    return gauss - (2.0 * (LOG_2 - u - F.softplus(-2.0 * u))).sum(-1)
+
+
+class SquashedGaussian:
+    """pi(.|s) for a batch of states, a = tanh(u), u ~ N(mu, sigma^2): one policy forward serves
+    every sample and log-prob of an update."""
+
+    def __init__(self, mu: torch.Tensor, log_std: torch.Tensor):
+        self.mu, self.log_std = mu, log_std
+
+    def sample(self, noise: Optional[torch.Tensor] = None, with_u: bool = False):
+        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u (`with_u`: u too)."""
+        u = self.mu + self.log_std.exp() * (torch.randn_like(self.mu) if noise is None else noise)
+        a, logp = torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
+        return (a, logp, u) if with_u else (a, logp)
+
+    def log_prob_u(self, u: torch.Tensor) -> torch.Tensor:
+        """log pi(tanh(u)|s) from the pre-tanh u (exact and differentiable in u)."""
+        return squashed_log_prob(self.mu, self.log_std, u)
+
+    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
+        """log pi(a|s) of given actions in [-1, 1] (dataset actions, another policy's)."""
+        return squashed_log_prob(self.mu, self.log_std, torch.atanh(actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6)))
+
+
+class Actor(nn.Module):
+    """tanh-squashed Gaussian policy: trunk [obs, 256, 256] ReLU, heads for mean and log_std
+    (clamped). Its checkpoint entries (actor_config, actor) are the interface between phases."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, log_std_min: float = -20.0,
+                 log_std_max: float = 2.0):
+        super().__init__()
+        self.config = dict(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden, log_std_min=log_std_min,
+                           log_std_max=log_std_max)
+        self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        self.mu, self.log_std = nn.Linear(hidden, act_dim), nn.Linear(hidden, act_dim)
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+
+    def forward(self, obs: torch.Tensor):
+        h = self.trunk(obs)
+        return self.mu(h), self.log_std(h).clamp(self.log_std_min, self.log_std_max)
+
+    def dist(self, obs: torch.Tensor) -> SquashedGaussian:
+        return SquashedGaussian(*self(obs))
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        mu, log_std = self(obs)
+        return torch.tanh(mu if deterministic else mu + log_std.exp() * torch.randn_like(mu))
 
     @staticmethod
-    def forward(ctx, h, w, b):
-        hf = h.float()
-        ctx.save_for_backward(hf, w)
-        return torch.baddbmm(b, hf, w)
-
-    @staticmethod
-    def backward(ctx, g):
-        hf, w = ctx.saved_tensors
-        need_h, need_w, need_b = ctx.needs_input_grad
-        grad_h = g.to(torch.bfloat16) * w.transpose(1, 2).to(torch.bfloat16) if need_h else None
-        grad_w = torch.bmm(g.transpose(1, 2), hf).transpose(1, 2) if need_w else None  # no transposed copy of h
-        return grad_h, grad_w, g.sum(1, keepdim=True) if need_b else None
+    def from_state(config: dict, state: dict, device) -> "Actor":
+        """An actor from a checkpoint's actor_config and actor entries."""
+        actor = Actor(**config).to(device)
+        actor.load_state_dict(state)
+        return actor
 
 
 class Twin(nn.Module):
-    """Twin Q networks [obs+act, 256, 256, 1] as one batched ensemble (same layout as sac_ml.py's,
-    so CQL->SAC loads them); `detach=True` uses detached weights (the actor's view)."""
+    """Twin MLPs [in, 256, 256, 1] as one batched ensemble: each layer is one batched matmul over
+    both members, with nn.Linear's default init per member. `detach=True` uses detached weights
+    (the actor's view of the critic). `bf16` runs the two hidden layers in bf16 (gradients reach
+    the fp32 weights; the output layer and all that follows stay fp32)."""
 
-    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2, bf16: bool = False):
         super().__init__()
         dims = [in_dim, hidden, hidden, 1]
-        self.n, self.hidden = n, hidden
+        self.n, self.hidden, self.bf16 = n, hidden, bf16
         self.w = nn.ParameterList()
         self.b = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:]):
@@ -135,20 +182,15 @@ class Twin(nn.Module):
             self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-    def forward(self, x: torch.Tensor, detach: bool = False, hidden_dtype: Optional[torch.dtype] = None
-                ) -> torch.Tensor:
-        """x: (B, in) -> (n, B). `hidden_dtype=torch.bfloat16` runs the two hidden layers in bf16
-        (gradients flow back to the fp32 weights); the output layer is always fp32."""
+    def forward(self, x: torch.Tensor, detach: bool = False, bf16: Optional[bool] = None) -> torch.Tensor:
+        """x: (B, in) -> (n, B); `bf16` overrides the module's choice for this call."""
         w = [p.detach() for p in self.w] if detach else list(self.w)
         b = [p.detach() for p in self.b] if detach else list(self.b)
-        if hidden_dtype is not None:
-            x, w[:2], b[:2] = x.to(hidden_dtype), [p.to(hidden_dtype) for p in w[:2]], [p.to(hidden_dtype) for p in b[:2]]
-        # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous, which the
-        # backward's weight-gradient matmuls need to run without transposed copies
+        if self.bf16 if bf16 is None else bf16:
+            x, w[:2], b[:2] = x.bfloat16(), [p.bfloat16() for p in w[:2]], [p.bfloat16() for p in b[:2]]
+        # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous
         h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
         h = torch.relu(torch.baddbmm(b[1], h, w[1]))
-        if hidden_dtype == torch.bfloat16:
-            return Bf16HiddenOutputLayer.apply(h, w[2], b[2]).squeeze(-1)
         return torch.baddbmm(b[2], h.to(w[2].dtype), w[2]).squeeze(-1)
 
 
@@ -162,7 +204,7 @@ def cql_penalty(qf, pi_s, pi_s2, s, a, n_samples: int, act_dim: int, bf16: bool 
     B = s.shape[0]
 
     def repeat(pi):  # pi(.|s) for each state repeated n_samples times, without another forward
-        return C.SquashedGaussian(pi.mu.repeat_interleave(n_samples, 0), pi.log_std.repeat_interleave(n_samples, 0))
+        return SquashedGaussian(pi.mu.repeat_interleave(n_samples, 0), pi.log_std.repeat_interleave(n_samples, 0))
 
     with torch.no_grad():  # sampled actions and their log-probs carry no gradient (d3rlpy)
         s_rep = s.repeat_interleave(n_samples, 0)
@@ -175,7 +217,7 @@ def cql_penalty(qf, pi_s, pi_s2, s, a, n_samples: int, act_dim: int, bf16: bool 
     x_data = torch.cat([s, a], -1)
     x_sampled = torch.cat([s_rep.repeat(3, 1), torch.cat([pi_a, pi2_a, rand_a])], -1)
     if bf16:
-        q_data, q_s = qf(x_data), qf(x_sampled, hidden_dtype=torch.bfloat16)
+        q_data, q_s = qf(x_data), qf(x_sampled, bf16=True)
     else:
         q_all = qf(torch.cat([x_data, x_sampled]))  # (n, B + 3 B n)
         q_data, q_s = q_all[:, :B], q_all[:, B:]
@@ -241,7 +283,7 @@ def main():
                 ckpts=("offline.pt",))
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
 
-    actor = C.SquashedGaussianActor(obs_dim, act_dim).to(device)
+    actor = Actor(obs_dim, act_dim).to(device)
     qf = Twin(obs_dim + act_dim).to(device)
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     log_temp = torch.tensor([math.log(args.init_temperature)], device=device, requires_grad=True)
@@ -257,28 +299,13 @@ def main():
     meta = dict(env=ds.env_name or args.env, env_id=ds.env_id, level=ds.level or args.level,
                 dataset=args.dataset or ds.source, dataset_info=ds.describe(), seed=args.seed,
                 script="baselines/cql.py", args=vars(args))
-    start = 0
-    if run.resuming:
-        st = C.load_checkpoint(ckpt_path, phases=("offline",), algos=("cql",))
-        C.check_ckpt_dims(st, ckpt_path, obs_dim, act_dim, f"dataset {ds.source}")
-        for mod, key in ((actor, "actor"), (qf, "qf"), (qf_target, "qf_target")):
-            mod.load_state_dict(st[key])
-        log_temp.data.copy_(st["log_temperature"])
-        log_lagrange.data.copy_(st["log_lagrange"])
-        for key, opt in opts.items():
-            opt.load_state_dict(st["optimizers"][key])
-        torch.set_rng_state(st["rng"]["torch"])
-        start = st["step"]
-        run.truncate_evals("offline", start)
-        print(f"resumed {ckpt_path} at iteration {start}", flush=True)
+    modules = dict(actor=actor, qf=qf, qf_target=qf_target, log_temperature=log_temp, log_lagrange=log_lagrange)
+    st = run.restore(ckpt_path, "offline", "cql", modules, opts, (obs_dim, act_dim, f"dataset {ds.source}"))
+    start = st["step"] if st else 0
 
     def save(step):
-        C.save_checkpoint(ckpt_path, "offline", "cql", meta, actor_config=actor.config, actor=actor.state_dict(),
-                          qf=qf.state_dict(), qf_target=qf_target.state_dict(), log_temperature=log_temp.detach().cpu(),
-                          log_lagrange=log_lagrange.detach().cpu(),
-                          optimizers={k: o.state_dict() for k, o in opts.items()},
-                          rng=dict(torch=torch.get_rng_state()), step=step, total_steps=args.total_steps,
-                          evals=run.evals)
+        run.save(ckpt_path, "offline", "cql", meta, modules, opts, actor_config=actor.config, step=step,
+                 total_steps=args.total_steps)
 
     def do_eval(step):
         rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)

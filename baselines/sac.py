@@ -18,6 +18,7 @@ behaviour agents from which make_dataset.py builds the built-in D4RL-style datas
 from __future__ import annotations
 
 import copy
+import math
 import json
 import sys
 import time
@@ -31,7 +32,8 @@ import aca_common as C  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
-import torch.nn as nn  # noqa: E402
+import torch.nn as nn
+import torch.nn.functional as F  # noqa: E402
 
 
 @dataclass
@@ -94,16 +96,82 @@ class Args:
     """log to Weights & Biases (needs wandb)"""
 
 
-class Twin(nn.Module):
-    """Twin Q networks [obs+act, 256, 256, 1] as one batched ensemble: the first layer is one wide
-    matmul shared by both members, the others batched matmuls; nn.Linear's default init per member.
-    The same layout as sac_ml.py's and cql.py's, so --ckpt loads them. `detach=True` uses detached
-    weights (the actor's view of the critic)."""
+LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
 
-    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
+
+def squashed_log_prob(mu: torch.Tensor, log_std: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """log pi(tanh u) for pre-tanh u ~ N(mu, exp(log_std)^2), summed over action dims; the tanh
+    correction in the stable form log(1 - tanh(u)^2) = 2 (log 2 - u - softplus(-2u))."""
+    z = (u - mu) * torch.exp(-log_std)
+    gauss = (-0.5 * z.pow(2) - log_std - LOG_SQRT_2PI).sum(-1)
+    return gauss - (2.0 * (LOG_2 - u - F.softplus(-2.0 * u))).sum(-1)
+
+
+class SquashedGaussian:
+    """pi(.|s) for a batch of states, a = tanh(u), u ~ N(mu, sigma^2): one policy forward serves
+    every sample and log-prob of an update."""
+
+    def __init__(self, mu: torch.Tensor, log_std: torch.Tensor):
+        self.mu, self.log_std = mu, log_std
+
+    def sample(self, noise: Optional[torch.Tensor] = None, with_u: bool = False):
+        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u (`with_u`: u too)."""
+        u = self.mu + self.log_std.exp() * (torch.randn_like(self.mu) if noise is None else noise)
+        a, logp = torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
+        return (a, logp, u) if with_u else (a, logp)
+
+    def log_prob_u(self, u: torch.Tensor) -> torch.Tensor:
+        """log pi(tanh(u)|s) from the pre-tanh u (exact and differentiable in u)."""
+        return squashed_log_prob(self.mu, self.log_std, u)
+
+    def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
+        """log pi(a|s) of given actions in [-1, 1] (dataset actions, another policy's)."""
+        return squashed_log_prob(self.mu, self.log_std, torch.atanh(actions.clamp(-1.0 + 1e-6, 1.0 - 1e-6)))
+
+
+class Actor(nn.Module):
+    """tanh-squashed Gaussian policy: trunk [obs, 256, 256] ReLU, heads for mean and log_std
+    (clamped). Its checkpoint entries (actor_config, actor) are the interface between phases."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int = 256, log_std_min: float = -20.0,
+                 log_std_max: float = 2.0):
+        super().__init__()
+        self.config = dict(obs_dim=obs_dim, act_dim=act_dim, hidden=hidden, log_std_min=log_std_min,
+                           log_std_max=log_std_max)
+        self.trunk = nn.Sequential(nn.Linear(obs_dim, hidden), nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU())
+        self.mu, self.log_std = nn.Linear(hidden, act_dim), nn.Linear(hidden, act_dim)
+        self.log_std_min, self.log_std_max = log_std_min, log_std_max
+
+    def forward(self, obs: torch.Tensor):
+        h = self.trunk(obs)
+        return self.mu(h), self.log_std(h).clamp(self.log_std_min, self.log_std_max)
+
+    def dist(self, obs: torch.Tensor) -> SquashedGaussian:
+        return SquashedGaussian(*self(obs))
+
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
+        mu, log_std = self(obs)
+        return torch.tanh(mu if deterministic else mu + log_std.exp() * torch.randn_like(mu))
+
+    @staticmethod
+    def from_state(config: dict, state: dict, device) -> "Actor":
+        """An actor from a checkpoint's actor_config and actor entries."""
+        actor = Actor(**config).to(device)
+        actor.load_state_dict(state)
+        return actor
+
+
+class Twin(nn.Module):
+    """Twin MLPs [in, 256, 256, 1] as one batched ensemble: each layer is one batched matmul over
+    both members, with nn.Linear's default init per member. `detach=True` uses detached weights
+    (the actor's view of the critic). `bf16` runs the two hidden layers in bf16 (gradients reach
+    the fp32 weights; the output layer and all that follows stay fp32)."""
+
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2, bf16: bool = False):
         super().__init__()
         dims = [in_dim, hidden, hidden, 1]
-        self.n, self.hidden = n, hidden
+        self.n, self.hidden, self.bf16 = n, hidden, bf16
         self.w = nn.ParameterList()
         self.b = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:]):
@@ -111,14 +179,16 @@ class Twin(nn.Module):
             self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
-        """x: (B, in) -> (n, B)."""
+    def forward(self, x: torch.Tensor, detach: bool = False, bf16: Optional[bool] = None) -> torch.Tensor:
+        """x: (B, in) -> (n, B); `bf16` overrides the module's choice for this call."""
         w = [p.detach() for p in self.w] if detach else list(self.w)
         b = [p.detach() for p in self.b] if detach else list(self.b)
-        w0 = w[0].permute(1, 0, 2).reshape(x.shape[-1], -1)
-        h = torch.relu((x @ w0).view(x.shape[0], self.n, self.hidden).transpose(0, 1) + b[0])
+        if self.bf16 if bf16 is None else bf16:
+            x, w[:2], b[:2] = x.bfloat16(), [p.bfloat16() for p in w[:2]], [p.bfloat16() for p in b[:2]]
+        # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous
+        h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
         h = torch.relu(torch.baddbmm(b[1], h, w[1]))
-        return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
+        return torch.baddbmm(b[2], h.to(w[2].dtype), w[2]).squeeze(-1)
 
 
 def update(net, opts, batch, args, target_entropy: float) -> dict:
@@ -126,7 +196,7 @@ def update(net, opts, batch, args, target_entropy: float) -> dict:
     s, a, r, s2, d = batch
     # temperature (11): minimise -log_alpha * (log pi(a~|s) - H_bar), H_bar = -|A|
     with torch.no_grad():
-        _, logp_t = net.actor.sample(s)
+        _, logp_t = net.actor.dist(s).sample()
     alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()
     opts["temperature"].zero_grad(set_to_none=True)
     alpha_loss.backward()
@@ -134,7 +204,7 @@ def update(net, opts, batch, args, target_entropy: float) -> dict:
     alpha = net.log_alpha.detach().exp()
     # critic: y = r + gamma (1-d) (min_i Qbar_i(s',a') - alpha log pi(a'|s')), a' ~ pi(s')
     with torch.no_grad():
-        next_a, next_logp = net.actor.sample(s2)
+        next_a, next_logp = net.actor.dist(s2).sample()
         q_next = net.qf_target(torch.cat([s2, next_a], -1)).min(0).values - alpha * next_logp
         y = r + args.gamma * (1.0 - d) * q_next
     q = net.qf(torch.cat([s, a], -1))
@@ -143,7 +213,7 @@ def update(net, opts, batch, args, target_entropy: float) -> dict:
     q_loss.backward()
     opts["critic"].step()
     # actor: mean(alpha log pi(a|s) - min_i Q_i(s,a)), a ~ pi(s) reparameterised
-    pi_a, logp = net.actor.sample(s)
+    pi_a, logp = net.actor.dist(s).sample()
     q_pi = net.qf(torch.cat([s, pi_a], -1), detach=True).min(0).values
     actor_loss = (alpha * logp - q_pi).mean()
     opts["actor"].zero_grad(set_to_none=True)
@@ -205,13 +275,13 @@ def main():
     if ds is not None and (ds.obs_dim, ds.act_dim) != (obs_dim, act_dim):
         raise C.UserError(f"dataset {ds.source} dims {ds.obs_dim}/{ds.act_dim} do not match {env_id}")
 
-    actor = C.SquashedGaussianActor(obs_dim, act_dim).to(device)
+    actor = Actor(obs_dim, act_dim).to(device)
     qf = Twin(obs_dim + act_dim).to(device)
     log_alpha = torch.tensor([float(np.log(args.init_alpha))], device=device, requires_grad=True)
     actor0 = None  # the starting policy, for the drift diagnostic
     if blob is not None:
-        actor = C.actor_from_state(blob["actor_config"], blob["actor"], device)
-        actor0 = C.actor_from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)
+        actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
+        actor0 = Actor.from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)
         qf.load_state_dict(blob["qf"])
         log_alpha.data.copy_(blob["log_temperature"].to(device))
     qf_target = copy.deepcopy(qf).requires_grad_(False)
@@ -242,20 +312,9 @@ def main():
             random_return=float(C.evaluate(None, env_id, args.eval_episodes, 10_000, random_actions=True)[0].mean()))
 
     ckpt_path = run.dir / "online.pt"
-    start_step, global_update = 0, 0
-    if run.resuming:
-        st = C.load_checkpoint(ckpt_path, phases=("online",), algos=(script,))
-        actor.load_state_dict(st["actor"])
-        qf.load_state_dict(st["qf"])
-        qf_target.load_state_dict(st["qf_target"])
-        log_alpha.data.copy_(st["log_temperature"])
-        for key, opt in opts.items():
-            opt.load_state_dict(st["optimizers"][key])
-        rb.load_state_dict(st["buffer"])
-        torch.set_rng_state(st["rng"]["torch"])
-        start_step, global_update = st["step"], st["updates"]
-        run.truncate_evals("online", start_step)
-        print(f"resumed {ckpt_path} at step {start_step}", flush=True)
+    modules = dict(actor=actor, qf=qf, qf_target=qf_target, log_temperature=log_alpha, buffer=rb)
+    st = run.restore(ckpt_path, "online", script, modules, opts, (obs_dim, act_dim, env_id))
+    start_step, global_update = (st["step"], st["updates"]) if st else (0, 0)
     diag_states = C.diagnostic_states(ds, device) if ds is not None else None
     diag_gen = torch.Generator(device=device)
     batch, out = None, None
@@ -264,12 +323,8 @@ def main():
                 seed=args.seed, script="baselines/sac.py")
 
     def save(step):
-        C.save_checkpoint(
-            ckpt_path, "online", script, meta, actor_config=actor.config, actor=actor.state_dict(),
-            qf=qf.state_dict(), qf_target=qf_target.state_dict(), log_temperature=log_alpha.detach().cpu(),
-            optimizers={k: o.state_dict() for k, o in opts.items()},
-            buffer=rb.state_dict(), rng=dict(torch=torch.get_rng_state()), step=step, updates=global_update,
-            evals=run.evals)
+        run.save(ckpt_path, "online", script, meta, modules, opts, actor_config=actor.config, step=step,
+                 updates=global_update)
 
     def do_eval(step):
         rets, _ = C.evaluate(actor, env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)

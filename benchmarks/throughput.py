@@ -32,6 +32,8 @@ from typing import Literal
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "baselines")]
 import aca_common as C  # noqa: E402
+import make_dataset  # noqa: E402
+import sac_ml  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -103,14 +105,14 @@ def plain_sac_ml_update(ref, batch, gamma=0.99, tau=0.005, omega=30.0, te=-float
     s, a, r, s2, d = batch
     o = ref.opts
     with torch.no_grad():
-        _, logp = ref.actor.sample(s)
+        _, logp = ref.actor.dist(s).sample()
     alpha_loss = -(ref.log_alpha * (logp + te)).mean()
     o["alpha"].zero_grad()
     alpha_loss.backward()
     o["alpha"].step()
     alpha = ref.log_alpha.detach().exp()
     with torch.no_grad():
-        a2, logp2 = ref.actor.sample(s2)
+        a2, logp2 = ref.actor.dist(s2).sample()
         x2 = torch.cat([s2, a2], -1)
         y = r + gamma * (1 - d) * (torch.min(ref.q1t(x2), ref.q2t(x2)).squeeze(-1) - alpha * logp2)
     x = torch.cat([s, a], -1)
@@ -119,18 +121,18 @@ def plain_sac_ml_update(ref, batch, gamma=0.99, tau=0.005, omega=30.0, te=-float
     q_loss.backward()
     o["qf"].step()
     with torch.no_grad():
-        lpd = ref.actor.log_prob(s, a)
-        _, lp2 = ref.actor.sample(s2)
+        lpd = ref.actor.dist(s).log_prob(a)
+        _, lp2 = ref.actor.dist(s2).sample()
         yz = r + gamma * (1 - d) * (lp2 + torch.min(ref.z1(s2), ref.z2(s2)).squeeze(-1))
     z_loss = F.mse_loss(lpd + ref.z1(s).squeeze(-1), yz) + F.mse_loss(lpd + ref.z2(s).squeeze(-1), yz)
     o["zf"].zero_grad()
     z_loss.backward()
     o["zf"].step()
-    b, logp_b = ref.actor.sample(s)
+    b, logp_b = ref.actor.dist(s).sample()
     xb = torch.cat([s, b], -1)
     qb = torch.min(ref.q1(xb), ref.q2(xb)).squeeze(-1)
     lam = omega / qb.abs().mean().detach()
-    actor_loss = lam * (alpha * logp_b - qb).mean() - ref.actor.log_prob(s, a).mean()
+    actor_loss = lam * (alpha * logp_b - qb).mean() - ref.actor.dist(s).log_prob(a).mean()
     o["actor"].zero_grad()
     actor_loss.backward()
     o["actor"].step()
@@ -157,13 +159,13 @@ def plain_aca_update(ref, batch, k=1.0, beta=7.0, gamma=0.99, tau=0.005, te=-flo
         with torch.no_grad():
             mu, ls = ref.actor0(obs)
             sd = ls.exp()
-            return torch.min(C.squashed_log_prob(mu, ls, mu - beta * sd), C.squashed_log_prob(mu, ls, mu + beta * sd))
+            return torch.min(sac_ml.squashed_log_prob(mu, ls, mu - beta * sd), sac_ml.squashed_log_prob(mu, ls, mu + beta * sd))
 
     def clip(x, c):
         return F.softplus(x - c) + c
 
     with torch.no_grad():
-        _, logp = ref.actor.sample(s)
+        _, logp = ref.actor.dist(s).sample()
     alpha_loss = -(ref.log_alpha * (logp + te)).mean()
     o["alpha"].zero_grad()
     alpha_loss.backward()
@@ -171,20 +173,20 @@ def plain_aca_update(ref, batch, k=1.0, beta=7.0, gamma=0.99, tau=0.005, te=-flo
     alpha = ref.log_alpha.detach().exp()
     cb_s = cb(s)
     with torch.no_grad():
-        a2, logp2, u2 = ref.actor.sample(s2, with_u=True)
+        a2, logp2, u2 = ref.actor.dist(s2).sample(with_u=True)
         x2 = torch.cat([s2, a2], -1)
         v2 = torch.min(ref.r1t(x2), ref.r2t(x2)).squeeze(-1) - alpha * logp2
-        v2 = v2 + k * clip(ref.actor0.log_prob_u(s2, u2), cb(s2))
+        v2 = v2 + k * clip(ref.actor0.dist(s2).log_prob_u(u2), cb(s2))
         y = r + gamma * (1 - d) * v2
-        prior = k * clip(ref.actor0.log_prob(s, a), cb_s)
+        prior = k * clip(ref.actor0.dist(s).log_prob(a), cb_s)
     x = torch.cat([s, a], -1)
     q_loss = F.mse_loss(ref.r1(x).squeeze(-1) + prior, y) + F.mse_loss(ref.r2(x).squeeze(-1) + prior, y)
     o["rf"].zero_grad()
     q_loss.backward()
     o["rf"].step()
-    pa, lp, u = ref.actor.sample(s, with_u=True)
+    pa, lp, u = ref.actor.dist(s).sample(with_u=True)
     xp = torch.cat([s, pa], -1)
-    q_pi = k * clip(ref.actor0.log_prob_u(s, u), cb_s) + torch.min(ref.r1(xp), ref.r2(xp)).squeeze(-1)
+    q_pi = k * clip(ref.actor0.dist(s).log_prob_u(u), cb_s) + torch.min(ref.r1(xp), ref.r2(xp)).squeeze(-1)
     actor_loss = (alpha * lp - q_pi).mean()
     o["actor"].zero_grad()
     actor_loss.backward()
@@ -203,8 +205,8 @@ def plain_cql_update(ref, batch, n=10, gamma=0.99, tau=0.005, w=10.0, thr=10.0, 
     def penalty():
         s_rep = s.repeat_interleave(n, 0)
         with torch.no_grad():
-            pa, plp = ref.actor.sample(s_rep)
-            pa2, plp2 = ref.actor.sample(s2.repeat_interleave(n, 0))
+            pa, plp = ref.actor.dist(s_rep).sample()
+            pa2, plp2 = ref.actor.dist(s2.repeat_interleave(n, 0)).sample()
             ra = torch.rand(B * n, ACT) * 2 - 1
         tot = 0.0
         for q in (ref.q1, ref.q2):
@@ -215,7 +217,7 @@ def plain_cql_update(ref, batch, n=10, gamma=0.99, tau=0.005, w=10.0, thr=10.0, 
         return tot / 2  # averaged over the two critics, as d3rlpy 1.1
 
     with torch.no_grad():
-        _, logp = ref.actor.sample(s)
+        _, logp = ref.actor.dist(s).sample()
     temp_loss = -(ref.log_temp * (logp + te)).mean()
     o["temp"].zero_grad()
     temp_loss.backward()
@@ -237,7 +239,7 @@ def plain_cql_update(ref, batch, n=10, gamma=0.99, tau=0.005, w=10.0, thr=10.0, 
     o["qf"].zero_grad()
     q_loss.backward()
     o["qf"].step()
-    pa, lp = ref.actor.sample(s)
+    pa, lp = ref.actor.dist(s).sample()
     xp = torch.cat([s, pa], -1)
     actor_loss = (temp * lp - torch.min(ref.q1(xp), ref.q2(xp)).squeeze(-1)).mean()
     o["actor"].zero_grad()
@@ -250,10 +252,8 @@ def plain_cql_update(ref, batch, n=10, gamma=0.99, tau=0.005, w=10.0, thr=10.0, 
 
 # ---- the real updates, built as the scripts build them ----------------------------------------
 def fast_sac_ml(seed=0, order="authors", bf16=False):
-    import sac_ml
-
     torch.manual_seed(seed)
-    actor = C.SquashedGaussianActor(OBS, ACT)
+    actor = sac_ml.Actor(OBS, ACT)
     qf = sac_ml.Twin(OBS + ACT, bf16=bf16)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=sac_ml.Twin(OBS, bf16=bf16),
                           log_alpha=torch.zeros(1, requires_grad=True))
@@ -269,7 +269,7 @@ def fast_aca(seed=0, bf16=False):
     import aca_online
 
     torch.manual_seed(seed)
-    actor = C.SquashedGaussianActor(OBS, ACT)
+    actor = sac_ml.Actor(OBS, ACT)
     rf = aca_online.Twin(OBS + ACT, bf16=bf16)
     net = SimpleNamespace(actor=actor, actor0=copy.deepcopy(actor).requires_grad_(False), rf=rf,
                           rf_target=copy.deepcopy(rf).requires_grad_(False), log_alpha=torch.zeros(1, requires_grad=True))
@@ -285,7 +285,7 @@ def fast_cql(seed=0, bf16=False):
     import cql
 
     torch.manual_seed(seed)
-    actor = C.SquashedGaussianActor(OBS, ACT)
+    actor = sac_ml.Actor(OBS, ACT)
     qf = cql.Twin(OBS + ACT)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False),
                           log_temp=torch.zeros(1, requires_grad=True), log_lagrange=torch.zeros(1, requires_grad=True))
@@ -496,10 +496,10 @@ def sample_cost(n: int = 300) -> float:
 
 def eval_cost():
     """One 10-episode evaluation with the committed hopper expert snapshot (long episodes) if any."""
-    actor = C.SquashedGaussianActor(OBS, ACT)
+    actor = sac_ml.Actor(OBS, ACT)
     try:
         picks = C.pick_snapshots(C.agent_manifest("hopper"))
-        actor = C.load_snapshot_policy("hopper", picks["expert"], C.AGENTS_DIR / "hopper")
+        actor = make_dataset.load_snapshot_policy("hopper", picks["expert"], C.AGENTS_DIR / "hopper")
     except C.UserError:
         pass
     t = time.perf_counter()

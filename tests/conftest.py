@@ -14,6 +14,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import aca_common as C  # noqa: E402
+import sac_ml  # noqa: E402  (its Actor: the policy format every phase shares)
 
 torch.set_num_threads(1)
 
@@ -71,7 +72,7 @@ def tiny_agent(tmp_path_factory):
     snaps = []
     for i, (step, ret) in enumerate([(0, 20.0), (1000, 300.0), (2000, 900.0), (3000, 2700.0)]):
         torch.manual_seed(i)
-        actor = C.SquashedGaussianActor(11, 3)
+        actor = sac_ml.Actor(11, 3)
         name = f"policy_{step:07d}.pt"
         torch.save(dict(actor_config=actor.config, actor=actor.state_dict()), d / name)
         snaps.append(dict(file=name, step=step, eval_return=ret))

@@ -17,17 +17,17 @@ import sac_ml
 
 def test_squashed_log_prob_matches_torch_distributions():
     torch.manual_seed(0)
-    actor = C.SquashedGaussianActor(11, 3)
+    actor = sac_ml.Actor(11, 3)
     s = torch.randn(64, 11)
     a = torch.rand(64, 3) * 1.9 - 0.95
     mu, log_std = actor(s)
     ref = TransformedDistribution(Normal(mu, log_std.exp()), [TanhTransform()]).log_prob(a).sum(-1)
-    torch.testing.assert_close(actor.log_prob(s, a), ref, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(actor.dist(s).log_prob(a), ref, rtol=1e-4, atol=1e-4)
     # sampled actions: log-prob from the raw u equals the given-action form
-    a2, logp2, u2 = actor.sample(s, with_u=True)
-    torch.testing.assert_close(actor.log_prob_u(s, u2), logp2)
+    a2, logp2, u2 = actor.dist(s).sample(with_u=True)
+    torch.testing.assert_close(actor.dist(s).log_prob_u(u2), logp2)
     inside = a2.abs().max(-1).values < 0.99
-    torch.testing.assert_close(actor.log_prob(s, a2)[inside], logp2[inside], rtol=1e-4, atol=1e-3)
+    torch.testing.assert_close(actor.dist(s).log_prob(a2)[inside], logp2[inside], rtol=1e-4, atol=1e-3)
 
 
 def test_r_equals_z_exactly_for_random_states_and_actions():
@@ -56,7 +56,7 @@ def test_r_of_aca_online_loads_r_of_align():
 
 def test_c_beta_and_clip_beta_formulas():
     torch.manual_seed(2)
-    actor0 = C.SquashedGaussianActor(11, 3)
+    actor0 = sac_ml.Actor(11, 3)
     s = torch.randn(32, 11)
     beta = 7.0
     cb = aca_online.c_beta(actor0.dist(s), beta)
@@ -95,11 +95,11 @@ def test_k_schedule(level, steps, expect):
 def test_actor_gradient_flows_through_log_pi0():
     """Eq. 29: with R constant, the actor's gradient comes from k CLIP(log pi0(a|s)) through a."""
     torch.manual_seed(3)
-    actor = C.SquashedGaussianActor(11, 3)
-    actor0 = C.SquashedGaussianActor(11, 3).requires_grad_(False)
+    actor = sac_ml.Actor(11, 3)
+    actor0 = sac_ml.Actor(11, 3).requires_grad_(False)
     s = torch.randn(16, 11)
-    _, _, u = actor.sample(s, with_u=True)
-    q = aca_online.clip_beta(actor0.log_prob_u(s, u), aca_online.c_beta(actor0.dist(s), 7.0))
+    _, _, u = actor.dist(s).sample(with_u=True)
+    q = aca_online.clip_beta(actor0.dist(s).log_prob_u(u), aca_online.c_beta(actor0.dist(s), 7.0))
     (-q.mean()).backward()
     g = torch.cat([p.grad.flatten() for p in actor.parameters() if p.grad is not None])
     assert g.abs().sum() > 0

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import C, ROOT, assert_user_error, run_script
+from conftest import C, ROOT, assert_user_error, run_script, sac_ml
 
 sys.path.insert(0, str(ROOT / "baselines"))
 import awac  # noqa: E402
@@ -19,7 +19,7 @@ def test_cql_penalty_against_direct_formula():
     torch.manual_seed(0)
     B, n, od, ad = 4, 3, 5, 2
     qf = cql.Twin(od + ad)
-    actor = C.SquashedGaussianActor(od, ad)
+    actor = sac_ml.Actor(od, ad)
     s, s2 = torch.randn(B, od), torch.randn(B, od)
     a = torch.rand(B, ad) * 2 - 1
     torch.manual_seed(1)
@@ -28,8 +28,8 @@ def test_cql_penalty_against_direct_formula():
     torch.manual_seed(1)
     with torch.no_grad():
         s_rep = s.repeat_interleave(n, 0)
-        pi_a, pi_lp = actor.sample(s_rep)
-        pi2_a, pi2_lp = actor.sample(s2.repeat_interleave(n, 0))
+        pi_a, pi_lp = actor.dist(s_rep).sample()
+        pi2_a, pi2_lp = actor.dist(s2.repeat_interleave(n, 0)).sample()
         rand_a = torch.rand(B * n, ad) * 2 - 1
     total = 0.0
     for i in range(2):
@@ -54,7 +54,7 @@ def test_cql_bf16_penalty_close_to_fp32():
     torch.manual_seed(0)
     B, n, od, ad = 64, 10, 11, 3
     qf = cql.Twin(od + ad)
-    actor = C.SquashedGaussianActor(od, ad)
+    actor = sac_ml.Actor(od, ad)
     s, s2, a = torch.randn(B, od), torch.randn(B, od), torch.rand(B, ad) * 2 - 1
     out = {}
     for bf16 in (False, True):
@@ -70,28 +70,6 @@ def test_cql_bf16_penalty_close_to_fp32():
     g16, g32 = (torch.cat([g.flatten() for g in out[k][2]]) for k in (True, False))
     assert torch.nn.functional.cosine_similarity(g16, g32, 0) > 0.99
     assert abs(g16.norm() / g32.norm() - 1) < 0.02
-
-
-def test_bf16_output_layer_backward_matches_autograd():
-    """cql.py's hand-written backward of the fp32 output layer on bf16 activations gives autograd's
-    gradients: dL/dw and dL/db in fp32 (the same sums), dL/dh within bf16 rounding (of g, w, g w)."""
-    torch.manual_seed(0)
-    h = torch.relu(torch.randn(2, 300, 256)).bfloat16().requires_grad_()
-    w, b = torch.randn(2, 256, 1, requires_grad=True), torch.randn(2, 1, 1, requires_grad=True)
-    g = torch.randn(2, 300, 1)
-    grads = []
-    for fn in (cql.Bf16HiddenOutputLayer.apply, lambda h, w, b: torch.baddbmm(b, h.float(), w)):
-        y = fn(h, w, b)
-        y.backward(g)
-        grads.append((y.detach(), *(t.grad.clone() for t in (h, w, b))))
-        for t in (h, w, b):
-            t.grad = None
-    (y1, gh1, gw1, gb1), (y2, gh2, gw2, gb2) = grads
-    assert y1.dtype == torch.float32 and gh1.dtype == torch.bfloat16
-    torch.testing.assert_close(y1, y2)
-    torch.testing.assert_close(gw1, gw2, rtol=1e-5, atol=1e-4)
-    torch.testing.assert_close(gb1, gb2)
-    torch.testing.assert_close(gh1.float(), gh2.float(), rtol=1 / 64, atol=1e-3)  # g, w and g*w each rounded once
 
 
 def test_density_ratio_loss_and_priorities():
@@ -192,11 +170,3 @@ def test_awac_offline_then_online(tiny_data, tmp_path):
     C.load_checkpoint(run / "online.pt", phases=("online",), algos=("awac",))
     # its policy is not a squashed Gaussian: align.py says so
     assert_user_error(run_script("align.py", "--ckpt", run / "offline.pt"), "sac_ml")
-
-
-def test_bf16_output_layer_with_detached_weights():
-    """The actor's view (detached weights): the hand-written backward gives h its gradient only."""
-    h = torch.relu(torch.randn(2, 8, 16)).bfloat16().requires_grad_()
-    w, b = torch.randn(2, 16, 1), torch.randn(2, 1, 1)
-    cql.Bf16HiddenOutputLayer.apply(h, w, b).sum().backward()
-    assert h.grad is not None and h.grad.dtype == torch.bfloat16 and w.grad is None and b.grad is None

@@ -6,7 +6,7 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import C, assert_user_error, run_script, write_d4rl
+from conftest import C, assert_user_error, run_script, sac_ml, write_d4rl
 
 
 def test_d4rl_float32_roundtrip(tmp_path):
@@ -163,8 +163,10 @@ def test_make_dataset_refuses_to_overwrite(tiny_data, tiny_agent):
 
 
 def test_evaluate_batched_is_deterministic():
-    actor = C.SquashedGaussianActor(11, 3)
-    C._EVAL_ENVS.clear()
+    actor = sac_ml.Actor(11, 3)
+    from aca_common.envs import _EVAL_ENVS
+
+    _EVAL_ENVS.clear()
     r1, l1 = C.evaluate(actor, "Hopper-v4", 3, seed=5)  # freshly made environments
     r2, l2 = C.evaluate(actor, "Hopper-v4", 3, seed=5)  # the same ones, reused
     np.testing.assert_array_equal(r1, r2)

@@ -79,7 +79,7 @@ def test_balanced_replay_priorities_all_zero_density_stay_finite():
 
 def _sac_ml_net(seed=0):
     torch.manual_seed(seed)
-    actor = C.SquashedGaussianActor(OD, AD)
+    actor = sac_ml.Actor(OD, AD)
     qf = sac_ml.Twin(OD + AD)
     return SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf), zf=sac_ml.Twin(OD),
                            log_alpha=torch.zeros(1, requires_grad=True))
@@ -136,7 +136,7 @@ def test_lambda_as_used_against_direct_formula():
 
 def _aca_net(seed=0):
     torch.manual_seed(seed)
-    actor0 = C.SquashedGaussianActor(OD, AD).double()
+    actor0 = sac_ml.Actor(OD, AD).double()
     actor = copy.deepcopy(actor0)
     with torch.no_grad():
         for p in actor.parameters():

@@ -137,7 +137,7 @@ def batch(seed=1, terminal_rows=(1, 5, 9)):
 
 def make_actor(seed=0):
     torch.manual_seed(seed)
-    return C.SquashedGaussianActor(OD, AD).to(DT)
+    return sac_ml.Actor(OD, AD).to(DT)
 
 
 def make_twin(mod, in_dim, seed):

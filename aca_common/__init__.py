@@ -1,0 +1,26 @@
+"""Shared plumbing for every script of this project. No network and no loss lives here: those
+are written out in each script (CleanRL style), and the interface between phases is the
+checkpoint format.
+
+  cli          one-line errors (exit status 2 / 3), the command line, torch's set-up
+  envs         env ids, D4RL's reference returns, normalised scores, batched evaluation
+  checkpoints  the versioned `.pt` format, validated on load; optimiser states by role
+  datasets     D4RL / Minari / built-in data as one validated `Dataset`
+  replay       the replay buffer
+  runs         run directories, the non-finite guard, progress, the update timer
+
+Scripts use it as `import aca_common as C` and call `C.<name>`.
+"""
+
+import os
+
+# Passive OpenMP waiting: with spin-waiting, two torch threads beside another busy process
+# run orders of magnitude slower. Must be set before torch starts its thread pool.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from .cli import *  # noqa: E402,F401,F403
+from .envs import *  # noqa: E402,F401,F403
+from .checkpoints import *  # noqa: E402,F401,F403
+from .datasets import *  # noqa: E402,F401,F403
+from .replay import *  # noqa: E402,F401,F403
+from .runs import *  # noqa: E402,F401,F403

@@ -1,0 +1,118 @@
+"""The checkpoint format: versioned `.pt` files written atomically and validated on load, and
+optimiser states carried between phases by role."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import torch
+
+from .cli import UserError
+
+CKPT_FORMAT = "aca-checkpoint"
+CKPT_VERSION = 2  # 2: role names (log_temperature, log_lagrange; optimisers keyed by role); 1 is read and upgraded
+
+PHASE_SCRIPTS = {  # what produced a phase, for error messages
+    "offline": "sac_ml.py, baselines/cql.py or baselines/awac.py",
+    "aligned": "align.py",
+    "online": "aca_online.py or an online baseline",
+}
+
+
+def save_checkpoint(path: Path, phase: str, algo: str, meta: dict, **payload) -> None:
+    """torch.save to a temporary file beside `path`, then rename: never a half-written file."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    blob = dict(format=CKPT_FORMAT, version=CKPT_VERSION, phase=phase, algo=algo, meta=meta, **payload)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    torch.save(blob, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, phases=None, algos=None, instead: str = "") -> dict:
+    """Load and validate a checkpoint; every problem is a one-line `UserError`.
+
+    `phases`/`algos`: what the caller accepts; `instead`: what to run when the phase is wrong.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"checkpoint {path} does not exist; check the path (runs/<env>-<level>__<script>__<seed>/...)")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:
+        raise UserError(f"checkpoint {path} is truncated or corrupt ({type(e).__name__}); "
+                        "re-run the phase that wrote it, or --resume it") from None
+    if not isinstance(blob, dict) or blob.get("format") != CKPT_FORMAT:
+        raise UserError(f"{path} is not a checkpoint of this project (no '{CKPT_FORMAT}' header)")
+    if blob.get("version") == 1:
+        blob = upgrade_v1(blob)
+    if blob.get("version") != CKPT_VERSION:
+        raise UserError(f"checkpoint {path} has format version {blob.get('version')}, this code reads "
+                        f"version {CKPT_VERSION}; re-run the phase that wrote it with this code")
+    phase, algo = blob.get("phase"), blob.get("algo")
+    if phases is not None and phase not in phases:
+        raise UserError(f"{path} is a {phase!r} checkpoint (from {algo}), but this script needs "
+                        f"{' or '.join(repr(p) for p in phases)}; {instead}".rstrip("; "))
+    if algos is not None and algo not in algos:
+        raise UserError(f"{path} was written by {algo!r}, but this script needs one from "
+                        f"{', '.join(algos)}; {instead}".rstrip("; "))
+    for key in ("meta", "actor_config", "actor"):
+        if key not in blob:
+            raise UserError(f"checkpoint {path} lacks {key!r}; re-run the phase that wrote it")
+    return blob
+
+
+OPTIMIZER_ROLES = ("actor", "critic", "temperature")  # what a transfer may carry, by role
+
+
+def upgrade_v1(blob: dict) -> dict:
+    """Version 1 named the temperature `log_alpha` and keyed optimisers by module names, and in a
+    CQL checkpoint the optimiser `alpha` was the Lagrange multiplier's, not the temperature's.
+    Rename everything by role: log_temperature, log_lagrange; optimisers actor, critic,
+    temperature, z, lagrange, density."""
+    blob = dict(blob)
+    if "log_alpha" in blob:
+        blob["log_temperature"] = blob.pop("log_alpha")
+    if "log_cql_alpha" in blob:
+        blob["log_lagrange"] = blob.pop("log_cql_alpha")
+    if blob.get("algo") == "cql":
+        names = {"qf": "critic", "temp": "temperature", "alpha": "lagrange"}
+    else:
+        names = {"qf": "critic", "rf": "critic", "zf": "z", "alpha": "temperature", "w": "density"}
+    if isinstance(blob.get("optimizers"), dict):
+        blob["optimizers"] = {names.get(k, k): v for k, v in blob["optimizers"].items()}
+    blob["version"] = 2
+    return blob
+
+
+def carry_optimizers(opts: dict, states: dict, roles=OPTIMIZER_ROLES) -> list:
+    """Load a previous phase's Adam states into `opts` (both keyed by role), keeping each
+    optimiser's learning rate: restoring a saved optimiser would also restore the saved rates,
+    and the rates are the command line's. Returns the roles carried, in order."""
+    carried = []
+    for role in roles:
+        if role in opts and role in states:
+            lrs = [g["lr"] for g in opts[role].param_groups]
+            opts[role].load_state_dict(states[role])
+            for g, lr in zip(opts[role].param_groups, lrs):
+                g["lr"] = lr
+            carried.append(role)
+    return carried
+
+
+def say_carried(carried: list, flag: str = "--carry-optimizers") -> None:
+    """One line saying which optimiser states a transfer carried."""
+    if carried:
+        print(f"carried the offline Adam states of: {', '.join(carried)} (learning rates from the command line)",
+              flush=True)
+    else:
+        print(f"fresh Adam states (pass {flag} to carry the offline ones, as the authors' code did)", flush=True)
+
+
+def check_ckpt_dims(blob: dict, path, obs_dim: int, act_dim: int, what: str) -> None:
+    cfg = blob["actor_config"]
+    if (cfg["obs_dim"], cfg["act_dim"]) != (obs_dim, act_dim):
+        raise UserError(f"checkpoint {path} has obs/act dims {cfg['obs_dim']}/{cfg['act_dim']}, but {what} "
+                        f"has {obs_dim}/{act_dim}; use a checkpoint trained on this env, or drop --env/--dataset")
+

@@ -1,0 +1,101 @@
+"""Environments: ids and dims, D4RL's reference returns and the normalised score, and batched
+evaluation."""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from .cli import UserError
+
+@dataclass(frozen=True)
+class EnvInfo:
+    env_id: str  # gymnasium env that evaluates D4RL data
+    obs_dim: int
+    act_dim: int
+    ref_min: float  # D4RL reference returns (random / expert)
+    ref_max: float
+
+
+ENVS = {
+    "hopper": EnvInfo("Hopper-v4", 11, 3, -20.272305, 3234.3),
+    "halfcheetah": EnvInfo("HalfCheetah-v4", 17, 6, -280.178953, 12135.0),
+    "walker2d": EnvInfo("Walker2d-v4", 17, 6, 1.629008, 4592.3),
+}
+LEVELS = ("random", "medium", "medium-replay", "medium-expert", "expert")
+
+
+def check_env_level(env: str, level: str) -> EnvInfo:
+    if env not in ENVS:
+        raise UserError(f"unknown env {env!r}; choose one of {', '.join(ENVS)}")
+    if level not in LEVELS:
+        raise UserError(f"unknown level {level!r}; choose one of {', '.join(LEVELS)}")
+    return ENVS[env]
+
+
+def normalized_score(ret: float, ref_min: float, ref_max: float) -> float:
+    """D4RL's normalised score: 100 * (R - R_random) / (R_expert - R_random)."""
+    return 100.0 * (ret - ref_min) / (ref_max - ref_min)
+
+
+def gym_module():
+    """gymnasium, imported with its 'v4 is out of date' note silenced (D4RL data is evaluated on v4)."""
+    import gymnasium as gym
+
+    warnings.filterwarnings("ignore", message=".*is out of date.*")
+    return gym
+
+
+def make_env(env_id: str):
+    gym = gym_module()
+    try:
+        return gym.make(env_id)
+    except Exception as e:  # unknown id, missing mujoco, ...
+        raise UserError(f"cannot make gymnasium env {env_id!r}: {e}") from None
+
+
+
+# ----------------------------------------------------------------------------------------------
+# Evaluation: all episodes as one batch (one policy forward per step for every live env)
+# ----------------------------------------------------------------------------------------------
+_EVAL_ENVS: dict = {}  # env_id -> environments reused by evaluate()
+
+
+def evaluate(actor, env_id: str, episodes: int = 10, seed: int = 0, device="cpu",
+             random_actions: bool = False, deterministic: bool = True):
+    """Returns (returns, lengths) of `episodes` episodes run side by side with the deterministic
+    action tanh(mu) (or `deterministic=False` to sample). The environments are made once per
+    process and reused (each episode starts from reset(seed=seed + i), so reuse changes nothing)."""
+    gym = gym_module()
+    pool = _EVAL_ENVS.setdefault(env_id, [])
+    pool.extend(gym.make(env_id) for _ in range(episodes - len(pool)))
+    envs = pool[:episodes]
+    obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]).astype(np.float32)
+    alive = np.ones(episodes, dtype=bool)
+    rets = np.zeros(episodes)
+    lens = np.zeros(episodes, dtype=int)
+    rng = np.random.default_rng(seed)
+    was_training = actor.training if actor is not None else False
+    if actor is not None:
+        actor.eval()
+    while alive.any():
+        ids = np.flatnonzero(alive)
+        if random_actions:
+            act = rng.uniform(-1, 1, size=(len(ids),) + envs[0].action_space.shape)
+        else:
+            with torch.no_grad():
+                act = actor.act(torch.as_tensor(obs[ids], device=device), deterministic).cpu().numpy()
+        for j, i in enumerate(ids):
+            o, r, term, trunc, _ = envs[i].step(act[j])
+            rets[i] += r
+            lens[i] += 1
+            obs[i] = o
+            if term or trunc:
+                alive[i] = False
+    if actor is not None and was_training:
+        actor.train()
+    return rets, lens
+

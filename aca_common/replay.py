@@ -1,0 +1,65 @@
+"""The replay buffer, and the fixed sample of dataset states the online diagnostics use."""
+
+from __future__ import annotations
+
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .datasets import Dataset
+
+def diagnostic_states(ds: "Dataset", device, n: int = 2048, seed: int = 0) -> torch.Tensor:
+    """A fixed sample of the dataset's states (the same for every run on that dataset), on which
+    the online phases measure how far the policy drifted from where it started."""
+    g = torch.Generator().manual_seed(seed)
+    idx = torch.randperm(len(ds), generator=g)[:n]
+    return torch.as_tensor(ds.observations[idx.numpy()], device=device)
+
+
+class ReplayBuffer:
+    """Ring buffer of tensors on `device`; `sample` draws uniform indices with replacement
+    on the device (no host sync). `done` is a true termination only."""
+
+    def __init__(self, obs_dim: int, act_dim: int, capacity: int, device):
+        self.capacity, self.device = int(capacity), torch.device(device)
+        z = lambda *s: torch.zeros(self.capacity, *s, device=self.device)  # noqa: E731
+        self.obs, self.act, self.rew, self.next_obs, self.done = z(obs_dim), z(act_dim), z(), z(obs_dim), z()
+        self.ptr = 0
+        self.size = 0
+
+    def add_batch(self, obs, act, rew, next_obs, done) -> None:
+        n = len(rew)
+        if n == 0:
+            return
+        idx = (torch.arange(n) + self.ptr) % self.capacity
+        idx = idx.to(self.device)
+        for buf, x in ((self.obs, obs), (self.act, act), (self.rew, rew), (self.next_obs, next_obs), (self.done, done)):
+            buf[idx] = torch.as_tensor(np.asarray(x, dtype=np.float32), device=self.device)
+        self.ptr = (self.ptr + n) % self.capacity
+        self.size = min(self.size + n, self.capacity)
+
+    def add(self, obs, act, rew, next_obs, done) -> None:
+        self.add_batch(np.asarray(obs)[None], np.asarray(act)[None], np.asarray([rew]), np.asarray(next_obs)[None],
+                       np.asarray([float(done)]))
+
+    def add_dataset(self, ds: Dataset, rows=None) -> None:
+        rows = slice(None) if rows is None else rows
+        self.add_batch(ds.observations[rows], ds.actions[rows], ds.rewards[rows], ds.next_observations[rows],
+                       ds.terminals[rows].astype(np.float32))
+
+    def sample(self, batch_size: int, generator: Optional[torch.Generator] = None):
+        idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
+        return self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.done[idx]
+
+    def state_dict(self) -> dict:
+        n = self.size  # clone: torch.save of a slice would write the whole capacity's storage
+        return dict(obs=self.obs[:n].clone().cpu(), act=self.act[:n].clone().cpu(), rew=self.rew[:n].clone().cpu(),
+                    next_obs=self.next_obs[:n].clone().cpu(), done=self.done[:n].clone().cpu(), ptr=self.ptr, size=n)
+
+    def load_state_dict(self, s: dict) -> None:
+        n = s["size"]
+        for k in ("obs", "act", "rew", "next_obs", "done"):
+            getattr(self, k)[:n] = s[k].to(self.device)
+        self.ptr, self.size = s["ptr"], n
+

@@ -1,0 +1,248 @@
+"""Run directories (tensorboard, evals.csv, diagnostics.csv, summary.json), the non-finite
+guard, the progress bar and the update timer."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import shutil
+import time
+from dataclasses import asdict, is_dataclass
+from pathlib import Path
+from typing import Optional
+
+import numpy as np
+import torch
+
+from .checkpoints import check_ckpt_dims, load_checkpoint, save_checkpoint
+from .cli import NonFiniteError, UserError
+from .envs import normalized_score
+
+EVAL_FIELDS = ("phase", "step", "return_mean", "return_std", "normalized_score")
+RUN_MARKERS = ("summary.json", "evals.csv", "offline.pt", "aligned.pt", "online.pt")
+
+
+def default_run_dir(env: str, level: str, script: str, seed: int, dataset: Optional[str] = None) -> Path:
+    tag = f"{env}-{level}"
+    if dataset:
+        tag = dataset.split(":", 1)[-1].replace("/", "_").replace(".hdf5", "")
+        tag = Path(tag).name
+    return Path("runs") / f"{tag}__{script}__{seed}"
+
+
+class Run:
+    """A run directory. Refuses to reuse a directory that already holds a run unless
+    `resume` (continue it) or `overwrite` (explicitly replace it) is set."""
+
+    def __init__(self, run_dir, args, script: str, resume: bool = False, overwrite: bool = False,
+                 track: bool = False, extra_markers=(), ckpts=()):
+        """`ckpts`: the checkpoint file names this script resumes from. With `resume` and none of
+        them written yet (a run stopped before its first checkpoint), the run starts again from
+        step 0 and says so; `resuming` tells the script which happened."""
+        self.dir = Path(run_dir)
+        self.script = script
+        held = [m for m in RUN_MARKERS + tuple(extra_markers) if (self.dir / m).exists()]
+        if held and not resume:
+            if not overwrite:
+                raise UserError(f"run dir {self.dir} already holds a run ({', '.join(held)}); pass --resume to "
+                                "continue it, --overwrite to replace it, or another --run-dir")
+            print(f"--overwrite: removing the previous run in {self.dir}", flush=True)
+            shutil.rmtree(self.dir)
+        if resume and not self.dir.is_dir():
+            raise UserError(f"--resume: run dir {self.dir} does not exist: no run to resume; drop --resume, or check --run-dir")
+        self.resuming = bool(resume and any((self.dir / c).is_file() for c in ckpts))
+        if resume and not self.resuming:
+            print(f"--resume: {self.dir} has no checkpoint yet (the run stopped before its first one); "
+                  "starting again from step 0", flush=True)
+            for f in ("evals.csv", "diagnostics.csv"):
+                (self.dir / f).unlink(missing_ok=True)
+        resume = self.resuming
+        self.dir.mkdir(parents=True, exist_ok=True)
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.writer = SummaryWriter(str(self.dir))
+        if not resume:
+            cfg = asdict(args) if is_dataclass(args) else dict(args)
+            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
+                                 "\n".join(f"|{k}|{v}|" for k, v in cfg.items()))
+        self.evals = self._read_evals() if resume else []
+        self.diags = self._read_diagnostics() if resume else []
+        if track:
+            try:
+                import wandb  # noqa: F401
+            except ImportError:
+                raise UserError("--track needs wandb: pip install wandb") from None
+            wandb.init(project="aca", name=self.dir.name, config=asdict(args), sync_tensorboard=True,
+                       dir=str(self.dir), resume="allow")
+
+    def _read_evals(self) -> list:
+        f = self.dir / "evals.csv"
+        if not f.is_file():
+            return []
+        with f.open() as fh:
+            return [dict(phase=r["phase"], step=int(r["step"]), return_mean=float(r["return_mean"]),
+                         return_std=float(r["return_std"]), normalized_score=float(r["normalized_score"]))
+                    for r in csv.DictReader(fh)]
+
+    def _read_diagnostics(self) -> list:
+        f = self.dir / "diagnostics.csv"
+        if not f.is_file():
+            return []
+        with f.open() as fh:
+            return [dict(r, step=int(r["step"])) for r in csv.DictReader(fh)]
+
+    def truncate_evals(self, phase: str, upto_step: int) -> None:
+        """On resume: drop evaluations and diagnostics past the checkpoint (they will be redone)."""
+        self.evals = [e for e in self.evals if not (e["phase"] == phase and e["step"] > upto_step)]
+        self._write_evals()
+        self.diags = [e for e in self.diags if not (e["phase"] == phase and e["step"] > upto_step)]
+        self._write_diagnostics()
+
+    def log_diagnostics(self, phase: str, step: int, values: dict) -> None:
+        """Append a row of diagnostics (name -> float) to diagnostics.csv (beside evals.csv) and log
+        each as tensorboard `diagnostics/<name>`."""
+        row = dict(phase=phase, step=int(step), **{k: float(v) for k, v in values.items()})
+        self.diags.append(row)
+        self._write_diagnostics()
+        for k, v in values.items():
+            self.log(f"diagnostics/{k}", float(v), step)
+
+    def _write_diagnostics(self) -> None:
+        if not self.diags:
+            return
+        fields = list(dict.fromkeys(k for r in self.diags for k in r))
+        tmp = self.dir / ".diagnostics.csv.tmp"
+        with tmp.open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=fields, restval="")
+            w.writeheader()
+            w.writerows(self.diags)
+        os.replace(tmp, self.dir / "diagnostics.csv")
+
+    def _write_evals(self) -> None:
+        tmp = self.dir / ".evals.csv.tmp"
+        with tmp.open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=EVAL_FIELDS)
+            w.writeheader()
+            w.writerows(self.evals)
+        os.replace(tmp, self.dir / "evals.csv")
+
+    def save(self, path, phase: str, algo: str, meta: dict, modules: dict, opts: dict, **extra) -> None:
+        """A resumable checkpoint: every module's state_dict (a tensor: its value), the optimisers'
+        states by role, the RNG states, the evaluations so far, and `extra` (step counters etc.)."""
+        rng = dict(torch=torch.get_rng_state())
+        if torch.cuda.is_available():
+            rng["cuda"] = torch.cuda.get_rng_state_all()
+        states = {k: m.detach().cpu() if torch.is_tensor(m) else m.state_dict() for k, m in modules.items()}
+        save_checkpoint(path, phase, algo, meta, **states, optimizers={k: o.state_dict() for k, o in opts.items()},
+                        rng=rng, evals=self.evals, **extra)
+
+    def restore(self, path, phase: str, algo: str, modules: dict, opts: dict, dims=None) -> Optional[dict]:
+        """With --resume and a checkpoint to resume from: load `path`, put every module, tensor,
+        optimiser and RNG state back, drop the evaluations and diagnostics past its step, and say
+        so in one line. Returns the checkpoint (its counters), or None when there is none to resume.
+        `dims` = (obs_dim, act_dim, what) checks the checkpoint against the env or dataset."""
+        if not self.resuming:
+            return None
+        st = load_checkpoint(path, phases=(phase,), algos=(algo,))
+        if dims is not None:
+            check_ckpt_dims(st, path, *dims)
+        for k, m in modules.items():
+            if torch.is_tensor(m):
+                m.data.copy_(st[k])
+            else:
+                m.load_state_dict(st[k])
+        for k, o in opts.items():
+            o.load_state_dict(st["optimizers"][k])
+        torch.set_rng_state(st["rng"]["torch"])
+        if "cuda" in st["rng"] and torch.cuda.is_available():
+            torch.cuda.set_rng_state_all(st["rng"]["cuda"])
+        self.truncate_evals(phase, st["step"])
+        print(f"resumed {path} at step {st['step']}", flush=True)
+        return st
+
+    def log(self, name: str, value: float, step: int) -> None:
+        self.writer.add_scalar(name, value, step)
+
+    def log_eval(self, phase: str, step: int, returns: np.ndarray, score: float, own_refs=None) -> dict:
+        """Append an evaluation to evals.csv and tensorboard; `own_refs` = (min, max) of the
+        dataset's own reference returns, logged as eval/own_normalized_score."""
+        row = dict(phase=phase, step=int(step), return_mean=float(np.mean(returns)),
+                   return_std=float(np.std(returns)), normalized_score=float(score))
+        if own_refs is not None and None not in own_refs:
+            self.log("eval/own_normalized_score", normalized_score(row["return_mean"], *own_refs), step)
+        self.evals.append(row)
+        self._write_evals()
+        self.log("charts/episodic_return", row["return_mean"], step)
+        self.log("eval/return_mean", row["return_mean"], step)
+        self.log("eval/normalized_score", row["normalized_score"], step)
+        return row
+
+    def write_summary(self, **summary) -> None:
+        tmp = self.dir / ".summary.json.tmp"
+        tmp.write_text(json.dumps(summary, indent=2, default=float))
+        os.replace(tmp, self.dir / "summary.json")
+
+    def close(self) -> None:
+        self.writer.close()
+
+
+class FiniteGuard:
+    """Stops a run on a non-finite loss or parameter, naming it and the step. Losses are
+    accumulated on the device each update (no host sync); they are read every `every` updates,
+    together with the parameters of `modules`. The last good checkpoint is left as it is."""
+
+    def __init__(self, every: int, ckpt_path, modules=()):
+        self.every, self.ckpt_path, self.modules = max(1, int(every)), Path(ckpt_path), list(modules)
+        self.ok, self.names, self.last_checked = None, None, 0
+
+    def update(self, step: int, **losses) -> None:
+        ok = torch.stack([torch.isfinite(v.detach()).all() for v in losses.values()])
+        if self.ok is None:
+            self.ok, self.names = ok, list(losses)
+        else:
+            self.ok = self.ok & ok
+        if step % self.every == 0:
+            self.check(step)
+
+    def check(self, step: int) -> None:
+        if self.ok is None:
+            return
+        bad = [n for n, good in zip(self.names, self.ok.tolist()) if not good]
+        for m in self.modules:
+            for name, p in m.named_parameters():
+                if not torch.isfinite(p.detach()).all():
+                    bad.append(f"parameter {type(m).__name__}.{name}")
+                    break
+        if bad:
+            when = f"step {step}" if step - self.last_checked <= 1 else f"steps {self.last_checked + 1}-{step}"
+            kept = self.ckpt_path if self.ckpt_path.exists() else "none written yet"
+            raise NonFiniteError(f"non-finite {', '.join(bad)} at {when}; stopped, the last good checkpoint is "
+                                 f"{kept} (lower the learning rates, or check the data's reward scale)")
+        self.last_checked = step
+
+
+def progress(total: int, initial: int = 0, desc: str = ""):
+    from tqdm import tqdm
+
+    return tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True, mininterval=1.0,
+                disable=os.environ.get("ACA_NO_PROGRESS") == "1")
+
+
+class Timer:
+    """Accumulates wall seconds of the update loop alone (start-up and evaluation excluded)."""
+
+    def __init__(self):
+        self.seconds, self.count, self._t = 0.0, 0, None
+
+    def __enter__(self):
+        self._t = time.perf_counter()
+        return self
+
+    def __exit__(self, *exc):
+        self.seconds += time.perf_counter() - self._t
+        self.count += 1
+
+    def rate(self) -> float:
+        """Timed blocks (updates) per second."""
+        return self.count / self.seconds if self.seconds > 0 else float("nan")

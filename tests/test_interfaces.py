@@ -1,0 +1,38 @@
+"""The interface between phases is the checkpoint format, not a shared class: every script's
+policy (written out in each script) has the same state_dict keys and shapes, loads every other
+script's policy checkpoint, and gives the same actions and log-probabilities."""
+
+import importlib
+import sys
+
+import pytest
+import torch
+
+from conftest import ROOT
+
+sys.path.insert(0, str(ROOT / "baselines"))
+SCRIPTS = ["sac_ml", "align", "aca_online", "make_dataset", "sac", "cql", "balanced_replay"]
+
+
+def _actor_cls(name):
+    return importlib.import_module(name).Actor
+
+
+@pytest.mark.parametrize("src", SCRIPTS)
+def test_every_actor_reads_every_policy_checkpoint(src):
+    torch.manual_seed(0)
+    made = _actor_cls(src)(11, 3)
+    blob = dict(actor_config=made.config, actor=made.state_dict())
+    s = torch.randn(64, 11)
+    a = torch.rand(64, 3) * 1.8 - 0.9
+    noise = torch.randn(64, 3)
+    ref = made.dist(s)
+    ref_sample = ref.sample(noise, with_u=True)
+    for dst in SCRIPTS:
+        other = _actor_cls(dst).from_state(blob["actor_config"], blob["actor"], "cpu")
+        assert [(k, v.shape) for k, v in other.state_dict().items()] == [(k, v.shape) for k, v in made.state_dict().items()]
+        d = other.dist(s)
+        assert torch.equal(d.log_prob(a), ref.log_prob(a)), (src, dst)
+        for x, y in zip(d.sample(noise, with_u=True), ref_sample):
+            assert torch.equal(x, y), (src, dst)
+        assert torch.equal(other.act(s), made.act(s))

@@ -341,6 +341,7 @@ def main():
 
     env = C.make_env(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    C.check_ckpt_env(blob, args.ckpt, env_id)
     C.check_ckpt_dims(blob, args.ckpt, obs_dim, act_dim, env_id)
     ds = None
     if top_n > 0:
@@ -350,7 +351,7 @@ def main():
     script = "aca_online" if args.ablation == "none" else f"aca_{args.ablation.replace('-', '_')}"
     run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
     run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track,
-                ckpts=("online.pt",))
+                ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps)
 
     actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
     actor0 = Actor.from_state(blob["actor_config"], blob["actor0"], device).requires_grad_(False)  # theta_0
@@ -449,6 +450,8 @@ def main():
             bar.set_postfix(score=f"{row['normalized_score']:.1f}", k=f"{k:.2f}")
         if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
             save(done)
+        if run.stop_signal:  # SIGINT / SIGTERM: checkpoint here, then exit
+            run.interrupted(done, save)
         bar.update(1)
     bar.close()
     guard.check(n_updates)

@@ -35,12 +35,14 @@ METHOD_ORDER = ("SAC->SAC", "CQL->SAC", "AWAC", "CQL->BR", "SAC->ACA", "CQL->ACA
 
 @dataclass
 class Args:
-    run_dirs: Positional[tuple[str, ...]]
+    run_dirs: Positional[tuple[str, ...]] = ()
     """run directories, or folders holding them (searched recursively)"""
     out: str = "results"
     """output directory"""
     first_evals: int = 20
     """online evaluations the transfer drop looks at"""
+    overwrite: bool = False
+    """replace report files in --out that report.py did not write"""
 
 
 def read_evals(run_dir: Path) -> list:
@@ -48,7 +50,20 @@ def read_evals(run_dir: Path) -> list:
     if not f.is_file():
         return []
     with f.open() as fh:
-        return [dict(phase=r["phase"], step=int(r["step"]), score=float(r["normalized_score"])) for r in csv.DictReader(fh)]
+        try:
+            return [dict(phase=r["phase"], step=int(r["step"]), score=float(r["normalized_score"]))
+                    for r in csv.DictReader(fh)]
+        except (KeyError, TypeError, ValueError):
+            raise C.UserError(f"{f} is truncated or not an evals.csv (a row lacks phase/step/normalized_score); "
+                              "re-run or --resume that run, or move it out of the report's folders") from None
+
+
+def read_summary(f: Path) -> dict:
+    try:
+        return json.loads(f.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError):
+        raise C.UserError(f"{f} is truncated or not JSON; re-run or --resume that run, or move it out of the "
+                          "report's folders") from None
 
 
 def collect(run_dirs) -> list:
@@ -59,7 +74,7 @@ def collect(run_dirs) -> list:
         if not root.exists():
             raise C.UserError(f"{root} does not exist")
         for summ in sorted(root.rglob("summary.json")):
-            s = json.loads(summ.read_text())
+            s = read_summary(summ)
             if "method" not in s or s.get("offline_normalized_score", "absent") == "absent":
                 continue  # an offline run: reached through its online runs
             d = summ.parent
@@ -238,11 +253,25 @@ def figure2(recs, out: Path) -> Path:
     return path
 
 
+OUTPUTS = ("table2.md", "table2.csv", "transfer_drop.md", "transfer_drop.csv", "runs.md", "runs.csv", "figure2.png",
+           "curves.csv")
+MARKER = ".written-by-report"  # lists what report.py wrote here, so that a re-run may replace it
+
+
 def main():
     args = C.cli(Args, description=__doc__)
+    if not args.run_dirs:
+        raise C.UserError("name the run directories to report on: python report.py runs/sweep --out results/")
     recs = collect(args.run_dirs)
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise C.UserError(f"--out {out} is a file; pass a directory")
+    foreign = [f for f in OUTPUTS if (out / f).exists()] if not (out / MARKER).is_file() else []
+    if foreign and not args.overwrite:
+        raise C.UserError(f"{out} already holds {', '.join(foreign)} that report.py did not write; pass --overwrite "
+                          "or another --out")
     out.mkdir(parents=True, exist_ok=True)
+    (out / MARKER).write_text("\n".join(OUTPUTS) + "\n")
     print("Table 2 (final online score, change against the last offline score):\n" + table2(recs, out))
     print(f"Transfer drop (min over the first {args.first_evals} online evaluations - last offline):\n"
           + transfer_drop(recs, out, args.first_evals))

@@ -18,7 +18,9 @@ Methods (the paper's Table 1, plus the ablations of section 6.5 and ACA from CQL
 
 from __future__ import annotations
 
+import os
 import shlex
+import signal
 import subprocess
 import sys
 import time
@@ -152,6 +154,22 @@ def build_jobs(args: Args) -> list:
     return jobs
 
 
+RUNNING: set = set()  # the training processes this sweep started, stopped with it
+STOPPING: list = []  # set once a signal came: no new step starts
+
+
+def stop_children(signum, frame) -> None:
+    """SIGINT / SIGTERM to the sweep reach its training processes too (each writes a checkpoint
+    and exits), so that a re-run of the sweep never starts a second writer beside one."""
+    STOPPING.append(signum)
+    for p in list(RUNNING):
+        if p.poll() is None:
+            p.send_signal(signum)
+    for p in list(RUNNING):
+        p.wait()
+    raise SystemExit(128 + signum)
+
+
 def run_job(name: str, steps: list, log_dir: str) -> str:
     """Run a job's steps in order, skipping finished ones and resuming interrupted ones."""
     log = Path(log_dir) / f"{name}.log"
@@ -160,17 +178,23 @@ def run_job(name: str, steps: list, log_dir: str) -> str:
     for cmd, marker, run_dir, ckpt_name in steps:
         if Path(marker).exists():
             continue
+        if STOPPING:
+            raise RuntimeError(f"job {name}: not started (the sweep was stopped)")
         cmd = list(cmd)
-        if run_dir is not None and Path(run_dir).exists():
-            if ckpt_name and (Path(run_dir) / ckpt_name).exists():
-                cmd.append("--resume")
-            elif any((Path(run_dir) / m).exists() for m in C.RUN_MARKERS):
-                cmd.append("--overwrite")  # interrupted before its first checkpoint: nothing to keep
+        # an interrupted step continues from its last checkpoint (or, with none yet, starts over:
+        # the scripts' --resume does either); align.py continues an interrupted Z fit the same way
+        if run_dir is None or Path(run_dir).exists():
+            cmd.append("--resume")
         with log.open("a") as fh:
             fh.write(f"$ {shlex.join(cmd)}\n")
             fh.flush()
-            rc = subprocess.run(cmd, cwd=str(repo), stdout=fh, stderr=subprocess.STDOUT,
-                                env={**__import__("os").environ, "ACA_NO_PROGRESS": "1"}).returncode
+            proc = subprocess.Popen(cmd, cwd=str(repo), stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
+                                    env={**os.environ, "ACA_NO_PROGRESS": "1"})  # signals reach it once, from us
+            RUNNING.add(proc)
+            try:
+                rc = proc.wait()
+            finally:
+                RUNNING.discard(proc)
         if rc != 0:
             raise RuntimeError(f"job {name}: `{shlex.join(cmd)}` exited {rc}; see {log}")
     return name
@@ -178,6 +202,9 @@ def run_job(name: str, steps: list, log_dir: str) -> str:
 
 def main():
     args = C.cli(Args, description=__doc__)
+    args.root = str(Path(args.root).resolve())  # done-ness, logs and runs all under one absolute root
+    if args.dataset_template and not args.dataset_template.startswith(("builtin:", "d4rl:", "minari:")):
+        args.dataset_template = str(Path(args.dataset_template).resolve())
     jobs = build_jobs(args)
     todo = [(n, st) for n, st in jobs if not all(Path(m).exists() for _, m, _, _ in st)]
     # longest first: a CQL job (its offline phase is several times slower) started last would leave
@@ -193,6 +220,8 @@ def main():
     t0 = time.time()
     failed = []
     if args.executor == "local":
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, stop_children)
         with ThreadPoolExecutor(max_workers=max(1, args.workers)) as pool:
             futs = {pool.submit(run_job, n, st, log_dir): n for n, st in todo}
             for f, n in futs.items():

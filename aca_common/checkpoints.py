@@ -110,6 +110,15 @@ def say_carried(carried: list, flag: str = "--carry-optimizers") -> None:
         print(f"fresh Adam states (pass {flag} to carry the offline ones, as the authors' code did)", flush=True)
 
 
+def check_ckpt_env(blob: dict, path, env_id: str) -> None:
+    """A checkpoint runs only on the env family it was trained on (Walker2d and HalfCheetah share
+    their dims, so dims alone cannot tell); versions of one env (Hopper-v4 / -v5) may differ."""
+    trained = (blob.get("meta") or {}).get("env_id")
+    if trained and trained.split("-v")[0] != env_id.split("-v")[0]:
+        raise UserError(f"checkpoint {path} was trained on {trained}, but this run is on {env_id}; use a checkpoint "
+                        f"trained on {env_id.split('-v')[0]}, or drop --env / --dataset")
+
+
 def check_ckpt_dims(blob: dict, path, obs_dim: int, act_dim: int, what: str) -> None:
     cfg = blob["actor_config"]
     if (cfg["obs_dim"], cfg["act_dim"]) != (obs_dim, act_dim):

@@ -13,15 +13,57 @@ class UserError(Exception):
     """Bad input from the user: printed as one line, exit status 2, no traceback."""
 
 
+class AlreadyDone(Exception):
+    """Nothing to do (e.g. --resume on a finished run): one line, exit status 0."""
+
+
 class NonFiniteError(Exception):
     """Training diverged (a non-finite loss or parameter): one line, exit status 3."""
 
 
+# What every numeric flag of every script must satisfy, by its name; checked before any work starts.
+AT_LEAST_1 = {"batch_size", "buffer_size", "eval_episodes", "threads", "total_steps", "steps_per_level", "workers",
+              "n_action_samples", "offline_steps", "online_steps", "diag_samples", "ref_episodes", "snapshot_every",
+              "n_prior", "offline_cap", "online_cap", "z_steps", "check_every", "first_evals", "slurm_time",
+              "slurm_cpus"}
+AT_LEAST_0 = {"eval_every", "ckpt_every", "refine_steps", "random_steps", "top_n", "slurm_gpus", "omega", "k0",
+              "k_min", "conservative_weight", "alpha_threshold"}
+POSITIVE = {"init_alpha", "init_temperature", "k_decay_k", "beta", "actor_grad_clip", "temperature", "lam"}
+UNIT = {"gamma": (0.0, 1.0), "rho": (0.0, 1.0)}  # closed intervals
+
+
+def check_flags(args) -> None:
+    """One line, exit 2, for the first numeric flag out of its range."""
+    for name, v in vars(args).items():
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            continue
+        flag = "--" + name.replace("_", "-")
+        bad = None
+        if name in AT_LEAST_1 and v < 1:
+            bad = ">= 1"
+        elif (name in AT_LEAST_0 or name.endswith("_lr")) and v < 0:
+            bad = ">= 0"
+        elif name in POSITIVE and not v > 0:
+            bad = "> 0"
+        elif name in UNIT and not UNIT[name][0] <= v <= UNIT[name][1]:
+            bad = "in [0, 1]"
+        elif name == "tau" and not 0 < v <= 1:
+            bad = "in (0, 1]"
+        elif name == "f" and not 0 < v < 1:
+            bad = "in (0, 1)"
+        elif v != v or v in (float("inf"), float("-inf")):
+            bad = "finite"
+        if bad:
+            raise UserError(f"{flag} must be {bad}, got {v}")
+
+
 def cli(args_cls, description: Optional[str] = None):
-    """Parse `args_cls` (a dataclass) with tyro."""
+    """Parse `args_cls` (a dataclass) with tyro, then check every numeric flag's range."""
     import tyro
 
-    return tyro.cli(args_cls, description=description)
+    args = tyro.cli(args_cls, description=description)
+    check_flags(args)
+    return args
 
 
 def run_main(main: Callable[[], None]) -> None:
@@ -31,9 +73,19 @@ def run_main(main: Callable[[], None]) -> None:
     except UserError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(2)
+    except AlreadyDone as e:
+        print(str(e), flush=True)
+        sys.exit(0)
     except NonFiniteError as e:
         print(f"error: {e}", file=sys.stderr)
         sys.exit(3)
+    except KeyboardInterrupt:
+        print("error: interrupted before a checkpoint could be written; --resume starts again from the last one",
+              file=sys.stderr)
+        sys.exit(130)
+    except OSError as e:  # a read-only directory, a path under a file, a full disk: say which, no traceback
+        print(f"error: {e.strerror or e}: {e.filename or ''}; check the path and its permissions", file=sys.stderr)
+        sys.exit(2)
 
 
 def setup_torch(seed: int, threads: int, device: str) -> torch.device:

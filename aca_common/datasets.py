@@ -144,6 +144,8 @@ def read_d4rl_hdf5(path, env_name: Optional[str] = None, level: str = "", source
     import h5py
 
     path = Path(path)
+    if path.is_dir():
+        raise UserError(f"dataset {path} is a directory; pass the .hdf5 file inside it")
     if not path.is_file():
         raise UserError(f"dataset file {path} does not exist")
     try:
@@ -173,6 +175,11 @@ def read_d4rl_hdf5(path, env_name: Optional[str] = None, level: str = "", source
             raise UserError(f"dataset {path}: {k!r} has {len(arr[k])} rows but observations has {n}")
     if obs.ndim != 2:
         raise UserError(f"dataset {path}: 'observations' has shape {obs.shape}, expected (N, {info.obs_dim})")
+    for k in ("terminals", "timeouts"):  # flags: a 0.3 would silently become True
+        vals = np.asarray(arr[k]).reshape(-1)
+        if vals.dtype != bool and not np.isin(vals, (0, 1)).all():
+            bad = vals[~np.isin(vals, (0, 1))][0]
+            raise UserError(f"dataset {path}: {k!r} holds {bad!r}; it must be 0/1 (or bool)")
     term = arr["terminals"].astype(bool).reshape(-1)
     tout = arr["timeouts"].astype(bool).reshape(-1)
     act = arr["actions"].astype(np.float32)

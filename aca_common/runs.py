@@ -4,19 +4,21 @@ guard, the progress bar and the update timer."""
 from __future__ import annotations
 
 import csv
+import fcntl
 import json
 import os
-import shutil
+import signal
+import sys
 import time
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Callable, Optional
 
 import numpy as np
 import torch
 
 from .checkpoints import check_ckpt_dims, load_checkpoint, save_checkpoint
-from .cli import NonFiniteError, UserError
+from .cli import AlreadyDone, NonFiniteError, UserError
 from .envs import normalized_score
 
 EVAL_FIELDS = ("phase", "step", "return_mean", "return_std", "normalized_score")
@@ -32,49 +34,109 @@ def default_run_dir(env: str, level: str, script: str, seed: int, dataset: Optio
 
 
 class Run:
-    """A run directory. Refuses to reuse a directory that already holds a run unless
-    `resume` (continue it) or `overwrite` (explicitly replace it) is set."""
+    """A run directory, held by one process at a time. It refuses to reuse a directory that
+    already holds a run unless `resume` (continue it) or `overwrite` (replace this script's own
+    outputs, nothing else) is set."""
 
     def __init__(self, run_dir, args, script: str, resume: bool = False, overwrite: bool = False,
-                 track: bool = False, extra_markers=(), ckpts=()):
-        """`ckpts`: the checkpoint file names this script resumes from. With `resume` and none of
-        them written yet (a run stopped before its first checkpoint), the run starts again from
-        step 0 and says so; `resuming` tells the script which happened."""
+                 track: bool = False, extra_markers=(), ckpts=(), inputs=(), total_steps: Optional[int] = None):
+        """`ckpts`: the checkpoint file names this script writes and resumes from; with `resume` and
+        none of them written yet (a run stopped before its first checkpoint) the run starts again
+        from step 0 and says so (`resuming` tells the script which happened). `inputs`: checkpoint
+        paths the script reads, whose directory it refuses to overwrite. `total_steps`: a resume
+        that asks for fewer steps than its checkpoint has done is refused."""
         self.dir = Path(run_dir)
-        self.script = script
+        self.script, self.ckpts, self.total_steps = script, tuple(ckpts), total_steps
+        self.stop_signal = None
+        if resume and overwrite:
+            raise UserError("--resume and --overwrite contradict each other (continue the run, or replace it); drop one")
+        if resume and not self.dir.is_dir():
+            raise UserError(f"--resume: run dir {self.dir} does not exist: no run to resume; drop --resume, or check --run-dir")
+        self._lock()
         held = [m for m in RUN_MARKERS + tuple(extra_markers) if (self.dir / m).exists()]
         if held and not resume:
             if not overwrite:
                 raise UserError(f"run dir {self.dir} already holds a run ({', '.join(held)}); pass --resume to "
                                 "continue it, --overwrite to replace it, or another --run-dir")
-            print(f"--overwrite: removing the previous run in {self.dir}", flush=True)
-            shutil.rmtree(self.dir)
-        if resume and not self.dir.is_dir():
-            raise UserError(f"--resume: run dir {self.dir} does not exist: no run to resume; drop --resume, or check --run-dir")
-        self.resuming = bool(resume and any((self.dir / c).is_file() for c in ckpts))
+            mine = [p for p in inputs if Path(p).resolve().parent == self.dir.resolve()]
+            if mine:
+                raise UserError(f"--overwrite: {self.dir} holds this run's input {mine[0]}; write this run "
+                                "elsewhere with --run-dir")
+            own = [f for f in ("evals.csv", "diagnostics.csv", "summary.json", *self.ckpts) if (self.dir / f).exists()]
+            print(f"--overwrite: replacing {', '.join(own) or 'nothing'} in {self.dir} (other files are kept)",
+                  flush=True)
+            for f in own:
+                (self.dir / f).unlink()
+        self.resuming = bool(resume and any((self.dir / c).is_file() for c in self.ckpts))
+        if resume and self.resuming and (self.dir / "summary.json").is_file():
+            raise AlreadyDone(f"{self.dir} holds a finished run (summary.json); nothing to resume, nothing changed")
         if resume and not self.resuming:
             print(f"--resume: {self.dir} has no checkpoint yet (the run stopped before its first one); "
                   "starting again from step 0", flush=True)
             for f in ("evals.csv", "diagnostics.csv"):
                 (self.dir / f).unlink(missing_ok=True)
         resume = self.resuming
-        self.dir.mkdir(parents=True, exist_ok=True)
+        cfg = asdict(args) if is_dataclass(args) else dict(args)
+        self.args = cfg
+        if track:  # before the SummaryWriter: wandb's sync_tensorboard patches it when it is made
+            self._wandb(cfg)
         from torch.utils.tensorboard import SummaryWriter
 
         self.writer = SummaryWriter(str(self.dir))
         if not resume:
-            cfg = asdict(args) if is_dataclass(args) else dict(args)
             self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
                                  "\n".join(f"|{k}|{v}|" for k, v in cfg.items()))
         self.evals = self._read_evals() if resume else []
         self.diags = self._read_diagnostics() if resume else []
-        if track:
-            try:
-                import wandb  # noqa: F401
-            except ImportError:
-                raise UserError("--track needs wandb: pip install wandb") from None
-            wandb.init(project="aca", name=self.dir.name, config=asdict(args), sync_tensorboard=True,
-                       dir=str(self.dir), resume="allow")
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._on_signal)
+
+    def _lock(self) -> None:
+        """Create the directory and hold an exclusive lock on its `.lock` file for the life of the
+        process (the OS releases it however the process ends)."""
+        try:
+            self.dir.mkdir(parents=True, exist_ok=True)
+            self._lock_fh = open(self.dir / ".lock", "a+")
+        except (PermissionError, NotADirectoryError, FileExistsError, OSError) as e:
+            raise UserError(f"cannot use run dir {self.dir} ({type(e).__name__}: {e.strerror or e}); "
+                            "choose another --run-dir") from None
+        try:
+            fcntl.flock(self._lock_fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._lock_fh.seek(0)
+            pid = self._lock_fh.read().strip() or "unknown"
+            raise UserError(f"run dir {self.dir} is in use by process {pid} (another run writes there); wait for it "
+                            "to end, or use another --run-dir") from None
+        self._lock_fh.seek(0)
+        self._lock_fh.truncate()
+        self._lock_fh.write(str(os.getpid()))
+        self._lock_fh.flush()
+
+    def _wandb(self, cfg: dict) -> None:
+        try:
+            import wandb
+        except ImportError:
+            raise UserError("--track needs wandb: pip install wandb") from None
+        id_file = self.dir / "wandb_id"  # the same W&B run across --resume
+        run_id = id_file.read_text().strip() if id_file.is_file() else wandb.util.generate_id()
+        id_file.write_text(run_id)
+        wandb.init(project=cfg.get("wandb_project_name") or "aca", entity=cfg.get("wandb_entity"),
+                   group=cfg.get("wandb_group"), name=self.dir.name, id=run_id, config=cfg,
+                   sync_tensorboard=True, dir=str(self.dir), resume="allow")
+
+    def _on_signal(self, signum, frame) -> None:
+        if self.stop_signal is not None:  # a second signal: stop at once
+            raise KeyboardInterrupt
+        self.stop_signal = signum
+
+    def interrupted(self, step: int, save: Callable[[int], None]) -> None:
+        """Called by a training loop when `stop_signal` is set (SIGINT, or SIGTERM as SLURM sends
+        before a kill): write a checkpoint at this step, say so in one line, exit 128 + signal."""
+        save(step)
+        name = signal.Signals(self.stop_signal).name
+        print(f"{name}: stopped at step {step}; checkpoint written to {self.dir}; continue with --resume", flush=True)
+        self.close()
+        sys.exit(128 + self.stop_signal)
 
     def _read_evals(self) -> list:
         f = self.dir / "evals.csv"
@@ -147,6 +209,9 @@ class Run:
         st = load_checkpoint(path, phases=(phase,), algos=(algo,))
         if dims is not None:
             check_ckpt_dims(st, path, *dims)
+        if self.total_steps is not None and st["step"] > self.total_steps:
+            raise UserError(f"--resume: {path} is at step {st['step']}, past --total-steps {self.total_steps}; "
+                            f"pass --total-steps {st['step']} or more")
         for k, m in modules.items():
             if torch.is_tensor(m):
                 m.data.copy_(st[k])

@@ -200,6 +200,7 @@ def main():
                  actor_config=actor.config, step=step)
 
     on = run.resuming and on_path.is_file()
+    run.total_steps = args.total_steps if on else args.offline_steps  # what a resume may not run past
     st = run.restore(on_path if on else off_path, "online" if on else "offline", "awac",
                      modules("online" if on else "offline"), opts)
     off_start, on_start = (args.offline_steps, st["step"]) if on else (st["step"] if st else 0, 0)
@@ -235,6 +236,8 @@ def main():
                 bar.set_postfix(score=f"{do_eval('offline', done)['normalized_score']:.1f}")
             if args.ckpt_every and done % args.ckpt_every == 0 or done == args.offline_steps:
                 save(done, "offline")
+            if run.stop_signal:  # SIGINT / SIGTERM: checkpoint here, then exit
+                run.interrupted(done, lambda st: save(st, "offline"))
             bar.update(1)
         bar.close()
     guard.check(args.offline_steps)
@@ -268,6 +271,8 @@ def main():
             bar.set_postfix(score=f"{do_eval('online', done)['normalized_score']:.1f}")
         if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
             save(done, "online")
+        if run.stop_signal:  # SIGINT / SIGTERM: checkpoint here, then exit
+            run.interrupted(done, lambda st: save(st, "online"))
         bar.update(1)
     bar.close()
     guard.check(args.offline_steps + args.total_steps)

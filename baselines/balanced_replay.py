@@ -329,6 +329,7 @@ def main():
     env_name, level = args.env or meta["env"], args.level or meta["level"]
     dataset = args.dataset or (meta.get("dataset") if args.env is None and args.level is None else None)
     ds = C.resolve_dataset(env_name, level, dataset)
+    C.check_ckpt_env(blob, args.ckpt, ds.env_id)
     C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
     info = C.check_env_level(env_name, level)
     env = C.make_env(ds.env_id)
@@ -336,7 +337,7 @@ def main():
     script = f"br_from_{blob['algo']}"
     run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
     run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track,
-                ckpts=("online.pt",))
+                ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps)
 
     actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
     qf = Twin(obs_dim + act_dim).to(device)
@@ -435,6 +436,8 @@ def main():
             bar.set_postfix(score=f"{row['normalized_score']:.1f}")
         if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
             save(done)
+        if run.stop_signal:  # SIGINT / SIGTERM: checkpoint here, then exit
+            run.interrupted(done, save)
         bar.update(1)
     bar.close()
     guard.check(n_updates)

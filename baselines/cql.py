@@ -280,7 +280,7 @@ def main():
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
     run_dir = args.run_dir or C.default_run_dir(args.env, args.level, "cql", args.seed, args.dataset)
     run = C.Run(run_dir, args, "cql", resume=args.resume, overwrite=args.overwrite, track=args.track,
-                ckpts=("offline.pt",))
+                ckpts=("offline.pt",), total_steps=args.total_steps)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
 
     actor = Actor(obs_dim, act_dim).to(device)
@@ -334,6 +334,8 @@ def main():
             bar.set_postfix(score=f"{row['normalized_score']:.1f}")
         if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
             save(done)
+        if run.stop_signal:  # SIGINT / SIGTERM: checkpoint here, then exit
+            run.interrupted(done, save)
         bar.update(1)
     bar.close()
     guard.check(args.total_steps)

@@ -258,6 +258,7 @@ def main():
         level = meta["level"] if args.level == Args.level else args.level
         dataset = args.dataset or meta.get("dataset")
         ds = C.resolve_dataset(env_name, level, dataset)
+        C.check_ckpt_env(blob, args.ckpt, ds.env_id)
         C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
         env_id, ref_min, ref_max = ds.env_id, ds.ref_min, ds.ref_max
         script = "sac_from_" + blob["algo"]
@@ -268,7 +269,8 @@ def main():
         script = "sac_scratch"
     run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
     run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track,
-                ckpts=("online.pt",))
+                ckpts=("online.pt",), inputs=(args.ckpt,) if args.ckpt else (),
+                total_steps=args.total_steps)
 
     env = C.make_env(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -398,6 +400,8 @@ def main():
             snapshot(done_steps, rets if evaluated else do_eval(done_steps)[0])
         if args.ckpt_every and done_steps % args.ckpt_every == 0 and done_steps != args.total_steps:
             save(done_steps)
+        if run.stop_signal:  # SIGINT / SIGTERM: checkpoint here, then exit
+            run.interrupted(done_steps, save)
         bar.update(1)
     bar.close()
     guard.check(global_update)

@@ -322,6 +322,9 @@ def main():
     meta = dict(blob["meta"])
     env_name = args.env or meta["env"]
     level = args.level or meta["level"]
+    if not level:
+        raise C.UserError(f"the level of {meta.get('dataset')} is unknown (neither its name nor its metadata says); "
+                          f"pass --level {{{','.join(C.LEVELS)}}} for the per-level settings (beta, k, prefill)")
     info = C.check_env_level(env_name, level)
     env_id = meta.get("env_id", info.env_id) if args.env is None else info.env_id
 
@@ -345,8 +348,8 @@ def main():
     C.check_ckpt_dims(blob, args.ckpt, obs_dim, act_dim, env_id)
     ds = None
     if top_n > 0:
-        dataset = args.dataset or (meta.get("dataset") if args.env is None and args.level is None else None)
-        ds = C.resolve_dataset(env_name, level, dataset)
+        dataset = args.dataset or (meta.get("dataset") if args.env is None else None)
+        ds = C.resolve_dataset(env_name, level if dataset is None or args.dataset else None, dataset)
         C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
     script = "aca_online" if args.ablation == "none" else f"aca_{args.ablation.replace('-', '_')}"
     run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
@@ -421,7 +424,7 @@ def main():
         rb.add(obs, action, reward, next_obs, term)  # a time-limit truncation is not terminal
         ep_ret, ep_len, obs = ep_ret + reward, ep_len + 1, next_obs
         if term or trunc:
-            run.log("charts/train_episodic_return", ep_ret, step)
+            run.log("charts/episodic_return", ep_ret, step)
             run.log("charts/episodic_length", ep_len, step)
             obs, _ = env.reset()
             ep_ret, ep_len = 0.0, 0
@@ -438,7 +441,7 @@ def main():
                         "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
                         "losses/alpha_loss": out["alpha_loss"].item(),
                         "losses/actor_grad_norm": out["grad_norm"].item(), "losses/C_beta": out["c_beta"].mean().item(),
-                        "charts/k": k, "charts/SPS": timer.rate()}
+                        "charts/k": k, "charts/SPS": run.sps(step + 1)}
                 for name, v in logs.items():
                     run.log(name, v, step + 1)
         done = step + 1

@@ -222,8 +222,8 @@ def main():
     meta = dict(blob["meta"])
     env = args.env or meta["env"]
     level = args.level or meta["level"]
-    dataset = args.dataset or (meta.get("dataset") if args.env is None and args.level is None else None)
-    ds = C.resolve_dataset(env, level, dataset)
+    dataset = args.dataset or (meta.get("dataset") if args.env is None else None)
+    ds = C.resolve_dataset(env, level if dataset is None or args.dataset else None, dataset)
     C.check_ckpt_env(blob, args.ckpt, ds.env_id)
     C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
@@ -308,7 +308,10 @@ def main():
         raise RuntimeError(f"alignment failed: max |R - Z| = {max_diff}")
 
     # ---- diagnostics ---------------------------------------------------------------------------
-    beta = args.beta if args.beta is not None else LEVEL_BETA.get(level, 7.0)
+    if args.beta is None and level not in LEVEL_BETA:
+        raise C.UserError(f"the level of {ds.source} is unknown (neither its name nor its metadata says); pass "
+                          f"--level {{{','.join(C.LEVELS)}}} or --beta")
+    beta = args.beta if args.beta is not None else LEVEL_BETA[level]
     n = min(args.diag_samples, len(ds))
     idx = torch.randperm(len(ds), generator=g)[:n].to(device)
     s, a, r, s2, d = obs_t[idx], act_t[idx], rew_t[idx], nxt_t[idx], done_t[idx]

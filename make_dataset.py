@@ -141,6 +141,7 @@ def rollout(policy, env_id: str, steps: int, seed: int, num_envs: int = 16, rand
     per_env = [dict(o=[], a=[], r=[], no=[], d=[], t=[], qp=[], qv=[], lp=[]) for _ in envs]
     total = 0
     act_dim = envs[0].action_space.shape[0]
+    bar = C.progress(steps, 0, desc=f"rollout {'random' if random_actions else 'policy'} on {env_id}")
     while total < steps:
         if random_actions:
             act = rng.uniform(-1, 1, size=(num_envs, act_dim)).astype(np.float32)
@@ -170,6 +171,8 @@ def rollout(policy, env_id: str, steps: int, seed: int, num_envs: int = 16, rand
                 nobs, _ = e.reset()
             obs[i] = nobs
         total += num_envs
+        bar.update(num_envs)
+    bar.close()
     for e in envs:
         e.close()
     # interleave per-env streams episode-wise: concatenate env 0's steps, then env 1's, ...;

@@ -41,8 +41,8 @@ import torch.nn.functional as F
 class Args:
     env: str = "hopper"
     """environment: hopper, halfcheetah or walker2d"""
-    level: str = "medium"
-    """dataset level: random, medium, medium-replay, medium-expert, expert"""
+    level: Optional[str] = None
+    """dataset level: random, medium, medium-replay, medium-expert, expert (default: the data's own; medium with --env alone)"""
     dataset: Optional[str] = None
     """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
     download: bool = False
@@ -306,7 +306,7 @@ def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
-    run_dir = args.run_dir or C.default_run_dir(args.env, args.level, "sac_ml", args.seed, args.dataset)
+    run_dir = args.run_dir or C.default_run_dir(args.env, ds.level, "sac_ml", args.seed, args.dataset)
     run = C.Run(run_dir, args, "sac_ml", resume=args.resume, overwrite=args.overwrite, track=args.track,
                 ckpts=("offline.pt",), total_steps=args.total_steps)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
@@ -326,7 +326,7 @@ def main():
     rb = C.ReplayBuffer(obs_dim, act_dim, len(ds), device)
     rb.add_dataset(ds)
     ckpt_path = run.dir / "offline.pt"
-    meta = dict(env=ds.env_name or args.env, env_id=ds.env_id, level=ds.level or args.level,
+    meta = dict(env=ds.env_name or args.env, env_id=ds.env_id, level=ds.level,
                 dataset=args.dataset or ds.source, dataset_info=ds.describe(), seed=args.seed,
                 script="sac_ml.py", args=vars(args))
     modules = dict(actor=actor, qf=qf, qf_target=qf_target, zf=zf, log_temperature=log_alpha)
@@ -361,7 +361,7 @@ def main():
                     "losses/alpha_loss": out["alpha_loss"].item()}
             for k, v in logs.items():
                 run.log(k, v, done)
-            run.log("charts/SPS", timer.rate(), done)
+            run.log("charts/SPS", run.sps(done), done)
         if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
             run.log_diagnostics("offline", done, diagnostics(out))
             row = do_eval(done)

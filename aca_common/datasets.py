@@ -4,8 +4,10 @@ from committed behaviour agents by make_dataset.py, cached), all returned as one
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
+import re
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -15,7 +17,7 @@ from typing import Optional
 import numpy as np
 
 from .cli import UserError
-from .envs import ENVS, EnvInfo, check_env_level, normalized_score
+from .envs import ENVS, LEVELS, EnvInfo, check_env_level, normalized_score
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 AGENTS_DIR = Path(os.environ.get("ACA_AGENTS_DIR", REPO_ROOT / "agents"))  # committed behaviour agents
@@ -211,6 +213,25 @@ def _opt_float(x) -> Optional[float]:
     return None if x is None else float(np.asarray(x).item())
 
 
+def level_from_name(name: str) -> Optional[str]:
+    """The level a dataset's name says: D4RL's `hopper_medium_replay-v2(.hdf5)`, this project's
+    `hopper-medium-replay.hdf5`, Minari's `mujoco/hopper/expert-v0`; None where it says none."""
+    stem = Path(name.split("/")[-1]).name.removesuffix(".hdf5").removesuffix(".h5")
+    stem = re.sub(r"-v\d+$", "", stem).replace("_", "-")
+    for env in ENVS:
+        stem = stem.removeprefix(env + "-")
+    return stem if stem in LEVELS else None
+
+
+def agree_level(ds: "Dataset", level: Optional[str], what: str) -> "Dataset":
+    """The level comes from the data where it says one; --level must agree with it, and names it
+    where the data cannot tell."""
+    if ds.level and level and ds.level != level:
+        raise UserError(f"{what} is {ds.level} data (from its metadata or name), but --level {level}; drop --level")
+    ds.level = ds.level or level or ""
+    return ds
+
+
 def _guess_env(name: str) -> Optional[str]:
     for env in ENVS:
         if name.lower().startswith(env):
@@ -246,7 +267,7 @@ def read_minari(dataset_id: str, download: bool = False, env_name: Optional[str]
     if not cols["rewards"]:
         raise UserError(f"Minari dataset {dataset_id!r} holds no episodes")
     arr = {k: np.concatenate(v) for k, v in cols.items()}
-    spec = mds.spec.env_spec
+    spec = getattr(mds.spec, "eval_env_spec", None) or mds.spec.env_spec  # the env minari evaluates on
     env_id = spec.id if spec is not None else None
     if env_name is None:
         env_name = _guess_env((env_id or "").lower()) or _guess_env(dataset_id.split("/")[-2] if "/" in dataset_id else "")
@@ -257,11 +278,11 @@ def read_minari(dataset_id: str, download: bool = False, env_name: Optional[str]
     ds = Dataset(**arr, env_id=env_id or info.env_id, source=f"minari:{dataset_id}", path=str(mds.spec.data_path),
                  ref_min=info.ref_min if info else float("nan"), ref_max=info.ref_max if info else float("nan"),
                  own_ref_min=_opt_float(md.get("ref_min_score")), own_ref_max=_opt_float(md.get("ref_max_score")),
-                 env_name=env_name or "", level=dataset_id.split("/")[-1])
+                 env_name=env_name or "", level=level_from_name(dataset_id) or "")
     return validate_dataset(ds, info)
 
 
-def resolve_dataset(env: str = "hopper", level: str = "medium", dataset: Optional[str] = None,
+def resolve_dataset(env: str = "hopper", level: Optional[str] = None, dataset: Optional[str] = None,
                     download: bool = False, quiet: bool = False) -> Dataset:
     """The dataset a script trains on, from --env/--level or an explicit --dataset:
 
@@ -270,9 +291,12 @@ def resolve_dataset(env: str = "hopper", level: str = "medium", dataset: Optiona
     * `minari:<id>` (from $MINARI_DATASETS_PATH or ~/.minari/datasets; --download fetches);
     * `builtin:<env>-<level>` (built from the committed behaviour agents on first use, cached in
       $ACA_DATA_DIR or ~/.cache/aca/datasets);
-    * no --dataset: a local D4RL file for env/level if present, else built-in.
+    * no --dataset: a local D4RL file for env/level if present, else built-in (level: medium).
+    The level is the data's own (metadata, D4RL file name, Minari id); `level` must agree with it,
+    and is what the dataset's `level` says where the data cannot tell ("" where neither does).
     """
     if dataset is None:
+        level = level or "medium"
         check_env_level(env, level)
         p = d4rl_dir() / d4rl_filename(env, level)
         ds = read_d4rl_hdf5(p, env, level, source=f"d4rl:{env}-{level}-v2") if p.is_file() else \
@@ -286,13 +310,14 @@ def resolve_dataset(env: str = "hopper", level: str = "medium", dataset: Optiona
             raise UserError(f"{dataset}: no file {p}; put D4RL's file there or set $D4RL_DATASET_DIR")
         ds = read_d4rl_hdf5(p, env_, level_, source=dataset)
     elif dataset.startswith("minari:"):
-        ds = read_minari(dataset[7:], download=download)
+        ds = agree_level(read_minari(dataset[7:], download=download), level, dataset)
     elif dataset.startswith("builtin:"):
         env_, _, level_ = dataset[8:].partition("-")
         ds = load_builtin(env_, level_)
     elif dataset.endswith((".hdf5", ".h5")) or Path(dataset).exists():
         ds = read_d4rl_hdf5(dataset, None, source=f"file:{dataset}", fallback_env=env)
-        ds.level = ds.level or level
+        ds.level = ds.level or level_from_name(str(dataset)) or ""
+        agree_level(ds, level, str(dataset))
     else:
         raise UserError(f"unknown dataset {dataset!r}; use a .hdf5 path, d4rl:<env>-<level>-v2, "
                         "minari:<id> or builtin:<env>-<level>")
@@ -348,12 +373,21 @@ def load_builtin(env: str, level: str) -> Dataset:
     check_env_level(env, level)
     path = builtin_path(env, level)
     if not path.is_file():
-        print(f"building builtin:{env}-{level} into {path} (first use; later runs reuse it)", flush=True)
-        p = subprocess.run([sys.executable, str(REPO_ROOT / "make_dataset.py"), "--env", env, "--levels", level,
-                            "--cache"])
-        if p.returncode != 0 or not path.is_file():
-            raise UserError(f"building builtin:{env}-{level} failed (see above); run `python make_dataset.py --env "
-                            f"{env} --levels {level} --cache` to see why")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        with open(path.parent / f".{env}-build.lock", "a") as lock:  # parallel runs build each file once
+            if not path.is_file():
+                try:
+                    fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                except OSError:
+                    print(f"waiting for another process building builtin:{env}-* in {path.parent}", flush=True)
+                    fcntl.flock(lock, fcntl.LOCK_EX)
+            if not path.is_file():
+                print(f"building builtin:{env}-{level} into {path} (first use; later runs reuse it)", flush=True)
+                p = subprocess.run([sys.executable, str(REPO_ROOT / "make_dataset.py"), "--env", env, "--levels",
+                                    level, "--cache"])
+                if p.returncode != 0 or not path.is_file():
+                    raise UserError(f"building builtin:{env}-{level} failed (see above); run `python make_dataset.py "
+                                    f"--env {env} --levels {level} --cache` to see why")
     return read_d4rl_hdf5(path, env, level, source=f"builtin:{env}-{level}")
 
 

@@ -27,9 +27,8 @@ RUN_MARKERS = ("summary.json", "evals.csv", "offline.pt", "aligned.pt", "online.
 
 def default_run_dir(env: str, level: str, script: str, seed: int, dataset: Optional[str] = None) -> Path:
     tag = f"{env}-{level}"
-    if dataset:
-        tag = dataset.split(":", 1)[-1].replace("/", "_").replace(".hdf5", "")
-        tag = Path(tag).name
+    if dataset:  # a path: its file name; an id (minari:mujoco/hopper/medium-v0): the id, flattened
+        tag = Path(dataset).stem if ":" not in dataset else dataset.split(":", 1)[1].replace("/", "_")
     return Path("runs") / f"{tag}__{script}__{seed}"
 
 
@@ -47,7 +46,7 @@ class Run:
         that asks for fewer steps than its checkpoint has done is refused."""
         self.dir = Path(run_dir)
         self.script, self.ckpts, self.total_steps = script, tuple(ckpts), total_steps
-        self.stop_signal = None
+        self.stop_signal, self._sps0 = None, (0, time.time())
         if resume and overwrite:
             raise UserError("--resume and --overwrite contradict each other (continue the run, or replace it); drop one")
         if resume and not self.dir.is_dir():
@@ -223,6 +222,7 @@ class Run:
         if "cuda" in st["rng"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(st["rng"]["cuda"])
         self.truncate_evals(phase, st["step"])
+        self._sps0 = (st["step"], time.time())
         print(f"resumed {path} at step {st['step']}", flush=True)
         return st
 
@@ -238,12 +238,17 @@ class Run:
             self.log("eval/own_normalized_score", normalized_score(row["return_mean"], *own_refs), step)
         self.evals.append(row)
         self._write_evals()
-        self.log("charts/episodic_return", row["return_mean"], step)
         self.log("eval/return_mean", row["return_mean"], step)
         self.log("eval/normalized_score", row["normalized_score"], step)
         return row
 
+    def sps(self, step: int) -> float:
+        """CleanRL's charts/SPS: steps (environment steps, or offline updates) per second of wall
+        time since this process started or resumed, evaluations included."""
+        return (step - self._sps0[0]) / max(time.time() - self._sps0[1], 1e-9)
+
     def write_summary(self, **summary) -> None:
+        summary.setdefault("args", self.args)  # every flag of the run, as parsed
         tmp = self.dir / ".summary.json.tmp"
         tmp.write_text(json.dumps(summary, indent=2, default=float))
         os.replace(tmp, self.dir / "summary.json")
@@ -288,10 +293,40 @@ class FiniteGuard:
 
 
 def progress(total: int, initial: int = 0, desc: str = ""):
+    """A tqdm bar on a terminal; in a log (no terminal, or ACA_NO_PROGRESS=1 as sweep.py sets)
+    one line a minute with the step, the rate, the last score and the time left."""
+    if os.environ.get("ACA_NO_PROGRESS") == "1" or not sys.stderr.isatty():
+        return LineProgress(total, initial, desc)
     from tqdm import tqdm
 
-    return tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True, mininterval=1.0,
-                disable=os.environ.get("ACA_NO_PROGRESS") == "1")
+    return tqdm(total=total, initial=initial, desc=desc, dynamic_ncols=True, mininterval=1.0)
+
+
+class LineProgress:
+    """tqdm's update / set_postfix / close, printed as one line every `every_s` seconds."""
+
+    def __init__(self, total: int, initial: int = 0, desc: str = "", every_s: float = 60.0):
+        self.total, self.n, self.desc, self.every_s = total, initial, desc, every_s
+        self.t0 = self.last = time.time()
+        self.n0, self.post = initial, {}
+
+    def set_postfix(self, **kw) -> None:
+        self.post = kw
+
+    def update(self, n: int = 1) -> None:
+        self.n += n
+        now = time.time()
+        if now - self.last >= self.every_s:
+            self.last = now
+            rate = (self.n - self.n0) / max(now - self.t0, 1e-9)
+            left = (self.total - self.n) / rate if rate > 0 else float("inf")
+            eta = f"{int(left // 3600)}h{int(left % 3600 // 60):02d}m" if left != float("inf") else "?"
+            extra = "".join(f", {k} {v}" for k, v in self.post.items())
+            print(f"{self.desc}: step {self.n}/{self.total} ({100 * self.n / max(self.total, 1):.1f}%), "
+                  f"{rate:.1f} steps/s{extra}, ETA {eta}", flush=True)
+
+    def close(self) -> None:
+        pass
 
 
 class Timer:

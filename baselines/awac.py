@@ -35,8 +35,8 @@ import torch.nn.functional as F  # noqa: E402
 class Args:
     env: str = "hopper"
     """environment: hopper, halfcheetah or walker2d"""
-    level: str = "medium"
-    """dataset level: random, medium, medium-replay, medium-expert, expert"""
+    level: Optional[str] = None
+    """dataset level: random, medium, medium-replay, medium-expert, expert (default: the data's own; medium with --env alone)"""
     dataset: Optional[str] = None
     """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
     download: bool = False
@@ -174,7 +174,7 @@ def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
-    run_dir = args.run_dir or C.default_run_dir(args.env, args.level, "awac", args.seed, args.dataset)
+    run_dir = args.run_dir or C.default_run_dir(args.env, ds.level, "awac", args.seed, args.dataset)
     run = C.Run(run_dir, args, "awac", resume=args.resume, overwrite=args.overwrite, track=args.track,
                 ckpts=("offline.pt", "online.pt"))
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
@@ -189,7 +189,7 @@ def main():
     rb = C.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) + args.total_steps), device)
     rb.add_dataset(ds)  # offline: the dataset; online: prefilled with ALL of it
     off_path, on_path = run.dir / "offline.pt", run.dir / "online.pt"
-    meta = dict(env=ds.env_name or args.env, env_id=ds.env_id, level=ds.level or args.level,
+    meta = dict(env=ds.env_name or args.env, env_id=ds.env_id, level=ds.level,
                 dataset=args.dataset or ds.source, seed=args.seed, script="baselines/awac.py", args=vars(args))
 
     def modules(phase):  # an online checkpoint also holds the online part of the buffer
@@ -231,7 +231,7 @@ def main():
             guard.update(done, qf_loss=q_loss, actor_loss=actor_loss)
             if done % 1000 == 0:
                 check({"losses/qf_loss": q_loss.item() / 2, "losses/actor_loss": actor_loss.item(),
-                       "losses/qf_values": q.mean().item(), "charts/SPS": timer.rate()}, done)
+                       "losses/qf_values": q.mean().item(), "charts/SPS": run.sps(done)}, done)
             if (args.eval_every and done % args.eval_every == 0) or done == args.offline_steps:
                 bar.set_postfix(score=f"{do_eval('offline', done)['normalized_score']:.1f}")
             if args.ckpt_every and done % args.ckpt_every == 0 or done == args.offline_steps:
@@ -256,7 +256,7 @@ def main():
         rb.add(obs, action, reward, next_obs, term)
         ep_ret, obs = ep_ret + reward, next_obs
         if term or trunc:
-            run.log("charts/train_episodic_return", ep_ret, args.offline_steps + step)
+            run.log("charts/episodic_return", ep_ret, args.offline_steps + step)
             obs, _ = env.reset()
             ep_ret = 0.0
         with timer_on:
@@ -266,7 +266,7 @@ def main():
         guard.update(args.offline_steps + done, qf_loss=q_loss, actor_loss=actor_loss)
         if done % 1000 == 0:
             check({"losses/qf_loss": q_loss.item() / 2, "losses/actor_loss": actor_loss.item(),
-                   "charts/SPS": timer_on.rate()}, args.offline_steps + done)
+                   "charts/SPS": run.sps(args.offline_steps + done)}, args.offline_steps + done)
         if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
             bar.set_postfix(score=f"{do_eval('online', done)['normalized_score']:.1f}")
         if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:

@@ -327,8 +327,8 @@ def main():
                              instead="CQL->BR needs baselines/cql.py's offline.pt")
     meta = dict(blob["meta"])
     env_name, level = args.env or meta["env"], args.level or meta["level"]
-    dataset = args.dataset or (meta.get("dataset") if args.env is None and args.level is None else None)
-    ds = C.resolve_dataset(env_name, level, dataset)
+    dataset = args.dataset or (meta.get("dataset") if args.env is None else None)
+    ds = C.resolve_dataset(env_name, level if dataset is None or args.dataset else None, dataset)
     C.check_ckpt_env(blob, args.ckpt, ds.env_id)
     C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
     info = C.check_env_level(env_name, level)
@@ -408,7 +408,7 @@ def main():
         on_fifo.add(rb.obs[i_new:i_new + 1], rb.act[i_new:i_new + 1])
         ep_ret, obs = ep_ret + reward, next_obs
         if term or trunc:
-            run.log("charts/train_episodic_return", ep_ret, step)
+            run.log("charts/episodic_return", ep_ret, step)
             obs, _ = env.reset()
             ep_ret = 0.0
         with timer:
@@ -427,7 +427,7 @@ def main():
             logs = {"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
                     "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
                     "losses/density_loss": out["density_loss"].item(), "charts/max_priority": pb.max_prio,
-                    "charts/online_fraction": float((idx >= len(ds)).float().mean()), "charts/SPS": timer.rate()}
+                    "charts/online_fraction": float((idx >= len(ds)).float().mean()), "charts/SPS": run.sps(step + 1)}
             for name, v in logs.items():
                 run.log(name, v, step + 1)
         done = step + 1

@@ -40,8 +40,8 @@ import torch.nn.functional as F  # noqa: E402
 class Args:
     env: str = "hopper"
     """environment: hopper, halfcheetah or walker2d"""
-    level: str = "medium"
-    """dataset level (with --ckpt: the dataset whose transitions prefill the buffer)"""
+    level: Optional[str] = None
+    """dataset level (with --ckpt: the checkpoint's; without: only a label, default medium)"""
     dataset: Optional[str] = None
     """explicit dataset (.hdf5 path, d4rl:..., minari:..., builtin:...); default from the checkpoint"""
     ckpt: Optional[str] = None
@@ -255,16 +255,16 @@ def main():
                                  instead="SAC->SAC needs sac_ml.py's offline.pt, CQL->SAC baselines/cql.py's")
         meta = blob["meta"]
         env_name = meta["env"] if args.env == Args.env else args.env
-        level = meta["level"] if args.level == Args.level else args.level
+        level = args.level or meta["level"]
         dataset = args.dataset or meta.get("dataset")
-        ds = C.resolve_dataset(env_name, level, dataset)
+        ds = C.resolve_dataset(env_name, level if dataset is None or args.dataset else None, dataset)
         C.check_ckpt_env(blob, args.ckpt, ds.env_id)
         C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
         env_id, ref_min, ref_max = ds.env_id, ds.ref_min, ds.ref_max
         script = "sac_from_" + blob["algo"]
     else:
-        info = C.check_env_level(args.env, args.level)
-        env_name, level, ds = args.env, args.level, None
+        info = C.check_env_level(args.env, args.level or "medium")
+        env_name, level, ds = args.env, args.level or "medium", None
         env_id, ref_min, ref_max = info.env_id, info.ref_min, info.ref_max
         script = "sac_scratch"
     run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
@@ -368,7 +368,7 @@ def main():
         ep_len += 1
         obs = next_obs
         if term or trunc:
-            run.log("charts/train_episodic_return", ep_ret, step)
+            run.log("charts/episodic_return", ep_ret, step)
             run.log("charts/episodic_length", ep_len, step)
             obs, _ = env.reset()
             ep_ret, ep_len = 0.0, 0
@@ -386,7 +386,7 @@ def main():
                 run.log("losses/actor_loss", out["actor_loss"].item(), step)
                 run.log("losses/alpha", out["alpha"].item(), step)
                 run.log("losses/alpha_loss", out["alpha_loss"].item(), step)
-                run.log("charts/SPS", timer.rate(), step)
+                run.log("charts/SPS", run.sps(step + 1), step)
 
         done_steps = step + 1
         evaluated = (args.eval_every and done_steps % args.eval_every == 0) or done_steps == args.total_steps

@@ -187,3 +187,38 @@ def test_levels_json_pins_medium(tiny_agent, tmp_path):
     (d / "levels.json").write_text(json.dumps({"medium": "policy_9.pt"}))
     with pytest.raises(C.UserError, match="policy_9.pt"):
         C.pick_snapshots(C.load_manifest(d))
+
+
+@pytest.mark.parametrize("name,level", [("hopper_medium_replay-v2.hdf5", "medium-replay"),
+                                        ("/x/hopper_expert-v2.hdf5", "expert"), ("walker2d-medium-expert.hdf5",
+                                                                                  "medium-expert"),
+                                        ("mujoco/hopper/medium-v0", "medium"), ("mujoco/hopper/expert-v0", "expert"),
+                                        ("mujoco/hopper/simple-v0", None), ("data.hdf5", None)])
+def test_level_read_from_the_datasets_name(name, level):
+    assert C.level_from_name(name) == level
+
+
+def test_level_comes_from_the_data_through_every_phase(tmp_path):
+    """A D4RL file given by path is recorded as its own level (here expert: beta 15 online), a
+    --level that contradicts it is refused, a file that cannot tell needs --level online, and
+    --level on the online phase changes the settings, never the prefill data."""
+    p = write_d4rl(tmp_path / "hopper_expert-v2.hdf5")
+    off = tmp_path / "off"
+    r = run_script("sac_ml.py", "--dataset", p, "--env", "hopper", "--total-steps", 10, "--eval-every", 0,
+                   "--eval-episodes", 1, "--run-dir", off)
+    assert r.returncode == 0, r.stderr[-2000:]
+    blob = C.load_checkpoint(off / "offline.pt")
+    assert blob["meta"]["level"] == "expert"
+    assert_user_error(run_script("sac_ml.py", "--dataset", p, "--env", "hopper", "--level", "medium",
+                                 "--run-dir", tmp_path / "x"), "expert data")
+    r = run_script("align.py", "--ckpt", off / "offline.pt", "--diag-samples", 100, "--no-figure")
+    assert r.returncode == 0 and "beta 15.0" in r.stdout, r.stdout
+    r = run_script("aca_online.py", "--ckpt", off / "aligned.pt", "--level", "medium", "--top-n", 2,
+                   "--total-steps", 2, "--eval-every", 0, "--eval-episodes", 1, "--run-dir", tmp_path / "on")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert f"dataset: file:{p}" in r.stdout and "beta 7.0" in r.stdout  # the checkpoint's data, medium's beta
+    q = write_d4rl(tmp_path / "mystery.hdf5")
+    off2 = tmp_path / "off2"
+    assert run_script("sac_ml.py", "--dataset", q, "--env", "hopper", "--total-steps", 10, "--eval-every", 0,
+                      "--eval-episodes", 1, "--run-dir", off2).returncode == 0
+    assert_user_error(run_script("align.py", "--ckpt", off2 / "offline.pt", "--no-figure"), "--level")

@@ -116,6 +116,12 @@ class Args:
     """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
     track: bool = False
     """log to Weights & Biases (needs wandb)"""
+    wandb_project_name: str = "aca"
+    """W&B project (with --track)"""
+    wandb_entity: Optional[str] = None
+    """W&B entity, a team or user (with --track)"""
+    wandb_group: Optional[str] = None
+    """W&B group (with --track; sweep.py passes one per sweep)"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)

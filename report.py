@@ -6,14 +6,19 @@ Reads every online run under the given directories (their summary.json and evals
 offline run each one started from) and writes into --out:
   table2.md / table2.csv   final online normalised score (mean +- std over seeds) with, in
                            parentheses, the change against the last offline score; a totals row
-  figure2.png              learning curves: the offline phase (left half) then the online phase
-                           (right half), mean with a std band over seeds, one panel per dataset
+  figure2.png              learning curves in Figure 2's grid (levels by rows, envs by columns):
+                           offline updates left of the transfer, online steps right of it, mean
+                           with a std band over seeds
   curves.csv               the numbers behind figure2.png
   transfer_drop.md / .csv  min normalised score over the first 20 online evaluations minus the
                            last offline score, per method and dataset (negative = a drop)
   runs.md / runs.csv       per run (dataset, method, seed): the last offline score, the minimum
                            over the first 20 online evaluations, the final score and the delta
-A cell over one seed says n=1 instead of a standard deviation of 0.
+  aggregate.md / .csv      per method over all its runs: mean and std, and the interquartile
+                           mean with a 95% stratified-bootstrap interval (rliable's definitions,
+                           written out here: rliable 1.2 does not import beside pandas 3)
+Rows are datasets by env, level and source (a Minari, a built-in and a D4RL hopper-medium stay
+apart). A cell over one seed says n=1 instead of a standard deviation of 0.
 """
 
 from __future__ import annotations
@@ -86,23 +91,88 @@ def collect(run_dirs) -> list:
                 if not od.is_dir():  # run dirs copied elsewhere (results/): the offline run beside it
                     od = d.parent / od.name
                 offline = [e for e in read_evals(od) if e["phase"] == "offline"]
-            recs.append(dict(method=s["method"], dataset=f"{s.get('env', '?')}-{s.get('level', '?')}",
+            recs.append(dict(method=s["method"], source=s.get("dataset") or "",
                              env=s.get("env", "?"), level=s.get("level", "?"), seed=s["seed"],
                              final=s["final_normalized_score"], offline_score=s.get("offline_normalized_score"),
                              online=online, offline=offline, run_dir=str(d)))
-    # SAC from scratch uses no dataset: it stands in every row of its env
-    levels = defaultdict(set)
+    # rows are (env, level, dataset source): a Minari, a built-in and a D4RL "hopper-medium" stay
+    # apart, and a row names its source only where its env-level has more than one
+    sources = defaultdict(set)
     for r in recs:
         if r["method"] != "SAC":
-            levels[r["env"]].add(r["level"])
+            sources[(r["env"], r["level"])].add(r["source"])
+    for r in recs:
+        r["dataset"] = label(r["env"], r["level"], r["source"], sources)
+    # SAC from scratch uses no dataset: it stands in every row of its env
     scratch = [r for r in recs if r["method"] == "SAC"]
     recs = [r for r in recs if r["method"] != "SAC"]
     for r in scratch:
-        for lv in sorted(levels[r["env"]]) or [r["level"]]:
-            recs.append(dict(r, level=lv, dataset=f"{r['env']}-{lv}"))
+        rows = [(lv, src) for (env, lv), srcs in sorted(sources.items()) if env == r["env"] for src in sorted(srcs)]
+        for lv, src in rows or [(r["level"], "")]:
+            recs.append(dict(r, level=lv, source=src, dataset=label(r["env"], lv, src, sources)))
     if not recs:
         raise C.UserError(f"no finished online runs (summary.json with a method) under {', '.join(map(str, run_dirs))}")
     return recs
+
+
+def label(env: str, level: str, source: str, sources: dict) -> str:
+    base = f"{env}-{level}"
+    return base if len(sources.get((env, level), ())) <= 1 else f"{base} ({source or 'no dataset'})"
+
+
+def iqm(x: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50% of the scores (rliable's aggregate_iqm)."""
+    x = np.sort(np.asarray(x, dtype=float).ravel())
+    n = len(x)
+    lo = int(np.floor(0.25 * n))
+    return float(x[lo:n - lo].mean())
+
+
+def iqm_ci(per_task: list, reps: int = 2000, seed: int = 0) -> tuple:
+    """IQM over all runs of all tasks with a 95% stratified-bootstrap interval: each bootstrap
+    sample redraws the runs within every task (dataset) with replacement (rliable's
+    StratifiedBootstrap, percentile interval)."""
+    rng = np.random.default_rng(seed)
+    point = iqm(np.concatenate(per_task))
+    boots = [iqm(np.concatenate([t[rng.integers(0, len(t), len(t))] for t in per_task])) for _ in range(reps)]
+    return point, float(np.percentile(boots, 2.5)), float(np.percentile(boots, 97.5))
+
+
+def aggregate(recs, out: Path) -> str:
+    """Per method, over every run it has: mean and std of the final scores, and their IQM with a
+    95% stratified-bootstrap interval across datasets (the field's standard for few seeds)."""
+    lines = ["| method | datasets | runs | final mean±std | final IQM [95% CI] | delta IQM [95% CI] |",
+             "|---|---|---|---|---|---|"]
+    rows = []
+    for m in ordered({r["method"] for r in recs}):
+        by_ds = defaultdict(list)
+        for r in recs:
+            if r["method"] == m:
+                by_ds[r["dataset"]].append(r)
+        finals = [np.array([r["final"] for r in rs]) for rs in by_ds.values()]
+        deltas = [np.array([r["final"] - r["offline_score"] for r in rs if r["offline_score"] is not None])
+                  for rs in by_ds.values()]
+        deltas = [d for d in deltas if len(d)]
+        allf = np.concatenate(finals)
+        f_iqm = iqm_ci(finals)
+        d_iqm = iqm_ci(deltas) if deltas else None
+        n = len(allf)
+
+        def fmt(t):
+            return "-" if t is None else (f"{t[0]:.2f} (n=1)" if n == 1 else f"{t[0]:.2f} [{t[1]:.2f}, {t[2]:.2f}]")
+
+        lines.append(f"| {m} | {len(by_ds)} | {n} | {allf.mean():.2f}{spread(allf)} | {fmt(f_iqm)} | {fmt(d_iqm)} |")
+        rows.append(dict(method=m, datasets=len(by_ds), runs=n, final_mean=allf.mean(), final_std=allf.std(),
+                         final_iqm=f_iqm[0], final_iqm_lo=f_iqm[1], final_iqm_hi=f_iqm[2],
+                         delta_iqm=d_iqm[0] if d_iqm else "", delta_iqm_lo=d_iqm[1] if d_iqm else "",
+                         delta_iqm_hi=d_iqm[2] if d_iqm else ""))
+    md = "\n".join(lines) + "\n"
+    (out / "aggregate.md").write_text(md)
+    with (out / "aggregate.csv").open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    return md
 
 
 def ordered(methods):
@@ -208,41 +278,57 @@ def transfer_drop(recs, out: Path, first: int) -> str:
 
 
 def figure2(recs, out: Path) -> Path:
+    """Figure 2's layout: a grid of panels, levels by rows and envs (with their dataset source
+    where it varies) by columns; each panel the offline phase left of the transfer (x < 0: offline
+    updates before it) and the online phase right of it (x > 0: online steps), thousands of
+    steps, mean with a std band over seeds; one legend below the panels."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    datasets = sorted({r["dataset"] for r in recs})
     methods = ordered({r["method"] for r in recs})
     colors = {m: plt.cm.tab10(i % 10) for i, m in enumerate(methods)}
-    fig, axes = plt.subplots(len(datasets), 1, figsize=(8, 3.2 * len(datasets)), squeeze=False)
+    level_rank = {lv: i for i, lv in enumerate(C.LEVELS)}
+    levels = sorted({r["level"] for r in recs}, key=lambda lv: (level_rank.get(lv, 9), lv))
+    cols = sorted({r["dataset"].replace(f"-{r['level']}", "", 1) for r in recs})
+    ncol = max(1, min(len(methods), 3 * len(cols)))  # legend entries per row, about 1.5 inches each
+    legend_in = 0.22 * -(-len(methods) // ncol) + 0.15  # inches below the panels for the legend
+    height = 3.0 * len(levels) + legend_in
+    fig, axes = plt.subplots(len(levels), len(cols), figsize=(4.6 * len(cols), height), squeeze=False)
     rows = []  # the numbers behind the figure, in curves.csv
-    for ax, ds in zip(axes[:, 0], datasets):
-        for m in methods:
-            rs = [r for r in recs if r["dataset"] == ds and r["method"] == m]
-            if not rs:
+    for i, lv in enumerate(levels):
+        for j, col in enumerate(cols):
+            ax = axes[i, j]
+            panel = [r for r in recs if r["level"] == lv and r["dataset"].replace(f"-{lv}", "", 1) == col]
+            if not panel:
+                ax.axis("off")
                 continue
-            for phase, x0 in (("offline", -1.0), ("online", 0.0)):
-                curves = [r[phase] for r in rs if r[phase]]
-                if not curves:
-                    continue
-                n = min(len(c) for c in curves)
-                steps = np.array([e["step"] for e in curves[0][:n]], dtype=float)
-                ys = np.array([[e["score"] for e in c[:n]] for c in curves])
-                x = x0 + steps / max(steps.max(), 1.0)  # each phase spans one unit: offline [-1, 0], online [0, 1]
-                mu, sd = ys.mean(0), ys.std(0)
-                rows += [dict(dataset=ds, method=m, phase=phase, step=int(st), seeds=len(ys), mean=a, std=b)
-                         for st, a, b in zip(steps, mu, sd)]
-                ax.plot(x, mu, color=colors[m], label=m if phase == "online" else None)
-                ax.fill_between(x, mu - sd, mu + sd, color=colors[m], alpha=0.2)
-        ax.axvline(0.0, color="k", lw=0.8, ls="--")
-        ax.set_title(ds)
-        ax.set_ylabel("normalised score")
-        ax.set_xticks([-1, -0.5, 0, 0.5, 1])
-        ax.set_xticklabels(["offline start", "", "transfer", "", "online end"])
-        ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
+            ds = panel[0]["dataset"]
+            for m in methods:
+                rs = [r for r in panel if r["method"] == m]
+                for phase in ("offline", "online"):
+                    curves = [r[phase] for r in rs if r[phase]]
+                    if not curves:
+                        continue
+                    n = min(len(c) for c in curves)
+                    steps = np.array([e["step"] for e in curves[0][:n]], dtype=float)
+                    ys = np.array([[e["score"] for e in c[:n]] for c in curves])
+                    x = (steps - steps.max() if phase == "offline" else steps) / 1000.0
+                    mu, sd = ys.mean(0), ys.std(0)
+                    rows += [dict(dataset=ds, method=m, phase=phase, step=int(st), seeds=len(ys), mean=a, std=b)
+                             for st, a, b in zip(steps, mu, sd)]
+                    ax.plot(x, mu, color=colors[m], lw=1.2)
+                    ax.fill_between(x, mu - sd, mu + sd, color=colors[m], alpha=0.15, lw=0)
+            ax.axvline(0.0, color="k", lw=0.8, ls="--")
+            ax.set_title(ds, fontsize=10)
+            if j == 0:
+                ax.set_ylabel("normalised score")
+            if i == len(levels) - 1:
+                ax.set_xlabel("thousand steps (offline < 0 < online)")
+    handles = [plt.Line2D([], [], color=colors[m], lw=2) for m in methods]
+    fig.legend(handles, methods, loc="lower center", ncol=ncol, fontsize=9, frameon=False)
+    fig.tight_layout(rect=(0, legend_in / height, 1, 1))
     path = out / "figure2.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -254,7 +340,7 @@ def figure2(recs, out: Path) -> Path:
 
 
 OUTPUTS = ("table2.md", "table2.csv", "transfer_drop.md", "transfer_drop.csv", "runs.md", "runs.csv", "figure2.png",
-           "curves.csv")
+           "curves.csv", "aggregate.md", "aggregate.csv")
 MARKER = ".written-by-report"  # lists what report.py wrote here, so that a re-run may replace it
 
 
@@ -276,6 +362,7 @@ def main():
     print(f"Transfer drop (min over the first {args.first_evals} online evaluations - last offline):\n"
           + transfer_drop(recs, out, args.first_evals))
     print("Per run:\n" + per_run(recs, out, args.first_evals))
+    print("Across datasets and seeds (IQM with 95% stratified-bootstrap intervals):\n" + aggregate(recs, out))
     print(f"wrote {figure2(recs, out)}, curves.csv, table2.md/csv, transfer_drop.md/csv, runs.md/csv in {out}")
 
 

@@ -10,6 +10,7 @@ import os
 import signal
 import sys
 import time
+import uuid
 from dataclasses import asdict, is_dataclass
 from pathlib import Path
 from typing import Callable, Optional
@@ -117,7 +118,7 @@ class Run:
         except ImportError:
             raise UserError("--track needs wandb: pip install wandb") from None
         id_file = self.dir / "wandb_id"  # the same W&B run across --resume
-        run_id = id_file.read_text().strip() if id_file.is_file() else wandb.util.generate_id()
+        run_id = id_file.read_text().strip() if id_file.is_file() else uuid.uuid4().hex[:12]
         id_file.write_text(run_id)
         wandb.init(project=cfg.get("wandb_project_name") or "aca", entity=cfg.get("wandb_entity"),
                    group=cfg.get("wandb_group"), name=self.dir.name, id=run_id, config=cfg,

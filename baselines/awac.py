@@ -81,6 +81,12 @@ class Args:
     """torch CPU threads"""
     track: bool = False
     """log to Weights & Biases (needs wandb)"""
+    wandb_project_name: str = "aca"
+    """W&B project (with --track)"""
+    wandb_entity: Optional[str] = None
+    """W&B entity, a team or user (with --track)"""
+    wandb_group: Optional[str] = None
+    """W&B group (with --track; sweep.py passes one per sweep)"""
 
 
 class AWACPolicy(nn.Module):

@@ -97,6 +97,12 @@ class Args:
     """score the penalty's sampled actions with bf16 hidden layers (fast on AMX CPUs and GPUs; see benchmarks/RESULTS.md)"""
     track: bool = False
     """log to Weights & Biases (needs wandb)"""
+    wandb_project_name: str = "aca"
+    """W&B project (with --track)"""
+    wandb_entity: Optional[str] = None
+    """W&B entity, a team or user (with --track)"""
+    wandb_group: Optional[str] = None
+    """W&B group (with --track; sweep.py passes one per sweep)"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)

@@ -160,3 +160,56 @@ def test_online_critic_starts_from_z_or_from_the_offline_q(aligned, tmp_path, ab
     assert st["updates"] == 0
     for k, v in al[source].items():
         assert torch.equal(st["rf"][k], v), k
+
+
+def test_iqm_and_stratified_bootstrap():
+    """IQM: the mean of the middle half. Stratified bootstrap: runs are redrawn within each task, so
+    a task of zeros and a task of hundreds always give the same IQM (an unstratified bootstrap
+    would mix them)."""
+    import report
+
+    assert report.iqm([10, 20, 30, 100]) == pytest.approx(25.0)
+    assert report.iqm(np.arange(1, 9)) == pytest.approx(4.5)
+    point, lo, hi = report.iqm_ci([np.zeros(4), np.full(4, 100.0)])
+    assert point == lo == hi == pytest.approx(50.0)
+    point, lo, hi = report.iqm_ci([np.array([1.0, 2.0, 3.0, 4.0, 10.0])])
+    assert lo <= point <= hi and lo < hi
+
+
+def test_report_keeps_dataset_sources_apart_and_draws_the_grid(tmp_path):
+    runs = tmp_path / "runs"
+    for i, (src, lv) in enumerate([("builtin:hopper-medium", "medium"), ("minari:mujoco/hopper/medium-v0", "medium"),
+                                   ("builtin:hopper-expert", "expert")]):
+        d = runs / f"r{i}"
+        d.mkdir(parents=True)
+        (d / "evals.csv").write_text("phase,step,return_mean,return_std,normalized_score\n"
+                                     "online,0,1,0,10\nonline,1000,1,0,20\n")
+        (d / "summary.json").write_text(json.dumps(dict(method="SAC->ACA", env="hopper", level=lv, seed=1,
+                                                        dataset=src, final_normalized_score=20.0 + i,
+                                                        offline_normalized_score=10.0)))
+    p = run_script("report.py", runs, "--out", tmp_path / "rep")
+    assert p.returncode == 0, p.stderr[-2000:]
+    rows = [r["dataset"] for r in csv.DictReader((tmp_path / "rep" / "table2.csv").open())]
+    assert sorted(rows) == ["hopper-expert", "hopper-medium (builtin:hopper-medium)",
+                            "hopper-medium (minari:mujoco/hopper/medium-v0)"]
+    agg = list(csv.DictReader((tmp_path / "rep" / "aggregate.csv").open()))
+    assert agg[0]["runs"] == "3" and float(agg[0]["final_iqm"]) == pytest.approx(21.0)
+    assert (tmp_path / "rep" / "figure2.png").stat().st_size > 10_000
+
+
+def test_track_syncs_tensorboard_to_wandb_offline(tmp_path):
+    """wandb.init comes before the SummaryWriter (CleanRL's order), or nothing is synced; a resume
+    reuses the same W&B run id."""
+    pytest.importorskip("wandb")
+    from conftest import write_d4rl
+
+    d = write_d4rl(tmp_path / "hopper_medium-v2.hdf5")
+    env = {"WANDB_MODE": "offline", "WANDB_SILENT": "true"}
+    args = ("sac_ml.py", "--dataset", d, "--env", "hopper", "--eval-every", 500, "--eval-episodes", 1,
+            "--run-dir", tmp_path / "r", "--track")
+    p = run_script(*args, "--total-steps", 1000, env=env)
+    assert p.returncode == 0, p.stderr[-2000:]
+    files = list((tmp_path / "r" / "wandb").glob("offline-run-*/run-*.wandb"))
+    assert files and all(f.read_bytes().count(b"eval/normalized_score") > 0 for f in files)
+    run_id = (tmp_path / "r" / "wandb_id").read_text()
+    assert files[0].name == f"run-{run_id}.wandb"

@@ -18,8 +18,10 @@ Methods (the paper's Table 1, plus the ablations of section 6.5 and ACA from CQL
 
 from __future__ import annotations
 
+import json
 import os
 import shlex
+import shutil
 import signal
 import subprocess
 import sys
@@ -71,7 +73,19 @@ class Args:
     slurm_cpus: int = 2
     """CPUs per SLURM job"""
     slurm_gpus: int = 0
-    """GPUs per SLURM job"""
+    """GPUs per SLURM job (--device cuda asks for 1 when this is 0)"""
+    slurm_account: Optional[str] = None
+    """SLURM account (--account)"""
+    slurm_qos: Optional[str] = None
+    """SLURM quality of service (--qos)"""
+    slurm_mem: Optional[str] = None
+    """memory per SLURM job, e.g. 16G (--mem)"""
+    slurm_additional_parameters: tuple[str, ...] = ()
+    """further sbatch options as key=value, e.g. constraint=a100 mail-type=END"""
+    slurm_array_parallelism: int = 16
+    """SLURM array jobs running at once"""
+    track: bool = False
+    """pass --track to every training phase, with the sweep's root folder name as W&B group"""
     device: str = "cpu"
     """--device passed to every phase"""
     threads: int = 1
@@ -97,6 +111,8 @@ def build_jobs(args: Args) -> list:
     py = [sys.executable]
     common = ["--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
               "--device", args.device, "--threads", str(args.threads), *args.extra]
+    if args.track:
+        common += ["--track", "--wandb-group", Path(args.root).name]
     root = Path(args.root)
     jobs = []
     for env in args.envs:
@@ -200,6 +216,95 @@ def run_job(name: str, steps: list, log_dir: str) -> str:
     return name
 
 
+# Measured on one CPU core of this project's machine (benchmarks/RESULTS.md, run 5), for --dry-run's
+# estimate: updates (offline) or environment steps (online, one update each) per second.
+RATES = {"sac_ml.py": 80.0, "baselines/cql.py": 12.0, "baselines/awac.py": 90.0, "aca_online.py": 95.0,
+         "baselines/sac.py": 95.0, "baselines/balanced_replay.py": 60.0, "align.py": None}
+EVAL_S = 1.5  # one 10-episode evaluation
+
+
+def estimate_hours(steps: list, args: Args) -> float:
+    """Hours of one job from the measured rates (CPU; a GPU is faster), evaluations included."""
+    total = 0.0
+    for cmd, _, _, _ in steps:
+        script = cmd[1]
+        if script == "align.py":
+            total += 60.0 + (args.z_steps / 300.0 if "--z-steps" in cmd else 0.0)
+            continue
+        n = args.offline_steps if script in ("sac_ml.py", "baselines/cql.py") else args.online_steps
+        if script == "baselines/awac.py":
+            n = args.offline_steps + args.online_steps
+        evals = n / args.eval_every if args.eval_every else 1
+        total += n / RATES[script] + evals * EVAL_S * args.eval_episodes / 10
+    return total / 3600.0
+
+
+def slurm_parameters(args: Args) -> dict:
+    """sbatch options for every job of the sweep (submitit's SlurmExecutor names)."""
+    extra = {}
+    for kv in args.slurm_additional_parameters:
+        k, sep, v = kv.partition("=")
+        if not sep or not k:
+            raise C.UserError(f"--slurm-additional-parameters takes key=value, got {kv!r}")
+        extra[k.replace("-", "_")] = v
+    gpus = args.slurm_gpus or (1 if args.device.startswith("cuda") else 0)
+    params = dict(time=args.slurm_time, cpus_per_task=args.slurm_cpus, job_name="aca-sweep",
+                  array_parallelism=args.slurm_array_parallelism, additional_parameters=extra,
+                  signal_delay_s=120)  # SIGUSR2 two minutes before the limit: checkpoint, then requeue
+    for key, v in (("partition", args.slurm_partition), ("account", args.slurm_account), ("qos", args.slurm_qos),
+                   ("mem", args.slurm_mem), ("gpus_per_node", gpus or None)):
+        if v is not None:
+            params[key] = v
+    return params
+
+
+def still_queued(state: str) -> bool:
+    """A SLURM job state that means the job will still run (so a re-run must not submit it again)."""
+    return state.split()[0].upper() in ("PENDING", "RUNNING", "REQUEUED", "CONFIGURING", "COMPLETING",
+                                        "SUSPENDED", "RESIZING")
+
+
+def submit(args: Args, todo: list, log_dir: str) -> list:
+    """Submit the jobs as one SLURM array (or submitit's local executor), each a Checkpointable:
+    at its time limit it is requeued and continues where it stopped (every step resumes from its
+    checkpoint). Jobs still queued from an earlier run of the same sweep are not submitted again."""
+    try:
+        import submitit
+    except ImportError:
+        raise C.UserError("--executor slurm needs submitit: pip install submitit") from None
+
+    class Job(submitit.helpers.Checkpointable):  # checkpoint(): the same job again (it resumes)
+        def __call__(self, name, steps, log_dir):
+            return run_job(name, steps, log_dir)
+
+    folder = Path(args.root) / "submitit"
+    queued_file = folder / "queued.json"
+    queued = json.loads(queued_file.read_text()) if queued_file.is_file() else {}
+    if args.executor == "slurm":
+        if shutil.which("sbatch") is None:
+            raise C.UserError("--executor slurm: no SLURM cluster found here (sbatch missing); use --executor local")
+        ex = submitit.SlurmExecutor(folder=folder)
+        ex.update_parameters(**slurm_parameters(args))
+        waiting = {n: i for n, i in queued.items() if still_queued(submitit.SlurmJob(folder, i).state)}
+    else:
+        ex = submitit.LocalExecutor(folder=folder)
+        ex.update_parameters(timeout_min=args.slurm_time)
+        waiting = {}
+    for n, i in waiting.items():
+        print(f"{n}: still queued as SLURM job {i}; not submitted again", flush=True)
+    todo = [(n, st) for n, st in todo if n not in waiting]
+    jobs = ex.map_array(Job(), [n for n, _ in todo], [st for _, st in todo], [log_dir] * len(todo)) if todo else []
+    folder.mkdir(parents=True, exist_ok=True)
+    queued_file.write_text(json.dumps({**waiting, **{n: j.job_id for (n, _), j in zip(todo, jobs)}}, indent=1))
+    failed = []
+    for (n, _), job in zip(todo, jobs):
+        try:
+            print(f"done: {job.result()}", flush=True)
+        except Exception as e:  # submitit wraps the job's exception
+            failed.append(f"job {n}: {str(e).strip().splitlines()[-1]}")
+    return failed
+
+
 def main():
     args = C.cli(Args, description=__doc__)
     args.root = str(Path(args.root).resolve())  # done-ness, logs and runs all under one absolute root
@@ -212,9 +317,14 @@ def main():
     todo.sort(key=lambda job: "-cql-" not in job[0])
     print(f"{len(jobs)} jobs, {len(jobs) - len(todo)} already done, {len(todo)} to run", flush=True)
     if args.dry_run:
-        for name, steps in todo:
+        hours = [estimate_hours(st, args) for _, st in todo]
+        for (name, steps), h in zip(todo, hours):
+            print(f"# job {name}: about {h:.1f} h on one CPU core (measured rates; a GPU is faster)")
             for cmd, marker, _, _ in steps:
                 print(("# done: " if Path(marker).exists() else "") + shlex.join(cmd))
+        print(f"# {len(todo)} jobs, about {sum(hours):.1f} CPU-core hours in all; the longest {max(hours, default=0):.1f} h"
+              + (f" (over --slurm-time {args.slurm_time} min: it will be requeued and continue)"
+                 if max(hours, default=0) * 60 > args.slurm_time else ""))
         return
     log_dir = str(Path(args.root) / "logs")
     t0 = time.time()
@@ -230,28 +340,7 @@ def main():
                 except RuntimeError as e:
                     failed.append(str(e))
     else:
-        try:
-            import submitit
-        except ImportError:
-            raise C.UserError("--executor slurm needs submitit: pip install submitit") from None
-        folder = Path(args.root) / "submitit"
-        if args.executor == "slurm":
-            ex = submitit.AutoExecutor(folder=folder)
-            if ex.cluster != "slurm":
-                raise C.UserError("--executor slurm: no SLURM cluster found here (sbatch missing); "
-                                  "use --executor local")
-            ex.update_parameters(slurm_partition=args.slurm_partition, timeout_min=args.slurm_time,
-                                 cpus_per_task=args.slurm_cpus, gpus_per_node=args.slurm_gpus or None,
-                                 name="aca-sweep")
-        else:
-            ex = submitit.LocalExecutor(folder=folder)
-            ex.update_parameters(timeout_min=args.slurm_time)
-        subs = [(n, ex.submit(run_job, n, st, log_dir)) for n, st in todo]
-        for n, job in subs:
-            try:
-                print(f"done: {job.result()}", flush=True)
-            except Exception as e:  # submitit wraps the job's exception
-                failed.append(f"job {n}: {str(e).strip().splitlines()[-1]}")
+        failed = submit(args, todo, log_dir)
     print(f"sweep finished in {time.time() - t0:.0f} s; {len(todo) - len(failed)} jobs ok, {len(failed)} failed",
           flush=True)
     if failed:

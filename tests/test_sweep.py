@@ -4,7 +4,9 @@ import csv
 import json
 import shutil
 
-from conftest import assert_user_error, run_script
+import pytest
+
+from conftest import C, assert_user_error, run_script
 
 GRID = ("--envs", "hopper", "--levels", "medium", "--seeds", "1", "--offline-steps", "20", "--online-steps", "100",
         "--eval-every", "50", "--eval-episodes", "1", "--z-steps", "20")
@@ -84,3 +86,33 @@ def test_sweep_bf16_reaches_every_phase_that_has_it(tmp_path):
     has = ("sac_ml.py", "baselines/cql.py", "aca_online.py")
     assert [("--bf16" in ln) for ln in lines] == [any(h in ln for h in has) for ln in lines]
     assert all(any(h in ln for ln in lines) for h in has) and any("baselines/sac.py" in ln for ln in lines)
+
+
+def test_slurm_script_has_account_memory_array_and_requeue_signal(tmp_path):
+    """The sbatch script a cluster user gets (rendered, not submitted): the pass-through options, a
+    job array with its concurrency cap, a GPU for --device cuda, and the USR2 signal before the
+    limit on which submitit checkpoints and requeues the job."""
+    import sweep
+    from submitit.slurm import slurm
+
+    args = sweep.Args(slurm_account="acct", slurm_mem="16G", slurm_qos="normal", slurm_partition="gpu",
+                      device="cuda", slurm_additional_parameters=("constraint=a100",), slurm_array_parallelism=4)
+    text = slurm._make_sbatch_string(command="python -m x", folder=tmp_path, map_count=12,
+                                     **sweep.slurm_parameters(args))
+    for line in ("--account=acct", "--mem=16G", "--qos=normal", "--partition=gpu", "--array=0-11%4",
+                 "--gpus-per-node=1", "--constraint=a100", "--signal=USR2@120", "--time=720"):
+        assert f"#SBATCH {line}" in text, line
+    assert sweep.still_queued("PENDING") and sweep.still_queued("REQUEUED") and not sweep.still_queued("COMPLETED")
+    with pytest.raises(C.UserError):
+        sweep.slurm_parameters(sweep.Args(slurm_additional_parameters=("noequals",)))
+
+
+def test_dry_run_prints_jobs_and_hours(tmp_path):
+    p = run_script("sweep.py", "--envs", "hopper", "--levels", "medium", "--seeds", 1, 2, "--methods", "SAC-ACA",
+                   "CQL-SAC", "--offline-steps", 500000, "--online-steps", 100000, "--root", tmp_path / "s",
+                   "--dry-run")
+    assert p.returncode == 0, p.stderr[-2000:]
+    hours = [float(ln.split("about ")[1].split(" h")[0]) for ln in p.stdout.splitlines() if ln.startswith("# job ")]
+    assert len(hours) == 4 and all(h > 1 for h in hours)
+    # SAC+ML at 80 updates/s: 500k updates alone are 1.7 h; the CQL job is the longest
+    assert "4 jobs" in p.stdout and "requeued" in p.stdout

@@ -350,8 +350,8 @@ def main():
 
     env = C.make_env(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    C.check_ckpt_env(blob, args.ckpt, env_id)
     C.check_ckpt_dims(blob, args.ckpt, obs_dim, act_dim, env_id)
+    C.check_ckpt_env(blob, args.ckpt, env_id)
     ds = None
     if top_n > 0:
         dataset = args.dataset or (meta.get("dataset") if args.env is None else None)

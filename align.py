@@ -224,8 +224,8 @@ def main():
     level = args.level or meta["level"]
     dataset = args.dataset or (meta.get("dataset") if args.env is None else None)
     ds = C.resolve_dataset(env, level if dataset is None or args.dataset else None, dataset)
-    C.check_ckpt_env(blob, args.ckpt, ds.env_id)
     C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
+    C.check_ckpt_env(blob, args.ckpt, ds.env_id)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
     out_dir = Path(args.run_dir) if args.run_dir else Path(args.ckpt).resolve().parent
     out = out_dir / "aligned.pt"

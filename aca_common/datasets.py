@@ -400,6 +400,8 @@ def level_size(env: str, level: str, steps_per_level: Optional[int]) -> int:
         return 2 * level_size(env, "medium", steps_per_level)
     if steps_per_level is not None:
         return steps_per_level
+    if os.environ.get("ACA_BUILTIN_STEPS"):  # tests and quick trials: smaller built-in levels (in the cache key too)
+        return int(os.environ["ACA_BUILTIN_STEPS"])
     size = D4RL_SIZES[level]
     return size[env] if isinstance(size, dict) else size
 

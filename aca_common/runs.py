@@ -68,8 +68,6 @@ class Run:
             for f in own:
                 (self.dir / f).unlink()
         self.resuming = bool(resume and any((self.dir / c).is_file() for c in self.ckpts))
-        if resume and self.resuming and (self.dir / "summary.json").is_file():
-            raise AlreadyDone(f"{self.dir} holds a finished run (summary.json); nothing to resume, nothing changed")
         if resume and not self.resuming:
             print(f"--resume: {self.dir} has no checkpoint yet (the run stopped before its first one); "
                   "starting again from step 0", flush=True)
@@ -212,6 +210,9 @@ class Run:
         if self.total_steps is not None and st["step"] > self.total_steps:
             raise UserError(f"--resume: {path} is at step {st['step']}, past --total-steps {self.total_steps}; "
                             f"pass --total-steps {st['step']} or more")
+        if (self.dir / "summary.json").is_file() and st["step"] == self.total_steps:
+            raise AlreadyDone(f"{self.dir} holds a finished run of {st['step']} steps (summary.json); nothing to "
+                              "resume, nothing changed (a larger --total-steps continues it)")
         for k, m in modules.items():
             if torch.is_tensor(m):
                 m.data.copy_(st[k])
@@ -256,6 +257,8 @@ class Run:
 
     def close(self) -> None:
         self.writer.close()
+        fcntl.flock(self._lock_fh, fcntl.LOCK_UN)  # the OS would at exit; a caller may open the dir again
+        self._lock_fh.close()
 
 
 class FiniteGuard:

@@ -335,8 +335,8 @@ def main():
     env_name, level = args.env or meta["env"], args.level or meta["level"]
     dataset = args.dataset or (meta.get("dataset") if args.env is None else None)
     ds = C.resolve_dataset(env_name, level if dataset is None or args.dataset else None, dataset)
-    C.check_ckpt_env(blob, args.ckpt, ds.env_id)
     C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
+    C.check_ckpt_env(blob, args.ckpt, ds.env_id)
     info = C.check_env_level(env_name, level)
     env = C.make_env(ds.env_id)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim

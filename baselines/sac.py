@@ -264,8 +264,8 @@ def main():
         level = args.level or meta["level"]
         dataset = args.dataset or meta.get("dataset")
         ds = C.resolve_dataset(env_name, level if dataset is None or args.dataset else None, dataset)
-        C.check_ckpt_env(blob, args.ckpt, ds.env_id)
         C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
+        C.check_ckpt_env(blob, args.ckpt, ds.env_id)
         env_id, ref_min, ref_max = ds.env_id, ds.ref_min, ds.ref_max
         script = "sac_from_" + blob["algo"]
     else:

@@ -114,8 +114,13 @@ def test_pick_snapshots(tiny_agent):
 
 
 def test_builtin_source_builds_once_and_caches(tmp_path, tiny_agent, monkeypatch):
-    monkeypatch.setattr(C, "AGENTS_DIR", tiny_agent.parent)
-    monkeypatch.setattr(C, "D4RL_SIZES", {**C.D4RL_SIZES, "medium": 500})
+    """builtin:<env>-<level> is built on first use (by make_dataset.py --cache, in a subprocess
+    that sees the same environment) and served from the cache afterwards."""
+    import aca_common.datasets as D
+
+    monkeypatch.setattr(D, "AGENTS_DIR", tiny_agent.parent)
+    monkeypatch.setenv("ACA_AGENTS_DIR", str(tiny_agent.parent))
+    monkeypatch.setenv("ACA_BUILTIN_STEPS", "500")
     monkeypatch.setenv("ACA_DATA_DIR", str(tmp_path / "cache"))
     ds = C.resolve_dataset(dataset="builtin:hopper-medium")
     assert len(ds) == 500 and ds.source == "builtin:hopper-medium"

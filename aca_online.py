@@ -114,6 +114,8 @@ class Args:
     """run the twin critics' hidden layers in bf16 (output layers, losses and log-probs stay fp32; see benchmarks/RESULTS.md)"""
     threads: int = 1
     """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
+    capture_video: bool = False
+    """record one evaluation episode to <run dir>/videos/ at the first and the last evaluation (headless: MUJOCO_GL=egl)"""
     track: bool = False
     """log to Weights & Biases (needs wandb)"""
     wandb_project_name: str = "aca"
@@ -405,6 +407,7 @@ def main():
 
     def do_eval(step):
         rets, _ = C.evaluate(actor, env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
+        run.capture(actor, env_id, "online", step, args.total_steps, device)
         row = run.log_eval("online", step, rets, C.normalized_score(rets.mean(), info.ref_min, info.ref_max), own_refs)
         run.log("charts/k", k, step)
         return row

@@ -97,6 +97,8 @@ class Args:
     """run the twin critics' hidden layers in bf16 (output layers, losses and log-probs stay fp32; see benchmarks/RESULTS.md)"""
     threads: int = 1
     """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
+    capture_video: bool = False
+    """record one evaluation episode to <run dir>/videos/ at the first and the last evaluation (headless: MUJOCO_GL=egl)"""
     track: bool = False
     """log to Weights & Biases (needs wandb)"""
     wandb_project_name: str = "aca"
@@ -345,6 +347,7 @@ def main():
 
     def do_eval(step):
         rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
+        run.capture(actor, ds.env_id, "offline", step, args.total_steps, device)
         return run.log_eval("offline", step, rets, ds.score(rets.mean()), (ds.own_ref_min, ds.own_ref_max))
 
     if start == 0 and args.eval_every:

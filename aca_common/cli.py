@@ -63,6 +63,10 @@ def cli(args_cls, description: Optional[str] = None):
 
     args = tyro.cli(args_cls, description=description)
     check_flags(args)
+    if getattr(args, "capture_video", False):  # headless rendering, chosen before MuJoCo loads
+        import os
+
+        os.environ.setdefault("MUJOCO_GL", "egl")
     return args
 
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -99,3 +100,34 @@ def evaluate(actor, env_id: str, episodes: int = 10, seed: int = 0, device="cpu"
         actor.train()
     return rets, lens
 
+
+def record_video(actor, env_id: str, path, seed: int = 0, device="cpu", max_steps: int = 1000) -> Path:
+    """One evaluation episode (the deterministic action tanh(mu)) rendered headless to an mp4 at
+    `path` (MUJOCO_GL=egl unless set; --capture-video sets it before MuJoCo loads)."""
+    try:
+        import imageio.v3 as iio
+    except ImportError:
+        raise UserError("--capture-video needs imageio with ffmpeg: pip install 'imageio[ffmpeg]'") from None
+    env = gym_module().make(env_id, render_mode="rgb_array")
+    try:
+        obs, _ = env.reset(seed=seed)
+        frames = [env.render()]
+        for _ in range(max_steps):
+            with torch.no_grad():
+                a = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None], True)[0].cpu().numpy()
+            obs, _, term, trunc, _ = env.step(a)
+            frames.append(env.render())
+            if term or trunc:
+                break
+    except Exception as e:  # no GL context: a headless machine without EGL / OSMesa
+        raise UserError(f"--capture-video: MuJoCo cannot render here ({type(e).__name__}: {e}); set MUJOCO_GL=egl "
+                        "or osmesa, or drop --capture-video") from None
+    finally:
+        env.close()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        iio.imwrite(path, np.stack(frames), fps=env.metadata.get("render_fps", 30))
+    except (ImportError, OSError, RuntimeError) as e:
+        raise UserError(f"--capture-video: cannot write {path} ({e}); pip install 'imageio[ffmpeg]'") from None
+    return path

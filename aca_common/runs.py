@@ -20,7 +20,7 @@ import torch
 
 from .checkpoints import check_ckpt_dims, load_checkpoint, save_checkpoint
 from .cli import AlreadyDone, NonFiniteError, UserError
-from .envs import normalized_score
+from .envs import normalized_score, record_video
 
 EVAL_FIELDS = ("phase", "step", "return_mean", "return_std", "normalized_score")
 RUN_MARKERS = ("summary.json", "evals.csv", "offline.pt", "aligned.pt", "online.pt")
@@ -243,6 +243,13 @@ class Run:
         self.log("eval/return_mean", row["return_mean"], step)
         self.log("eval/normalized_score", row["normalized_score"], step)
         return row
+
+    def capture(self, actor, env_id: str, phase: str, step: int, last_step: int, device="cpu") -> None:
+        """--capture-video: one evaluation episode to videos/<phase>-<step>.mp4 at the first and the
+        last evaluation of a phase."""
+        if self.args.get("capture_video") and step in (0, last_step):
+            path = record_video(actor, env_id, self.dir / "videos" / f"{phase}-{step:07d}.mp4", device=device)
+            print(f"video: {path}", flush=True)
 
     def sps(self, step: int) -> float:
         """CleanRL's charts/SPS: steps (environment steps, or offline updates) per second of wall

@@ -79,6 +79,8 @@ class Args:
     """torch device (cpu, cuda, ...)"""
     threads: int = 1
     """torch CPU threads"""
+    capture_video: bool = False
+    """record one evaluation episode to <run dir>/videos/ at the first and the last evaluation (headless: MUJOCO_GL=egl)"""
     track: bool = False
     """log to Weights & Biases (needs wandb)"""
     wandb_project_name: str = "aca"
@@ -215,6 +217,7 @@ def main():
 
     def do_eval(phase, step):
         rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
+        run.capture(actor, ds.env_id, phase, step, args.offline_steps if phase == "offline" else args.total_steps, device)
         return run.log_eval(phase, step, rets, ds.score(rets.mean()), (ds.own_ref_min, ds.own_ref_max))
 
     def check(logs, step):

@@ -92,6 +92,8 @@ class Args:
     """torch device (cpu, cuda, cuda:1, ...)"""
     threads: int = 1
     """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
+    capture_video: bool = False
+    """record one evaluation episode to <run dir>/videos/ at the first and the last evaluation (headless: MUJOCO_GL=egl)"""
     track: bool = False
     """log to Weights & Biases (needs wandb)"""
     wandb_project_name: str = "aca"
@@ -336,6 +338,7 @@ def main():
 
     def do_eval(step):
         rets, _ = C.evaluate(actor, env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
+        run.capture(actor, env_id, "online", step, args.total_steps, device)
         score = C.normalized_score(rets.mean(), ref_min, ref_max)
         run.log_eval("online", step, rets, score, None if ds is None else (ds.own_ref_min, ds.own_ref_max))
         return rets, score

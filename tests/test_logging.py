@@ -1,0 +1,64 @@
+"""What a run records: CleanRL's tensorboard names (charts/episodic_return of training episodes,
+charts/SPS), every flag in summary.json, progress lines in logs, and --capture-video."""
+
+import json
+
+import pytest
+
+from conftest import C, assert_user_error, run_script, write_d4rl
+
+
+@pytest.fixture(scope="module")
+def online_run(tmp_path_factory):
+    root = tmp_path_factory.mktemp("log")
+    d = write_d4rl(root / "hopper_medium-v2.hdf5")
+    assert run_script("sac_ml.py", "--dataset", d, "--env", "hopper", "--total-steps", 10, "--eval-every", 0,
+                      "--eval-episodes", 1, "--run-dir", root / "off").returncode == 0
+    p = run_script("baselines/sac.py", "--ckpt", root / "off" / "offline.pt", "--total-steps", 1200, "--eval-every", 600,
+                   "--eval-episodes", 1, "--run-dir", root / "on")
+    assert p.returncode == 0, p.stderr[-2000:]
+    return root
+
+
+def test_tensorboard_names_mean_what_they_mean_in_cleanrl(online_run):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    ea = EventAccumulator(str(online_run / "on"))
+    ea.Reload()
+    tags = set(ea.Tags()["scalars"])
+    assert {"charts/episodic_return", "charts/SPS", "eval/normalized_score", "losses/qf_loss"} <= tags
+    assert "charts/train_episodic_return" not in tags
+    train = [e.value for e in ea.Scalars("charts/episodic_return")]
+    evals = [e.value for e in ea.Scalars("eval/return_mean")]
+    assert len(train) > len(evals)  # training episodes, not the three evaluations
+    assert min(e.step for e in ea.Scalars("losses/qf_loss")) < 1000  # logged from the first updates
+    assert all(e.value > 0 for e in ea.Scalars("charts/SPS"))
+
+
+def test_summary_carries_every_flag(online_run):
+    s = json.loads((online_run / "on" / "summary.json").read_text())
+    assert s["args"]["total_steps"] == 1200 and s["args"]["eval_every"] == 600 and "carry_optimizers" in s["args"]
+
+
+def test_progress_lines_for_logs(capsys):
+    bar = C.LineProgress(1000, 0, "sac_ml", every_s=0.0)
+    bar.set_postfix(score="12.5")
+    bar.update(250)
+    out = capsys.readouterr().out
+    assert out.startswith("sac_ml: step 250/1000 (25.0%)") and "score 12.5" in out and "ETA" in out
+
+
+def test_capture_video_writes_mp4_or_says_why(tmp_path):
+    d = write_d4rl(tmp_path / "hopper_medium-v2.hdf5")
+    p = run_script("sac_ml.py", "--dataset", d, "--env", "hopper", "--total-steps", 10, "--eval-every", 5,
+                   "--eval-episodes", 1, "--run-dir", tmp_path / "r", "--capture-video")
+    try:
+        import imageio_ffmpeg  # noqa: F401
+    except ImportError:  # no encoder: one line that says what to install
+        return assert_user_error(p, "--capture-video")
+    if p.returncode == 2:  # no GL context on this machine: one line that says so
+        return assert_user_error(p, "render")
+    assert p.returncode == 0, p.stderr[-2000:]
+    vids = sorted(f.name for f in (tmp_path / "r" / "videos").iterdir())
+    assert vids == ["offline-0000000.mp4", "offline-0000010.mp4"]
+    assert all((tmp_path / "r" / "videos" / v).stat().st_size > 1000 for v in vids)

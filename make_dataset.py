@@ -56,6 +56,11 @@ class Args:
     """episodes for the random / expert reference returns"""
     overwrite: bool = False
     """replace existing files"""
+    measure_snapshots: bool = False
+    """measure every snapshot's return with SAMPLED actions (what a dataset contains) over --measure-episodes
+    episodes, write it into the manifest (sampled_return, its std), print the levels the rule picks, and exit"""
+    measure_episodes: int = 20
+    """episodes per snapshot for --measure-snapshots"""
     cache: bool = False
     """build into the built-in cache ($ACA_DATA_DIR or ~/.cache/aca/datasets) under its cache-key names (--out unused)"""
     threads: int = 1
@@ -308,6 +313,28 @@ def install(tmp: Path, out_path: Path, env: str, level: str) -> None:
     os.replace(tmp, out_path)
 
 
+def measure_snapshots(env: str, snaps: Path, episodes: int, seed: int) -> None:
+    """Return with sampled actions of every snapshot (mean and std over `episodes`), into the
+    manifest; then the medium and expert snapshots the selection rule picks from them."""
+    mf = snaps / "manifest.json"
+    man = json.loads(mf.read_text())
+    for snap in man["snapshots"]:
+        rets, _ = C.evaluate(load_snapshot_policy(env, snap, snaps), C.ENVS[env].env_id, episodes, seed,
+                             deterministic=False)
+        snap.update(sampled_return=float(rets.mean()), sampled_return_std=float(rets.std()), sampled_episodes=episodes)
+        print(f"{snap['file']}: sampled {rets.mean():.1f} +- {rets.std():.1f} (deterministic {snap['eval_return']:.1f})",
+              flush=True)
+    tmp = mf.with_name(".manifest.json.tmp")
+    tmp.write_text(json.dumps(man, indent=1))
+    os.replace(tmp, mf)
+    picks = C.pick_snapshots(dict(man, pinned={}))
+    pins = C.load_manifest(snaps).get("pinned", {})
+    for lv in ("medium", "expert"):
+        p = picks[lv]
+        note = "" if pins.get(lv) in (None, p["file"]) else f" (levels.json pins {pins[lv]}: update it to re-pin)"
+        print(f"{lv}: {p['file']}, sampled {p['sampled_return']:.1f} +- {p['sampled_return_std']:.1f}{note}", flush=True)
+
+
 def main():
     args = C.cli(Args, description=__doc__)
     if args.steps_per_level is not None and args.steps_per_level < 1:
@@ -323,6 +350,8 @@ def main():
         C.agent_manifest(args.env)  # says which command builds the agent when none is committed
     elif not (snaps / "manifest.json").is_file():
         raise C.UserError(f"no manifest.json in {snaps}; train with `python baselines/sac.py --snapshot-dir {snaps}`")
+    if args.measure_snapshots:
+        return measure_snapshots(args.env, snaps, args.measure_episodes, args.seed)
     out = Path(args.out)
     if args.cache:  # the built-in cache, under the names scripts look for; present levels are kept
         if args.snapshots is not None or args.steps_per_level is not None:

@@ -24,7 +24,7 @@ class NonFiniteError(Exception):
 # What every numeric flag of every script must satisfy, by its name; checked before any work starts.
 AT_LEAST_1 = {"batch_size", "buffer_size", "eval_episodes", "threads", "total_steps", "steps_per_level", "workers",
               "n_action_samples", "offline_steps", "online_steps", "diag_samples", "ref_episodes", "snapshot_every",
-              "n_prior", "offline_cap", "online_cap", "z_steps", "check_every", "first_evals", "slurm_time",
+              "n_prior", "offline_cap", "online_cap", "z_steps", "check_every", "first_evals", "slurm_time", "measure_episodes",
               "slurm_cpus"}
 AT_LEAST_0 = {"eval_every", "ckpt_every", "refine_steps", "random_steps", "top_n", "slurm_gpus", "omega", "k0",
               "k_min", "conservative_weight", "alpha_threshold"}

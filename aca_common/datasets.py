@@ -406,10 +406,19 @@ def level_size(env: str, level: str, steps_per_level: Optional[int]) -> int:
     return size[env] if isinstance(size, dict) else size
 
 
+def snapshot_return(snap: dict) -> float:
+    """What a level built from this snapshot will contain: its return with SAMPLED actions (as the
+    dataset's), measured over >= 20 episodes by `make_dataset.py --measure-snapshots`, where the
+    manifest has it; otherwise its deterministic evaluation return."""
+    return snap.get("sampled_return", snap["eval_return"])
+
+
 def pick_snapshots(manifest: dict) -> dict:
-    """expert = best evaluated snapshot; medium = the one closest to a third of expert's return
-    (above the random return); replay = every snapshot up to medium. A "pinned" entry
-    (levels.json) fixes medium and/or expert by file name."""
+    """expert = the snapshot with the best return (`snapshot_return`); medium = among the snapshots
+    before it whose return is 0.2-0.55 of the expert's (all of them if none is), the one closest to
+    a third of the expert's return above the random return, where an isolated spike counts against
+    a snapshot: the score is |return - target| + |return - the mean of its neighbours' returns|;
+    replay = every snapshot up to medium. levels.json ("pinned") fixes medium and/or expert by file."""
     snaps = sorted(manifest["snapshots"], key=lambda s: s["step"])
     if not snaps:
         raise UserError("behaviour-agent manifest lists no snapshots")
@@ -419,10 +428,17 @@ def pick_snapshots(manifest: dict) -> dict:
         if f not in by_file:
             raise UserError(f"levels.json pins {lv} to {f}, which the manifest does not list")
     r_rand = manifest.get("random_return", 0.0)
-    expert = by_file[pins["expert"]] if "expert" in pins else max(snaps, key=lambda s: s["eval_return"])
-    target = r_rand + (expert["eval_return"] - r_rand) / 3.0
-    before = [s for s in snaps if s["step"] <= expert["step"]]
-    medium = by_file[pins["medium"]] if "medium" in pins else min(before, key=lambda s: abs(s["eval_return"] - target))
-    replay = [s for s in snaps if s["step"] <= medium["step"]]
-    return dict(expert=expert, medium=medium, replay=replay)
+    ret = [snapshot_return(x) for x in snaps]
+    expert = by_file[pins["expert"]] if "expert" in pins else snaps[max(range(len(snaps)), key=ret.__getitem__)]
+    r_exp = snapshot_return(expert)
+    target = r_rand + (r_exp - r_rand) / 3.0
 
+    def score(i: int) -> float:
+        nb = [ret[k] for k in (i - 1, i + 1) if 0 <= k < len(snaps)]
+        return abs(ret[i] - target) + (abs(ret[i] - sum(nb) / len(nb)) if nb else 0.0)
+
+    before = [i for i, x in enumerate(snaps) if x["step"] < expert["step"]] or [snaps.index(expert)]
+    band = [i for i in before if 0.2 * r_exp <= ret[i] <= 0.55 * r_exp] or before
+    medium = by_file[pins["medium"]] if "medium" in pins else snaps[min(band, key=score)]
+    replay = [x for x in snaps if x["step"] <= medium["step"]]
+    return dict(expert=expert, medium=medium, replay=replay)

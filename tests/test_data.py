@@ -227,3 +227,47 @@ def test_level_comes_from_the_data_through_every_phase(tmp_path):
     assert run_script("sac_ml.py", "--dataset", q, "--env", "hopper", "--total-steps", 10, "--eval-every", 0,
                       "--eval-episodes", 1, "--run-dir", off2).returncode == 0
     assert_user_error(run_script("align.py", "--ckpt", off2 / "offline.pt", "--no-figure"), "--level")
+
+
+def _manifest(returns, sampled=None):
+    snaps = [dict(file=f"p{i}.pt", step=1000 * i, eval_return=float(r)) for i, r in enumerate(returns)]
+    for s, r in zip(snaps, sampled or []):
+        s["sampled_return"] = float(r)
+    return dict(snapshots=snaps, random_return=20.0)
+
+
+def test_level_selection_prefers_sampled_returns_and_steady_neighbours():
+    """Expert: the best return with sampled actions (what the data will hold), not the best
+    deterministic one. Medium: closest to a third of the expert's return, an isolated spike
+    counted against it (p2 at 1000 between 300 and 350 loses to p5 at 850 between 800 and 900)."""
+    det = [20, 300, 1000, 350, 800, 850, 900, 2900, 3100]
+    sampled = [20, 300, 1000, 350, 800, 850, 900, 2800, 2500]
+    picks = C.pick_snapshots(_manifest(det, sampled))
+    assert picks["expert"]["file"] == "p7.pt"  # 2800 sampled; p8 is the best deterministic one
+    # target 20 + (2800 - 20) / 3 = 946.7; scores: p2 53 + 675, p4 147 + 200, p5 97 + 0, p6 47 + 925
+    assert picks["medium"]["file"] == "p5.pt"
+    assert [s["file"] for s in picks["replay"]] == [f"p{i}.pt" for i in range(6)]
+    # without sampled returns the deterministic ones are used; pins win over the rule
+    assert C.pick_snapshots(_manifest(det))["expert"]["file"] == "p8.pt"
+    m = _manifest(det, sampled)
+    m["pinned"] = {"medium": "p2.pt"}
+    assert C.pick_snapshots(m)["medium"]["file"] == "p2.pt"
+
+
+def test_level_selection_keeps_medium_in_its_band():
+    """Medium comes from 0.2-0.55 of the expert's return where any snapshot lies there."""
+    picks = C.pick_snapshots(_manifest([20, 100, 700, 1500, 3000]))
+    assert picks["medium"]["file"] == "p2.pt"  # 700 is in [600, 1650]; 100 is nearer no band
+
+
+def test_measure_snapshots_writes_sampled_returns(tiny_agent, tmp_path):
+    import shutil
+
+    agent = tmp_path / "hopper"
+    shutil.copytree(tiny_agent, agent)
+    p = run_script("make_dataset.py", "--env", "hopper", "--snapshots", agent, "--measure-snapshots",
+                   "--measure-episodes", 2)
+    assert p.returncode == 0, p.stderr[-2000:]
+    man = json.loads((agent / "manifest.json").read_text())
+    assert all("sampled_return" in s and s["sampled_episodes"] == 2 for s in man["snapshots"])
+    assert "medium:" in p.stdout and "expert:" in p.stdout

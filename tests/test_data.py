@@ -74,6 +74,10 @@ def test_minari_dataset_made_with_minari_api(tmp_path, monkeypatch):
                                        ref_max_score=99.0, algorithm_name="test")
     ds = C.resolve_dataset(dataset="minari:mujoco/hopper/test-v0")
     assert len(ds) == 70 and ds.env_id == "Hopper-v4" and ds.env_name == "hopper"
+    assert ds.level == ""  # "test" is no D4RL level: the per-level settings will ask for --level
+    minari.create_dataset_from_buffers("mujoco/hopper/medium-v0", buffers, env=env, algorithm_name="test")
+    med = C.resolve_dataset(dataset="minari:mujoco/hopper/medium-v0")
+    assert med.level == "medium" and med.source == "minari:mujoco/hopper/medium-v0"
     assert ds.terminals.sum() == 1 and ds.timeouts.sum() == 1
     assert (ds.own_ref_min, ds.own_ref_max) == (-1.0, 99.0)
     assert ds.episode_bounds() == [(0, 30), (30, 70)]

@@ -116,3 +116,16 @@ def test_dry_run_prints_jobs_and_hours(tmp_path):
     assert len(hours) == 4 and all(h > 1 for h in hours)
     # SAC+ML at 80 updates/s: 500k updates alone are 1.7 h; the CQL job is the longest
     assert "4 jobs" in p.stdout and "requeued" in p.stdout
+
+
+def test_sweep_run_from_another_directory_uses_one_absolute_root(tmp_path):
+    """--root is resolved once: done-ness, logs and runs all land under it, wherever it is run from."""
+    import subprocess
+    import sys
+
+    from conftest import ROOT
+
+    p = subprocess.run([sys.executable, str(ROOT / "sweep.py"), "--methods", "SAC-ACA", "--offline-steps", "10",
+                        "--online-steps", "10", "--root", "rel", "--dry-run"], cwd=tmp_path, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert f"--run-dir {tmp_path / 'rel'}/hopper-medium/sac_ml__1" in p.stdout

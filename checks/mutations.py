@@ -56,7 +56,7 @@ MUTATIONS = [
      "penalty = (torch.logsumexp(scored, -1) - q_data).mean(1).sum()", "CQL penalty summed over the critics"),
     ("lagrange_sign", "baselines/cql.py", "alpha_loss = -(net.log_lagrange.exp()", "alpha_loss = (net.log_lagrange.exp()",
      "flipped sign: the Lagrange step"),
-    ("sac_polyak", "baselines/sac.py", "list(net.qf.parameters()), args.tau)", "list(net.qf.parameters()), 1 - args.tau)",
+    ("sac_polyak", "baselines/sac.py", "t.lerp_(p, args.tau)", "t.lerp_(p, 1 - args.tau)",
      "Polyak step (SAC)"),
     ("awac_adv_sign", "baselines/awac.py", "adv = q_data - v", "adv = v - q_data", "flipped sign: AWAC's advantage"),
     ("br_exponent", "baselines/balanced_replay.py", "t = 1.0 / temperature", "t = temperature", "priority exponent 1/T"),
@@ -64,15 +64,16 @@ MUTATIONS = [
      "new samples not at the max priority"),
     ("r_init_by_q", "aca_online.py", 'rf.load_state_dict(blob["qf_offline"])', 'rf.load_state_dict(blob["rf"])',
      "ablation R init by Q starting from Z instead"),
-    ("score_x10", "aca_common.py", "return 100.0 * (ret - ref_min) / (ref_max - ref_min)",
+    ("score_x10", "aca_common/envs.py", "return 100.0 * (ret - ref_min) / (ref_max - ref_min)",
      "return 1000.0 * (ret - ref_min) / (ref_max - ref_min)", "normalised score x 10"),
-    ("no_episode_split", "aca_common.py", "brk[:-1] |= np.any(self.next_observations[:-1] != self.observations[1:], axis=1)",
+    ("no_episode_split", "aca_common/datasets.py", "brk[:-1] |= np.any(self.next_observations[:-1] != self.observations[1:], axis=1)",
      "pass", "episodes not split where next_observations differs from the next row"),
-    ("tanh_correction_sign", "aca_common.py", "return gauss - (2.0 * (LOG_2 - u - F.softplus(-2.0 * u))).sum(-1)",
-     "return gauss + (2.0 * (LOG_2 - u - F.softplus(-2.0 * u))).sum(-1)", "flipped sign: the tanh correction"),
+    ("tanh_correction_sign", "aca_online.py", "return gauss - (2.0 * (LOG_2 - u - F.softplus(-2.0 * u))).sum(-1)",
+     "return gauss + (2.0 * (LOG_2 - u - F.softplus(-2.0 * u))).sum(-1)",
+     "flipped sign: the tanh correction (in one script's copy of the policy)"),
 ]
 
-DEFAULT_TESTS = ["tests/test_update_rules.py", "tests/test_facts.py"]  # --tests tests: the whole suite
+DEFAULT_TESTS = ["tests/test_update_rules.py", "tests/test_interfaces.py", "tests/test_facts.py"]  # --tests tests: all
 
 
 def copy_repo(dst: Path) -> None:

@@ -1,22 +1,28 @@
 #!/usr/bin/env bash
-# The full-protocol hopper study, exactly as run: built-in hopper-medium and hopper-expert
-# (1M transitions each), the default fp32 path, --threads 1, one job per core.
-# Run from the repository root; R is where the run directories go (outside the checkout).
+# The full-protocol hopper study: built-in hopper-medium and hopper-expert (1M transitions each),
+# the default fp32 path, --threads 1, one job per core. Run from the repository root; R is where
+# the run directories go (outside the checkout, so that edits never change a running job).
 set -euo pipefail
 R=${R:-runs/hopper-protocol}
 LEVEL=${LEVEL:-medium}   # medium | expert
 SEED=${SEED:-1}
 OFF=$R/hopper-${LEVEL}__sac_ml__${SEED}
 
-# 1. offline SAC+ML, 500k updates, an evaluation (10 episodes) every 5000 (run at commit dbf290c)
+# 1. offline SAC+ML, 500k updates, an evaluation (10 episodes) every 5000, a checkpoint every 25k.
+#    Seed 1 of both levels ran at commit dbf290c and stopped at the end of its session after its
+#    450k checkpoint; the committed runs/<dir>/offline.pt is that checkpoint. To continue it:
+#      mkdir -p $R && cp -r results/hopper-protocol/runs/hopper-${LEVEL}__sac_ml__1 $R/
+#    and add --resume below (the same update, bitwise: the optimiser and Polyak code changed form since,
+#    not arithmetic).
 python sac_ml.py --env hopper --level $LEVEL --seed $SEED --total-steps 500000 --eval-every 5000 \
     --eval-episodes 10 --ckpt-every 25000 --run-dir $OFF --threads 1
 # 2. alignment, then the two online phases from the same checkpoints, 100k steps, an evaluation
-#    every 1000 (fresh Adam states in both; run at commit 3f18a51)
+#    every 1000, both with fresh Adam states (the rule for every transfer)
 python align.py --ckpt $OFF/offline.pt --seed $SEED --threads 1
 python aca_online.py --ckpt $OFF/aligned.pt --seed $SEED --run-dir $R/hopper-${LEVEL}__aca_online__${SEED} --threads 1
 python baselines/sac.py --ckpt $OFF/offline.pt --seed $SEED --run-dir $R/hopper-${LEVEL}__sac_from_sac_ml__${SEED} --threads 1
-
-# 3. the committed copy (no replay buffers: online.pt stays out) and the report
-#    mkdir -p results/hopper-protocol/runs && rsync -a --exclude online.pt --exclude 'events.out.*' $R/ results/hopper-protocol/runs/
+# 3. the committed copy (no replay buffers, no tensorboard events) and the report
+#    for d in $R/*; do mkdir -p results/hopper-protocol/runs/$(basename $d); \
+#      cp $d/{evals.csv,diagnostics.csv,summary.json,offline.pt,aligned.pt,align_report.json,align_figure1.png} \
+#         results/hopper-protocol/runs/$(basename $d)/ 2>/dev/null || true; done
 #    python report.py results/hopper-protocol/runs --out results/hopper-protocol/report

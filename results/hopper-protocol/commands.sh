@@ -10,7 +10,7 @@ OFF=$R/hopper-${LEVEL}__sac_ml__${SEED}
 
 # 1. offline SAC+ML, 500k updates, an evaluation (10 episodes) every 5000, a checkpoint every 25k.
 #    Seed 1 of both levels ran at commit dbf290c and stopped at the end of its session after its
-#    450k checkpoint; the committed runs/<dir>/offline.pt is that checkpoint. To continue it:
+#    400k checkpoint; the committed runs/<dir>/offline.pt is that checkpoint. To continue it:
 #      mkdir -p $R && cp -r results/hopper-protocol/runs/hopper-${LEVEL}__sac_ml__1 $R/
 #    and add --resume below (the same update, bitwise: the optimiser and Polyak code changed form since,
 #    not arithmetic).

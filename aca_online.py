@@ -28,7 +28,6 @@ from __future__ import annotations
 
 import copy
 import math
-import time
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Literal, Optional
@@ -337,28 +336,18 @@ def main():
     env_id = meta.get("env_id", info.env_id) if args.env is None else info.env_id
 
     beta, (k0, K, k_min), top_n = LEVEL_SETTINGS[level]
-    if args.no_offline_data:
-        top_n = 0
-        if level in ("medium-replay", "medium-expert", "expert"):
-            beta *= 1.5
-    beta = args.beta if args.beta is not None else beta
-    k0 = args.k0 if args.k0 is not None else k0
-    K = args.k_decay_k if args.k_decay_k is not None else K
-    k_min = args.k_min if args.k_min is not None else k_min
-    if args.top_n is not None:
-        if args.no_offline_data and args.top_n > 0:
+    if args.no_offline_data:  # App. F: no prefill, and beta x 1.5 on the three levels with good data
+        top_n, beta = 0, beta * 1.5 if level in ("medium-replay", "medium-expert", "expert") else beta
+        if args.top_n:
             raise C.UserError("--top-n > 0 contradicts --no-offline-data; drop one of them")
-        top_n = args.top_n
+    beta, k0, K, k_min, top_n = (level_value if flag is None else flag for flag, level_value in zip(
+        (args.beta, args.k0, args.k_decay_k, args.k_min, args.top_n), (beta, k0, K, k_min, top_n)))
 
     env = C.make_env(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     C.check_ckpt_dims(blob, args.ckpt, obs_dim, act_dim, env_id)
     C.check_ckpt_env(blob, args.ckpt, env_id)
-    ds = None
-    if top_n > 0:
-        dataset = args.dataset or (meta.get("dataset") if args.env is None else None)
-        ds = C.resolve_dataset(env_name, level if dataset is None or args.dataset else None, dataset)
-        C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
+    ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset) if top_n > 0 else None
     script = "aca_online" if args.ablation == "none" else f"aca_{args.ablation.replace('-', '_')}"
     run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
     run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track,
@@ -406,16 +395,11 @@ def main():
                  k=k, step=step, updates=n_updates, offline_evals=offline_evals)
 
     def do_eval(step):
-        rets, _ = C.evaluate(actor, env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
-        run.capture(actor, env_id, "online", step, args.total_steps, device)
-        row = run.log_eval("online", step, rets, C.normalized_score(rets.mean(), info.ref_min, info.ref_max), own_refs)
+        run.evaluate(actor, env_id, "online", step, (info.ref_min, info.ref_max), own_refs, args.total_steps, device)
         run.log("charts/k", k, step)
-        return row
 
-    if "diag_states" in blob:  # a fixed sample of dataset states, stored by align.py
-        diag_states = blob["diag_states"].to(device)
-    else:
-        diag_states = C.diagnostic_states(ds, device) if ds is not None else None
+    diag_states = blob["diag_states"].to(device) if "diag_states" in blob else (  # dataset states, fixed by align.py
+        C.diagnostic_states(ds, device) if ds is not None else None)
     diag_gen = torch.Generator(device=device)
     batch, out = None, None
     if step0 == 0:
@@ -424,17 +408,14 @@ def main():
     ep_ret, ep_len = 0.0, 0
     timer = C.Timer()
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, rf))
-    t0 = time.time()
-    bar = C.progress(args.total_steps, step0, desc=script)
-    for step in range(step0, args.total_steps):
+    for step in run.steps(step0, args.total_steps, save, args.ckpt_every):
         action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None],
                            deterministic=False)[0].cpu().numpy()
         next_obs, reward, term, trunc, _ = env.step(action)
         rb.add(obs, action, reward, next_obs, term)  # a time-limit truncation is not terminal
         ep_ret, ep_len, obs = ep_ret + reward, ep_len + 1, next_obs
         if term or trunc:
-            run.log("charts/episodic_return", ep_ret, step)
-            run.log("charts/episodic_length", ep_len, step)
+            run.log_many({"charts/episodic_return": ep_ret, "charts/episodic_length": ep_len}, step)
             obs, _ = env.reset()
             ep_ret, ep_len = 0.0, 0
 
@@ -446,45 +427,31 @@ def main():
                 n_updates += 1
             guard.update(n_updates, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"], alpha_loss=out["alpha_loss"])
             if n_updates % 1000 == 0 or n_updates <= 10:
-                logs = {"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
-                        "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
-                        "losses/alpha_loss": out["alpha_loss"].item(),
-                        "losses/actor_grad_norm": out["grad_norm"].item(), "losses/C_beta": out["c_beta"].mean().item(),
-                        "charts/k": k, "charts/SPS": run.sps(step + 1)}
-                for name, v in logs.items():
-                    run.log(name, v, step + 1)
+                run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
+                              "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
+                              "losses/alpha_loss": out["alpha_loss"].item(),
+                              "losses/actor_grad_norm": out["grad_norm"].item(),
+                              "losses/C_beta": out["c_beta"].mean().item(), "charts/k": k,
+                              "charts/SPS": run.sps(step + 1)}, step + 1)
         done = step + 1
-        if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
+        if C.due(done, args.eval_every, args.total_steps):
             if out is not None:
                 diag_gen.manual_seed(args.seed * 1_000_003 + done)
                 run.log_diagnostics("online", done, diagnostics(net, batch, out, k, beta, args, diag_states, diag_gen))
-            row = do_eval(done)
-            bar.set_postfix(score=f"{row['normalized_score']:.1f}", k=f"{k:.2f}")
-        if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
-            save(done)
-        if run.stop_signal:  # SIGINT / SIGTERM: checkpoint here, then exit
-            run.interrupted(done, save)
-        bar.update(1)
-    bar.close()
+            do_eval(done)
     guard.check(n_updates)
     save(args.total_steps)
-    final = run.evals[-1]
     method = {"none": "ACA", "bc-only": "ACA (BC only)", "r-init-by-q": "ACA (R init by Q)"}[args.ablation]
     method = ("CQL->" if meta.get("offline_algo") == "cql" else "SAC->") + method
     variants = [v for v, on in (("consistent Z", (blob.get("report") or {}).get("z_target") == "consistent"),
                                 ("carried Adam", bool(blob.get("optimizers")))) if on]
     method += f" [{', '.join(variants)}]" if variants else ""  # variants of the paper's defaults stay apart
-    run.write_summary(script="aca_online.py", method=method, env=env_name, level=level,
-                      env_id=env_id, dataset=meta.get("dataset"), seed=args.seed, steps=args.total_steps,
-                      final_return=final["return_mean"], final_normalized_score=final["normalized_score"],
-                      offline_normalized_score=offline_score,
-                      delta=None if offline_score is None else final["normalized_score"] - offline_score,
-                      offline_run_dir=meta.get("offline_run_dir"), settings=settings,
-                      updates_per_s=timer.rate(), wall_s=time.time() - t0, checkpoint=str(ckpt_path))
-    run.close()
+    final = run.finish(script="aca_online.py", method=method, env=env_name, level=level, env_id=env_id,
+                       dataset=meta.get("dataset"), seed=args.seed, steps=args.total_steps,
+                       offline_normalized_score=offline_score, offline_run_dir=meta.get("offline_run_dir"),
+                       settings=settings, updates_per_s=timer.rate(), checkpoint=str(ckpt_path))
     print(f"online: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}"
           + ("" if offline_score is None else f" (offline {offline_score:.1f})") + f"; {run.dir}", flush=True)
-
 
 if __name__ == "__main__":
     C.run_main(main)

@@ -220,12 +220,8 @@ def main():
     blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
                              instead="align.py takes an offline.pt from sac_ml.py or baselines/cql.py")
     meta = dict(blob["meta"])
-    env = args.env or meta["env"]
-    level = args.level or meta["level"]
-    dataset = args.dataset or (meta.get("dataset") if args.env is None else None)
-    ds = C.resolve_dataset(env, level if dataset is None or args.dataset else None, dataset)
-    C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
-    C.check_ckpt_env(blob, args.ckpt, ds.env_id)
+    env, level = args.env or meta["env"], args.level or meta["level"]
+    ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
     out_dir = Path(args.run_dir) if args.run_dir else Path(args.ckpt).resolve().parent
     out = out_dir / "aligned.pt"
@@ -369,7 +365,7 @@ def main():
                    diag_states=C.diagnostic_states(ds, "cpu"), report=report)
     if "qf" in blob:  # kept aside for the ablations (R init by Q, BC only) and Figure 1
         payload.update(qf_offline=blob["qf"], qf_offline_target=blob.get("qf_target", blob["qf"]))
-    meta.update(env=env, level=level, dataset=ds.source if dataset is None else dataset, offline_ckpt=str(args.ckpt),
+    meta.update(env=env, level=level, dataset=ds.source, offline_ckpt=str(args.ckpt),
                 offline_algo=blob["algo"], offline_run_dir=str(Path(args.ckpt).resolve().parent))
     C.save_checkpoint(out, "aligned", "align", meta, **payload)
     zfit_path.unlink(missing_ok=True)
@@ -380,56 +376,33 @@ def main():
 
 
 def figure1(path, blob, actor0, rf, ds, ood_ds, beta, device, seed):
-    """Figure 1's layout: per action dim, sweep it over [-1, 1] with the others at the dataset
-    action; offline Q on the left axis, aligned Q = CLIP_beta(log pi0) + min R on the right."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+    """Figure 1's curves: per action dim, sweep it over [-1, 1] with the others at the dataset
+    action, at one dataset state and one out-of-distribution state (top 2% L1 norm): the offline
+    Q (min of the twin) and the aligned Q = CLIP_beta(log pi0) + min R (Eqs. 21, 28 at k = 1)."""
     rng = np.random.default_rng(seed)
     i_in = int(rng.integers(len(ds)))
     norms = np.abs(ood_ds.observations).sum(1)
-    hi = np.flatnonzero(norms >= np.quantile(norms, 0.98))
-    i_ood = int(rng.choice(hi))
-    rows = [("in-distribution", ds.observations[i_in], ds.actions[i_in]),
-            ("out-of-distribution (top 2% L1 norm)", ood_ds.observations[i_ood], ood_ds.actions[i_ood])]
-    act_dim = ds.act_dim
+    i_ood = int(rng.choice(np.flatnonzero(norms >= np.quantile(norms, 0.98))))
     qf_off = None
     if "qf" in blob:
-        qf_off = Twin(ds.obs_dim + act_dim).to(device)
+        qf_off = Twin(ds.obs_dim + ds.act_dim).to(device)
         qf_off.load_state_dict(blob["qf"])
     sweep = torch.linspace(-0.99, 0.99, 101, device=device)  # [-1, 1] less the tanh poles
-    fig, axes = plt.subplots(2, act_dim, figsize=(3.0 * act_dim, 5.2), squeeze=False)
-    for r, (name, s_np, a_np) in enumerate(rows):
+    rows = []
+    for name, s_np, a_np in (("in-distribution", ds.observations[i_in], ds.actions[i_in]),
+                             ("out-of-distribution", ood_ds.observations[i_ood], ood_ds.actions[i_ood])):
         s = torch.as_tensor(s_np, device=device).expand(len(sweep), -1)
-        for j in range(act_dim):
+        curves = []
+        for j in range(ds.act_dim):
             a = torch.as_tensor(a_np, device=device).repeat(len(sweep), 1)
             a[:, j] = sweep
             with torch.no_grad():
                 pi0 = actor0.dist(s)
                 q_al = clip_beta(pi0.log_prob(a), c_beta(pi0, beta)) + rf(torch.cat([s, a], -1)).min(0).values
-                q_of = qf_off(torch.cat([s, a], -1)).min(0).values if qf_off is not None else None
-            ax = axes[r, j]
-            x = sweep.cpu().numpy()
-            if q_of is not None:
-                ax.plot(x, q_of.cpu().numpy(), color="tab:blue", label="offline Q")
-            ax.set_yticks([])
-            ax2 = ax.twinx()
-            ax2.plot(x, q_al.cpu().numpy(), color="tab:red", label="aligned Q")
-            ax2.set_yticks([])
-            ax.axvline(float(a_np[j]), color="k", ls="--", lw=0.8)
-            ax.set_title(f"a[{j}] ({name.split(' ')[0]})", fontsize=8)
-            if r == 1:
-                ax.set_xlabel("action value")
-    h1 = [plt.Line2D([], [], color="tab:blue"), plt.Line2D([], [], color="tab:red"),
-          plt.Line2D([], [], color="k", ls="--")]
-    fig.legend(h1, ["offline Q (left axis)", "aligned Q (right axis)", "dataset action"], loc="lower center", ncol=3)
-    fig.suptitle("Offline Q vs aligned Q; top: in-distribution state, bottom: out-of-distribution state")
-    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
+                q_of = qf_off(torch.cat([s, a], -1)).min(0).values.cpu().numpy() if qf_off is not None else None
+            curves.append((q_of, q_al.cpu().numpy(), float(a_np[j])))
+        rows.append((name, curves))
+    C.plot_q_vs_action(path, sweep.cpu().numpy(), rows)
 
 if __name__ == "__main__":
     C.run_main(main)

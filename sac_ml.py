@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import copy
 import math
-import time
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Literal, Optional
@@ -346,51 +345,34 @@ def main():
                  total_steps=args.total_steps)
 
     def do_eval(step):
-        rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
-        run.capture(actor, ds.env_id, "offline", step, args.total_steps, device)
-        return run.log_eval("offline", step, rets, ds.score(rets.mean()), (ds.own_ref_min, ds.own_ref_max))
+        return run.evaluate(actor, ds.env_id, "offline", step, (ds.ref_min, ds.ref_max),
+                            (ds.own_ref_min, ds.own_ref_max), args.total_steps, device)
 
     if start == 0 and args.eval_every:
         do_eval(0)
     timer = C.Timer()
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf, zf))
-    t0 = time.time()
-    bar = C.progress(args.total_steps, start, desc="sac_ml")
-    logs = {}
-    for it in range(start, args.total_steps):
+    for it in run.steps(start, args.total_steps, save, args.ckpt_every):
         with timer:
             out = update(net, opts, rb.sample(args.batch_size), args, target_entropy)
         done = it + 1
         guard.update(done, qf_loss=out["qf_loss"], z_loss=out["z_loss"], actor_loss=out["actor_loss"],
                      alpha_loss=out["alpha_loss"])
         if done % 1000 == 0 or done == args.total_steps:
-            logs = {"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
-                    "losses/z_loss": out["z_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
-                    "losses/ml_logp": out["ml"].item(), "losses/alpha": out["alpha"].item(),
-                    "losses/alpha_loss": out["alpha_loss"].item()}
-            for k, v in logs.items():
-                run.log(k, v, done)
-            run.log("charts/SPS", run.sps(done), done)
-        if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
+            run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
+                          "losses/z_loss": out["z_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
+                          "losses/ml_logp": out["ml"].item(), "losses/alpha": out["alpha"].item(),
+                          "losses/alpha_loss": out["alpha_loss"].item(), "charts/SPS": run.sps(done)}, done)
+        if C.due(done, args.eval_every, args.total_steps):
             run.log_diagnostics("offline", done, diagnostics(out))
-            row = do_eval(done)
-            bar.set_postfix(score=f"{row['normalized_score']:.1f}")
-        if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
-            save(done)
-        if run.stop_signal:  # SIGINT / SIGTERM: checkpoint here, then exit
-            run.interrupted(done, save)
-        bar.update(1)
-    bar.close()
+            do_eval(done)
     guard.check(args.total_steps)
     save(args.total_steps)
-    final = run.evals[-1]
-    run.write_summary(script="sac_ml.py", method="SAC+ML", env=meta["env"], level=meta["level"], env_id=ds.env_id, dataset=ds.source, seed=args.seed, steps=args.total_steps,
-                      final_return=final["return_mean"], final_normalized_score=final["normalized_score"],
-                      updates_per_s=timer.rate(), wall_s=time.time() - t0, checkpoint=str(ckpt_path))
-    run.close()
+    final = run.finish(script="sac_ml.py", method="SAC+ML", env=meta["env"], level=meta["level"], env_id=ds.env_id,
+                       dataset=ds.source, seed=args.seed, steps=args.total_steps, updates_per_s=timer.rate(),
+                       checkpoint=str(ckpt_path))
     print(f"offline: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
           f"next: python align.py --ckpt {ckpt_path}", flush=True)
-
 
 if __name__ == "__main__":
     C.run_main(main)

@@ -7,7 +7,8 @@ checkpoint format.
   checkpoints  the versioned `.pt` format, validated on load; optimiser states by role
   datasets     D4RL / Minari / built-in data as one validated `Dataset`
   replay       the replay buffer
-  runs         run directories, the non-finite guard, progress, the update timer
+  runs         run directories, the training loop's steps, the non-finite guard, progress, the timer
+  plots        align.py's Q-vs-action figure
 
 Scripts use it as `import aca_common as C` and call `C.<name>`.
 """
@@ -24,3 +25,4 @@ from .checkpoints import *  # noqa: E402,F401,F403
 from .datasets import *  # noqa: E402,F401,F403
 from .replay import *  # noqa: E402,F401,F403
 from .runs import *  # noqa: E402,F401,F403
+from .plots import *  # noqa: E402,F401,F403

@@ -27,7 +27,7 @@ AT_LEAST_1 = {"batch_size", "buffer_size", "eval_episodes", "threads", "total_st
               "n_prior", "offline_cap", "online_cap", "z_steps", "check_every", "first_evals", "slurm_time", "measure_episodes",
               "slurm_cpus"}
 AT_LEAST_0 = {"eval_every", "ckpt_every", "refine_steps", "random_steps", "top_n", "slurm_gpus", "omega", "k0",
-              "k_min", "conservative_weight", "alpha_threshold"}
+              "k_min", "conservative_weight", "alpha_threshold", "loop_steps"}
 POSITIVE = {"init_alpha", "init_temperature", "k_decay_k", "beta", "actor_grad_clip", "temperature", "lam"}
 UNIT = {"gamma": (0.0, 1.0), "rho": (0.0, 1.0)}  # closed intervals
 
@@ -70,25 +70,31 @@ def cli(args_cls, description: Optional[str] = None):
     return args
 
 
+def one_line(message: object) -> str:
+    """A message on one line: a library's multi-line exception text folded at its whitespace."""
+    return " ".join(str(message).split())
+
+
 def run_main(main: Callable[[], None]) -> None:
-    """Call `main()`; a `UserError` becomes `error: ...` on stderr and exit status 2."""
+    """Call `main()`; a `UserError` becomes `error: ...` (one line) on stderr and exit status 2."""
     try:
         main()
     except UserError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {one_line(e)}", file=sys.stderr)
         sys.exit(2)
     except AlreadyDone as e:
         print(str(e), flush=True)
         sys.exit(0)
     except NonFiniteError as e:
-        print(f"error: {e}", file=sys.stderr)
+        print(f"error: {one_line(e)}", file=sys.stderr)
         sys.exit(3)
     except KeyboardInterrupt:
         print("error: interrupted before a checkpoint could be written; --resume starts again from the last one",
               file=sys.stderr)
         sys.exit(130)
     except OSError as e:  # a read-only directory, a path under a file, a full disk: say which, no traceback
-        print(f"error: {e.strerror or e}: {e.filename or ''}; check the path and its permissions", file=sys.stderr)
+        print(f"error: {one_line(e.strerror or e)}: {e.filename or ''}; check the path and its permissions",
+              file=sys.stderr)
         sys.exit(2)
 
 

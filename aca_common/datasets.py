@@ -15,9 +15,11 @@ from pathlib import Path
 from typing import Optional
 
 import numpy as np
+import torch
 
+from .checkpoints import check_ckpt_dims, check_ckpt_env
 from .cli import UserError
-from .envs import ENVS, LEVELS, EnvInfo, check_env_level, normalized_score
+from .envs import ENVS, LEVELS, EnvInfo, check_env_level, evaluate, normalized_score
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 AGENTS_DIR = Path(os.environ.get("ACA_AGENTS_DIR", REPO_ROOT / "agents"))  # committed behaviour agents
@@ -286,7 +288,7 @@ def resolve_dataset(env: str = "hopper", level: Optional[str] = None, dataset: O
                     download: bool = False, quiet: bool = False) -> Dataset:
     """The dataset a script trains on, from --env/--level or an explicit --dataset:
 
-    * a path to a D4RL-format .hdf5 file, or `d4rl:<env>-<level>-v2` (looked up in
+    * a path to a D4RL-format .hdf5 file (or `file:<path>`), or `d4rl:<env>-<level>-v2` (looked up in
       $D4RL_DATASET_DIR or ~/.d4rl/datasets under D4RL's file names);
     * `minari:<id>` (from $MINARI_DATASETS_PATH or ~/.minari/datasets; --download fetches);
     * `builtin:<env>-<level>` (built from the committed behaviour agents on first use, cached in
@@ -295,6 +297,8 @@ def resolve_dataset(env: str = "hopper", level: Optional[str] = None, dataset: O
     The level is the data's own (metadata, D4RL file name, Minari id); `level` must agree with it,
     and is what the dataset's `level` says where the data cannot tell ("" where neither does).
     """
+    if dataset is not None and dataset.startswith("file:"):  # "file:<path>", a Dataset's `source` for a file
+        dataset = dataset[5:]
     if dataset is None:
         level = level or "medium"
         check_env_level(env, level)
@@ -326,6 +330,18 @@ def resolve_dataset(env: str = "hopper", level: Optional[str] = None, dataset: O
     return ds
 
 
+def checkpoint_dataset(blob: dict, ckpt, env: Optional[str] = None, level: Optional[str] = None,
+                       dataset: Optional[str] = None) -> Dataset:
+    """The dataset a checkpoint's phase trained on (its meta), unless --env / --level / --dataset
+    name another, checked against the checkpoint's dims and env."""
+    meta = blob["meta"]
+    named = dataset or (meta.get("dataset") if env is None else None)
+    ds = resolve_dataset(env or meta["env"], (level or meta["level"]) if named is None or dataset else None, named)
+    check_ckpt_dims(blob, ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
+    check_ckpt_env(blob, ckpt, ds.env_id)
+    return ds
+
+
 # ---- built-in datasets: D4RL's procedure with the project's own behaviour agents -------------
 def load_manifest(snapshots_dir) -> dict:
     """A snapshot dir's manifest.json, with the level pins of levels.json beside it (if any):
@@ -335,6 +351,35 @@ def load_manifest(snapshots_dir) -> dict:
     if (d / "levels.json").is_file():
         man["pinned"] = json.loads((d / "levels.json").read_text())
     return man
+
+
+class PolicySnapshots:
+    """A behaviour agent's snapshot dir (baselines/sac.py --snapshot-dir), which make_dataset.py
+    reads: policy_<step>.pt files (actor_config, actor) and manifest.json, the env, the trainer,
+    a uniform-random policy's return and each snapshot's evaluated return. A dir that already
+    holds a manifest is continued only with `resume`."""
+
+    def __init__(self, directory, resume: bool, env: str, env_id: str, seed: int, episodes: int):
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        mf = self.dir / "manifest.json"
+        if mf.is_file() and not resume:
+            raise UserError(f"snapshot dir {self.dir} already holds a manifest; use another --snapshot-dir or --resume")
+        self.manifest = json.loads(mf.read_text()) if mf.is_file() else dict(
+            env=env, env_id=env_id, seed=seed, trainer="baselines/sac.py", snapshots=[],
+            random_return=float(evaluate(None, env_id, episodes, 10_000, random_actions=True)[0].mean()))
+
+    def add(self, step: int, actor, row: dict) -> None:
+        """Snapshot `actor` at `step` with its evaluation `row` (return_mean, return_std)."""
+        name = f"policy_{step:07d}.pt"
+        torch.save(dict(actor_config=actor.config, actor={k: v.cpu() for k, v in actor.state_dict().items()}),
+                   self.dir / name)
+        snaps = [s for s in self.manifest["snapshots"] if s["step"] != step]
+        self.manifest["snapshots"] = snaps + [dict(file=name, step=step, eval_return=float(row["return_mean"]),
+                                                   eval_return_std=float(row["return_std"]))]
+        tmp = self.dir / ".manifest.json.tmp"
+        tmp.write_text(json.dumps(self.manifest, indent=1))
+        tmp.replace(self.dir / "manifest.json")
 
 
 def agent_manifest(env: str) -> dict:

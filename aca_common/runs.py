@@ -20,7 +20,7 @@ import torch
 
 from .checkpoints import check_ckpt_dims, load_checkpoint, save_checkpoint
 from .cli import AlreadyDone, NonFiniteError, UserError
-from .envs import normalized_score, record_video
+from .envs import evaluate, normalized_score, record_video
 
 EVAL_FIELDS = ("phase", "step", "return_mean", "return_std", "normalized_score")
 RUN_MARKERS = ("summary.json", "evals.csv", "offline.pt", "aligned.pt", "online.pt")
@@ -48,6 +48,7 @@ class Run:
         self.dir = Path(run_dir)
         self.script, self.ckpts, self.total_steps = script, tuple(ckpts), total_steps
         self.stop_signal, self._sps0 = None, (0, time.time())
+        self.bar, self.t_loop = None, time.time()
         if resume and overwrite:
             raise UserError("--resume and --overwrite contradict each other (continue the run, or replace it); drop one")
         if resume and not self.dir.is_dir():
@@ -126,6 +127,26 @@ class Run:
         if self.stop_signal is not None:  # a second signal: stop at once
             raise KeyboardInterrupt
         self.stop_signal = signum
+
+    def steps(self, start: int, total: int, save: Callable[[int], None], ckpt_every: int, desc: Optional[str] = None):
+        """The steps start .. total - 1 of a training loop, yielded one at a time. After the loop's
+        body has run for a step: a resumable checkpoint `save(done)` every `ckpt_every` steps (0 =
+        none; never after the last step, which the script saves itself), on SIGINT / SIGTERM a
+        checkpoint and exit, and the progress bar (which shows the last evaluation's score)."""
+        self.t_loop = time.time()
+        self.bar = progress(total, start, desc=desc or self.script)
+        try:
+            for step in range(start, total):
+                yield step
+                done = step + 1
+                if ckpt_every and done % ckpt_every == 0 and done != total:
+                    save(done)
+                if self.stop_signal:
+                    self.interrupted(done, save)
+                self.bar.update(1)
+        finally:
+            self.bar.close()
+            self.bar = None
 
     def interrupted(self, step: int, save: Callable[[int], None]) -> None:
         """Called by a training loop when `stop_signal` is set (SIGINT, or SIGTERM as SLURM sends
@@ -231,6 +252,20 @@ class Run:
     def log(self, name: str, value: float, step: int) -> None:
         self.writer.add_scalar(name, value, step)
 
+    def log_many(self, values: dict, step: int) -> None:
+        """Log each name -> value (CleanRL's `losses/...`, `charts/...`) at `step`."""
+        for name, v in values.items():
+            self.writer.add_scalar(name, v, step)
+
+    def evaluate(self, actor, env_id: str, phase: str, step: int, refs, own_refs=None, last_step=None,
+                 device="cpu") -> dict:
+        """One evaluation: --eval-episodes deterministic episodes of `actor` (the same seeds at every
+        evaluation of the run, from --seed), normalised by `refs` = (ref_min, ref_max), written by
+        `log_eval`; with --capture-video one episode filmed at step 0 and at `last_step`."""
+        rets, _ = evaluate(actor, env_id, self.args["eval_episodes"], seed=self.args["seed"] * 1000 + 7, device=device)
+        self.capture(actor, env_id, phase, step, last_step, device)
+        return self.log_eval(phase, step, rets, normalized_score(rets.mean(), *refs), own_refs)
+
     def log_eval(self, phase: str, step: int, returns: np.ndarray, score: float, own_refs=None) -> dict:
         """Append an evaluation to evals.csv and tensorboard; `own_refs` = (min, max) of the
         dataset's own reference returns, logged as eval/own_normalized_score."""
@@ -242,6 +277,8 @@ class Run:
         self._write_evals()
         self.log("eval/return_mean", row["return_mean"], step)
         self.log("eval/normalized_score", row["normalized_score"], step)
+        if self.bar is not None:
+            self.bar.set_postfix(score=f"{row['normalized_score']:.1f}")
         return row
 
     def capture(self, actor, env_id: str, phase: str, step: int, last_step: int, device="cpu") -> None:
@@ -261,6 +298,21 @@ class Run:
         tmp = self.dir / ".summary.json.tmp"
         tmp.write_text(json.dumps(summary, indent=2, default=float))
         os.replace(tmp, self.dir / "summary.json")
+
+    def finish(self, **summary) -> dict:
+        """The end of a run: summary.json with the fields given, the last evaluation's return and
+        normalised score, the change from `offline_normalized_score` where one is given (`delta`),
+        the wall time of the training loop and every flag; then the directory is released.
+        Returns the last evaluation."""
+        final = self.evals[-1]
+        summary.update(final_return=final["return_mean"], final_normalized_score=final["normalized_score"])
+        if "offline_normalized_score" in summary:
+            off = summary["offline_normalized_score"]
+            summary["delta"] = None if off is None else final["normalized_score"] - off
+        summary.setdefault("wall_s", time.time() - self.t_loop)
+        self.write_summary(**summary)
+        self.close()
+        return final
 
     def close(self) -> None:
         self.writer.close()
@@ -338,6 +390,12 @@ class LineProgress:
 
     def close(self) -> None:
         pass
+
+
+def due(done: int, every: int, total: int) -> bool:
+    """Whether a periodic event (an evaluation) falls after step `done`: every `every` steps
+    (0 = never) and after the last step, `total`."""
+    return bool(every and done % every == 0) or done == total
 
 
 class Timer:

@@ -216,40 +216,33 @@ def main():
         run.evals = [e for e in run.evals if e["phase"] == "offline"]
 
     def do_eval(phase, step):
-        rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
-        run.capture(actor, ds.env_id, phase, step, args.offline_steps if phase == "offline" else args.total_steps, device)
-        return run.log_eval(phase, step, rets, ds.score(rets.mean()), (ds.own_ref_min, ds.own_ref_max))
+        run.evaluate(actor, ds.env_id, phase, step, (ds.ref_min, ds.ref_max), (ds.own_ref_min, ds.own_ref_max),
+                     args.offline_steps if phase == "offline" else args.total_steps, device)
 
-    def check(logs, step):
-        for name, v in logs.items():
-            run.log(name, v, step)
+    def save_offline(step):
+        save(step, "offline")
 
-    t0 = time.time()
-    timer = C.Timer()
+    def save_online(step):
+        save(step, "online")
+
+    t0, timer = time.time(), C.Timer()
     guard = C.FiniteGuard(args.check_every, off_path, (actor, qf))
     # ---- offline ---------------------------------------------------------------------------
     if off_start < args.offline_steps:
         if off_start == 0 and args.eval_every:
             do_eval("offline", 0)
-        bar = C.progress(args.offline_steps, off_start, desc="awac offline")
-        for it in range(off_start, args.offline_steps):
+        for it in run.steps(off_start, args.offline_steps, save_offline, args.ckpt_every, desc="awac offline"):
             with timer:
                 out = update(net, opts, rb.sample(args.batch_size), args)
-            q_loss, actor_loss, q = out["qf_loss"], out["actor_loss"], out["q"]
             done = it + 1
-            guard.update(done, qf_loss=q_loss, actor_loss=actor_loss)
+            guard.update(done, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"])
             if done % 1000 == 0:
-                check({"losses/qf_loss": q_loss.item() / 2, "losses/actor_loss": actor_loss.item(),
-                       "losses/qf_values": q.mean().item(), "charts/SPS": run.sps(done)}, done)
-            if (args.eval_every and done % args.eval_every == 0) or done == args.offline_steps:
-                bar.set_postfix(score=f"{do_eval('offline', done)['normalized_score']:.1f}")
-            if args.ckpt_every and done % args.ckpt_every == 0 or done == args.offline_steps:
-                save(done, "offline")
-            if run.stop_signal:  # SIGINT / SIGTERM: checkpoint here, then exit
-                run.interrupted(done, lambda st: save(st, "offline"))
-            bar.update(1)
-        bar.close()
-    guard.check(args.offline_steps)
+                run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
+                              "losses/qf_values": out["q"].mean().item(), "charts/SPS": run.sps(done)}, done)
+            if C.due(done, args.eval_every, args.offline_steps):
+                do_eval("offline", done)
+        guard.check(args.offline_steps)
+        save_offline(args.offline_steps)
     guard.ckpt_path = on_path
     offline_score = [e for e in run.evals if e["phase"] == "offline"][-1]["normalized_score"]
     # ---- online ----------------------------------------------------------------------------
@@ -258,8 +251,7 @@ def main():
     obs, _ = env.reset(seed=args.seed + on_start)
     ep_ret = 0.0
     timer_on = C.Timer()
-    bar = C.progress(args.total_steps, on_start, desc="awac online")
-    for step in range(on_start, args.total_steps):
+    for step in run.steps(on_start, args.total_steps, save_online, args.ckpt_every, desc="awac online"):
         action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None], False)[0].cpu().numpy()
         next_obs, reward, term, trunc, _ = env.step(action)
         rb.add(obs, action, reward, next_obs, term)
@@ -270,32 +262,22 @@ def main():
             ep_ret = 0.0
         with timer_on:
             out = update(net, opts, rb.sample(args.batch_size), args)
-        q_loss, actor_loss = out["qf_loss"], out["actor_loss"]
         done = step + 1
-        guard.update(args.offline_steps + done, qf_loss=q_loss, actor_loss=actor_loss)
+        guard.update(args.offline_steps + done, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"])
         if done % 1000 == 0:
-            check({"losses/qf_loss": q_loss.item() / 2, "losses/actor_loss": actor_loss.item(),
-                   "charts/SPS": run.sps(args.offline_steps + done)}, args.offline_steps + done)
-        if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
-            bar.set_postfix(score=f"{do_eval('online', done)['normalized_score']:.1f}")
-        if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
-            save(done, "online")
-        if run.stop_signal:  # SIGINT / SIGTERM: checkpoint here, then exit
-            run.interrupted(done, lambda st: save(st, "online"))
-        bar.update(1)
-    bar.close()
+            run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
+                          "charts/SPS": run.sps(args.offline_steps + done)}, args.offline_steps + done)
+        if C.due(done, args.eval_every, args.total_steps):
+            do_eval("online", done)
     guard.check(args.offline_steps + args.total_steps)
-    save(args.total_steps, "online")
-    final = run.evals[-1]
-    run.write_summary(script="baselines/awac.py", method="AWAC", env=meta["env"], level=meta["level"], env_id=ds.env_id, dataset=ds.source, seed=args.seed,
-                      steps=args.total_steps, offline_steps=args.offline_steps, final_return=final["return_mean"],
-                      final_normalized_score=final["normalized_score"], offline_normalized_score=offline_score,
-                      delta=final["normalized_score"] - offline_score, offline_run_dir=str(run.dir),
-                      updates_per_s=timer_on.rate() if timer_on.count else timer.rate(),
-                      offline_updates_per_s=timer.rate(), wall_s=time.time() - t0, checkpoint=str(on_path))
-    run.close()
+    save_online(args.total_steps)
+    final = run.finish(script="baselines/awac.py", method="AWAC", env=meta["env"], level=meta["level"], env_id=ds.env_id,
+                       dataset=ds.source, seed=args.seed, steps=args.total_steps, offline_steps=args.offline_steps,
+                       offline_normalized_score=offline_score, offline_run_dir=str(run.dir),
+                       updates_per_s=timer_on.rate() if timer_on.count else timer.rate(),
+                       offline_updates_per_s=timer.rate(), wall_s=time.time() - t0,
+                       checkpoint=str(on_path))
     print(f"AWAC: offline {offline_score:.1f} -> online {final['normalized_score']:.1f}; {run.dir}", flush=True)
-
 
 if __name__ == "__main__":
     C.run_main(main)

@@ -26,7 +26,6 @@ from __future__ import annotations
 import copy
 import math
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -335,10 +334,7 @@ def main():
                              instead="CQL->BR needs baselines/cql.py's offline.pt")
     meta = dict(blob["meta"])
     env_name, level = args.env or meta["env"], args.level or meta["level"]
-    dataset = args.dataset or (meta.get("dataset") if args.env is None else None)
-    ds = C.resolve_dataset(env_name, level if dataset is None or args.dataset else None, dataset)
-    C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
-    C.check_ckpt_env(blob, args.ckpt, ds.env_id)
+    ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
     info = C.check_env_level(env_name, level)
     env = C.make_env(ds.env_id)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
@@ -383,11 +379,10 @@ def main():
         on_fifo.add(online["obs"].to(device), online["act"].to(device))
         pb.prio[:rb.size] = st["priorities"].to(device)
         pb.max_prio = st["max_prio"]
-    meta.update(env=env_name, level=level, dataset=ds.source if dataset is None else dataset, seed=args.seed,
+    meta.update(env=env_name, level=level, dataset=ds.source, seed=args.seed,
                 script="baselines/balanced_replay.py", offline_ckpt=str(args.ckpt),
                 offline_run_dir=str(Path(args.ckpt).resolve().parent))
     offline_evals = blob.get("evals", [])
-    offline_score = offline_evals[-1]["normalized_score"] if offline_evals else None
 
     def save(step):
         online = {k: getattr(rb, k)[len(ds):rb.size].clone().cpu() for k in ("obs", "act", "rew", "next_obs", "done")}
@@ -396,10 +391,8 @@ def main():
                  offline_evals=offline_evals)
 
     def do_eval(step):
-        rets, _ = C.evaluate(actor, ds.env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
-        run.capture(actor, ds.env_id, "online", step, args.total_steps, device)
-        return run.log_eval("online", step, rets, C.normalized_score(rets.mean(), info.ref_min, info.ref_max),
-                            (ds.own_ref_min, ds.own_ref_max))
+        run.evaluate(actor, ds.env_id, "online", step, (info.ref_min, info.ref_max), (ds.own_ref_min, ds.own_ref_max),
+                     args.total_steps, device)
 
     if step0 == 0:
         do_eval(0)
@@ -407,9 +400,7 @@ def main():
     ep_ret = 0.0
     timer = C.Timer()
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf, wnet))
-    t0 = time.time()
-    bar = C.progress(args.total_steps, step0, desc=script)
-    for step in range(step0, args.total_steps):
+    for step in run.steps(step0, args.total_steps, save, args.ckpt_every):
         action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None],
                            deterministic=False)[0].cpu().numpy()
         next_obs, reward, term, trunc, _ = env.step(action)
@@ -433,37 +424,22 @@ def main():
         guard.update(n_updates, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"], alpha_loss=out["alpha_loss"],
                      density_loss=out["density_loss"])
         if n_updates % 1000 == 0 or n_updates <= 10:
-            logs = {"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
-                    "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
-                    "losses/density_loss": out["density_loss"].item(), "charts/max_priority": pb.max_prio,
-                    "charts/online_fraction": float((idx >= len(ds)).float().mean()), "charts/SPS": run.sps(step + 1)}
-            for name, v in logs.items():
-                run.log(name, v, step + 1)
-        done = step + 1
-        if (args.eval_every and done % args.eval_every == 0) or done == args.total_steps:
-            row = do_eval(done)
-            bar.set_postfix(score=f"{row['normalized_score']:.1f}")
-        if args.ckpt_every and done % args.ckpt_every == 0 and done != args.total_steps:
-            save(done)
-        if run.stop_signal:  # SIGINT / SIGTERM: checkpoint here, then exit
-            run.interrupted(done, save)
-        bar.update(1)
-    bar.close()
+            run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
+                          "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
+                          "losses/density_loss": out["density_loss"].item(), "charts/max_priority": pb.max_prio,
+                          "charts/online_fraction": float((idx >= len(ds)).float().mean()),
+                          "charts/SPS": run.sps(step + 1)}, step + 1)
+        if C.due(step + 1, args.eval_every, args.total_steps):
+            do_eval(step + 1)
     guard.check(n_updates)
     save(args.total_steps)
-    final = run.evals[-1]
-    run.write_summary(script="baselines/balanced_replay.py", method={"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]] + (" [carried Adam]" if args.carry_optimizers else ""),
-                      env=env_name, level=level, env_id=ds.env_id,
-                      dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
-                      final_return=final["return_mean"], final_normalized_score=final["normalized_score"],
-                      offline_normalized_score=offline_score,
-                      delta=None if offline_score is None else final["normalized_score"] - offline_score,
-                      offline_run_dir=meta["offline_run_dir"], updates_per_s=timer.rate(),
-                      wall_s=time.time() - t0, checkpoint=str(ckpt_path))
-    run.close()
+    method = {"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]] + (" [carried Adam]" if args.carry_optimizers else "")
+    final = run.finish(script="baselines/balanced_replay.py", method=method, env=env_name, level=level,
+                       env_id=ds.env_id, dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
+                       offline_normalized_score=offline_evals[-1]["normalized_score"] if offline_evals else None,
+                       offline_run_dir=meta["offline_run_dir"], updates_per_s=timer.rate(), checkpoint=str(ckpt_path))
     print(f"online BR: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
           f"{run.dir}", flush=True)
-
 
 if __name__ == "__main__":
     C.run_main(main)

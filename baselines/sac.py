@@ -19,9 +19,7 @@ from __future__ import annotations
 
 import copy
 import math
-import json
 import sys
-import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -264,10 +262,7 @@ def main():
         meta = blob["meta"]
         env_name = meta["env"] if args.env == Args.env else args.env
         level = args.level or meta["level"]
-        dataset = args.dataset or meta.get("dataset")
-        ds = C.resolve_dataset(env_name, level if dataset is None or args.dataset else None, dataset)
-        C.check_ckpt_dims(blob, args.ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")
-        C.check_ckpt_env(blob, args.ckpt, ds.env_id)
+        ds = C.checkpoint_dataset(blob, args.ckpt, None if args.env == Args.env else args.env, args.level, args.dataset)
         env_id, ref_min, ref_max = ds.env_id, ds.ref_min, ds.ref_max
         script = "sac_from_" + blob["algo"]
     else:
@@ -310,16 +305,8 @@ def main():
     if ds is not None:
         rb.add_dataset(ds)  # SAC->SAC / CQL->SAC: prefill with ALL dataset transitions
 
-    snap_dir = Path(args.snapshot_dir) if args.snapshot_dir else None
-    manifest = None
-    if snap_dir is not None:
-        snap_dir.mkdir(parents=True, exist_ok=True)
-        mf = snap_dir / "manifest.json"
-        if mf.is_file() and not args.resume:
-            raise C.UserError(f"snapshot dir {snap_dir} already holds a manifest; use another --snapshot-dir or --resume")
-        manifest = json.loads(mf.read_text()) if mf.is_file() else dict(
-            env=env_name, env_id=env_id, seed=args.seed, trainer="baselines/sac.py", snapshots=[],
-            random_return=float(C.evaluate(None, env_id, args.eval_episodes, 10_000, random_actions=True)[0].mean()))
+    snaps = None if args.snapshot_dir is None else C.PolicySnapshots(args.snapshot_dir, args.resume, env_name, env_id,
+                                                                     args.seed, args.eval_episodes)
 
     ckpt_path = run.dir / "online.pt"
     modules = dict(actor=actor, qf=qf, qf_target=qf_target, log_temperature=log_alpha, buffer=rb)
@@ -337,35 +324,19 @@ def main():
                  updates=global_update)
 
     def do_eval(step):
-        rets, _ = C.evaluate(actor, env_id, args.eval_episodes, seed=args.seed * 1000 + 7, device=device)
-        run.capture(actor, env_id, "online", step, args.total_steps, device)
-        score = C.normalized_score(rets.mean(), ref_min, ref_max)
-        run.log_eval("online", step, rets, score, None if ds is None else (ds.own_ref_min, ds.own_ref_max))
-        return rets, score
-
-    def snapshot(step, rets):
-        name = f"policy_{step:07d}.pt"
-        torch.save(dict(actor_config=actor.config, actor={k: v.cpu() for k, v in actor.state_dict().items()}),
-                   snap_dir / name)
-        manifest["snapshots"] = [s for s in manifest["snapshots"] if s["step"] != step]
-        manifest["snapshots"].append(dict(file=name, step=step, eval_return=float(rets.mean()),
-                                          eval_return_std=float(rets.std())))
-        tmp = snap_dir / ".manifest.json.tmp"
-        tmp.write_text(json.dumps(manifest, indent=1))
-        tmp.replace(snap_dir / "manifest.json")
+        return run.evaluate(actor, env_id, "online", step, (ref_min, ref_max),
+                            None if ds is None else (ds.own_ref_min, ds.own_ref_max), args.total_steps, device)
 
     if start_step == 0:
-        rets, score = do_eval(0)
-        if snap_dir is not None:
-            snapshot(0, rets)
+        row = do_eval(0)
+        if snaps is not None:
+            snaps.add(0, actor, row)
 
     obs, _ = env.reset(seed=args.seed + start_step)
-    ep_ret, ep_len, last_score = 0.0, 0, (run.evals[-1]["normalized_score"] if run.evals else float("nan"))
+    ep_ret, ep_len = 0.0, 0
     timer = C.Timer()
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf))
-    t_start = time.time()
-    bar = C.progress(args.total_steps, start_step, desc=script)
-    for step in range(start_step, args.total_steps):
+    for step in run.steps(start_step, args.total_steps, save, args.ckpt_every):
         if step < args.random_steps:
             action = np.random.uniform(-1, 1, act_dim).astype(np.float32)
         else:
@@ -373,12 +344,9 @@ def main():
                                deterministic=False)[0].cpu().numpy()
         next_obs, reward, term, trunc, _ = env.step(action)
         rb.add(obs, action, reward, next_obs, term)  # a time-limit truncation is not terminal
-        ep_ret += reward
-        ep_len += 1
-        obs = next_obs
+        ep_ret, ep_len, obs = ep_ret + reward, ep_len + 1, next_obs
         if term or trunc:
-            run.log("charts/episodic_return", ep_ret, step)
-            run.log("charts/episodic_length", ep_len, step)
+            run.log_many({"charts/episodic_return": ep_ret, "charts/episodic_length": ep_len}, step)
             obs, _ = env.reset()
             ep_ret, ep_len = 0.0, 0
 
@@ -390,46 +358,31 @@ def main():
             guard.update(global_update, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"],
                          alpha_loss=out["alpha_loss"])
             if global_update % 1000 == 0 or global_update <= 10:
-                run.log("losses/qf_loss", out["qf_loss"].item() / 2, step)
-                run.log("losses/qf_values", out["q"].mean().item(), step)
-                run.log("losses/actor_loss", out["actor_loss"].item(), step)
-                run.log("losses/alpha", out["alpha"].item(), step)
-                run.log("losses/alpha_loss", out["alpha_loss"].item(), step)
-                run.log("charts/SPS", run.sps(step + 1), step)
+                run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
+                              "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
+                              "losses/alpha_loss": out["alpha_loss"].item(), "charts/SPS": run.sps(step + 1)}, step)
 
-        done_steps = step + 1
-        evaluated = (args.eval_every and done_steps % args.eval_every == 0) or done_steps == args.total_steps
-        if evaluated:
+        done = step + 1
+        row = None
+        if C.due(done, args.eval_every, args.total_steps):
             if out is not None:
-                diag_gen.manual_seed(args.seed * 1_000_003 + done_steps)
-                run.log_diagnostics("online", done_steps, diagnostics(net, batch, out, diag_states, diag_gen))
-            rets, last_score = do_eval(done_steps)
-            bar.set_postfix(score=f"{last_score:.1f}", ret=f"{rets.mean():.0f}")
-        if snap_dir is not None and (done_steps % args.snapshot_every == 0 or done_steps == args.total_steps):
-            snapshot(done_steps, rets if evaluated else do_eval(done_steps)[0])
-        if args.ckpt_every and done_steps % args.ckpt_every == 0 and done_steps != args.total_steps:
-            save(done_steps)
-        if run.stop_signal:  # SIGINT / SIGTERM: checkpoint here, then exit
-            run.interrupted(done_steps, save)
-        bar.update(1)
-    bar.close()
+                diag_gen.manual_seed(args.seed * 1_000_003 + done)
+                run.log_diagnostics("online", done, diagnostics(net, batch, out, diag_states, diag_gen))
+            row = do_eval(done)
+        if snaps is not None and (done % args.snapshot_every == 0 or done == args.total_steps):
+            snaps.add(done, actor, row or do_eval(done))
     guard.check(global_update)
     save(args.total_steps)
-    final = run.evals[-1]
     offline_evals = blob.get("evals", []) if blob is not None else []
-    offline_score = offline_evals[-1]["normalized_score"] if offline_evals else None
     method = {"sac_scratch": "SAC", "sac_from_sac_ml": "SAC->SAC", "sac_from_cql": "CQL->SAC"}[script]
     method += " [carried Adam]" if blob is not None and args.carry_optimizers else ""
-    run.write_summary(script=f"baselines/sac.py ({script})", method=method, env=env_name, level=level, env_id=env_id, dataset=meta["dataset"],
-                      seed=args.seed, steps=args.total_steps, final_return=final["return_mean"],
-                      final_normalized_score=final["normalized_score"], offline_normalized_score=offline_score,
-                      delta=None if offline_score is None else final["normalized_score"] - offline_score,
-                      offline_run_dir=str(Path(args.ckpt).resolve().parent) if args.ckpt else None,
-                      updates_per_s=timer.rate(), wall_s=time.time() - t_start)
-    run.close()
+    final = run.finish(script=f"baselines/sac.py ({script})", method=method, env=env_name, level=level, env_id=env_id,
+                       dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
+                       offline_normalized_score=offline_evals[-1]["normalized_score"] if offline_evals else None,
+                       offline_run_dir=str(Path(args.ckpt).resolve().parent) if args.ckpt else None,
+                       updates_per_s=timer.rate())
     print(f"final return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
           f"{run.dir}", flush=True)
-
 
 if __name__ == "__main__":
     C.run_main(main)

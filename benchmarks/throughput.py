@@ -55,8 +55,8 @@ class Args:
     """torch CPU threads"""
     device: str = "cpu"
     """torch device"""
-    online_steps: int = 300
-    """environment steps of the timed online loop (0 = skip)"""
+    loop_steps: int = 300
+    """environment steps of the timed online ACA loop (0 = skip it)"""
     eval_cost: bool = True
     """time one 10-episode evaluation"""
     json: bool = False
@@ -426,13 +426,13 @@ def main():
                          plain_ms_per_update=1000 * tp, speedup=tp / tf, gflop_per_update=flops / 1e9,
                          fraction_of_matmul_peak=flops / tf / 1e9 / peak, matmul_ms=1000 * tf * share,
                          speedup_ceiling=tp / tf / share)
-    if args.online_steps:
-        res["online_loop_env_steps_per_s"] = online_loop_rate(args.online_steps)
-        res["online_loop_bf16_env_steps_per_s"] = online_loop_rate(args.online_steps, bf16=True)
+    if args.loop_steps:
+        res["online_loop_env_steps_per_s"] = online_loop_rate(args.loop_steps)
+        res["online_loop_bf16_env_steps_per_s"] = online_loop_rate(args.loop_steps, bf16=True)
     if args.eval_cost:
         res["evaluation_10_episodes_s"], res["evaluation_env_steps"] = eval_cost()
     res["sample_ms"] = sample_cost()
-    if args.online_steps and args.eval_cost and "sac_ml" in res and "sac_ml_bf16" in res:
+    if args.loop_steps and args.eval_cost and "sac_ml" in res and "sac_ml_bf16" in res:
         for key, off, on in (("fp32", "sac_ml", "online_loop_env_steps_per_s"),
                              ("bf16", "sac_ml_bf16", "online_loop_bf16_env_steps_per_s")):
             res[f"protocol_estimate_{key}_s"] = protocol_estimate(res, off, on)

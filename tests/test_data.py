@@ -20,6 +20,15 @@ def test_d4rl_float32_roundtrip(tmp_path):
     assert bounds[0] == (0, 51) and bounds[-1][1] == 600 and len(bounds) == 7
 
 
+def test_a_file_datasets_source_names_the_same_file(tmp_path):
+    """A checkpoint records a file dataset as its `source` (file:<path>); read back, it is that file."""
+    p = write_d4rl(tmp_path / "hopper_medium-v2.hdf5")
+    a = C.resolve_dataset("hopper", None, str(p), quiet=True)
+    b = C.resolve_dataset("hopper", None, a.source, quiet=True)
+    assert a.source == f"file:{p}" and b.source == a.source and b.level == a.level == "medium"
+    assert np.array_equal(a.observations, b.observations) and np.array_equal(a.rewards, b.rewards)
+
+
 def test_d4rl_float64_medium_replay(tmp_path):
     p = write_d4rl(tmp_path / "hopper_medium_replay-v2.hdf5", dtype=np.float64)
     ds = C.read_d4rl_hdf5(p, "hopper", "medium-replay")

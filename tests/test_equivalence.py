@@ -59,7 +59,7 @@ def test_benchmark_runs_and_prints_json():
     import subprocess
 
     p = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "throughput.py"), "--which", "sac_ml", "--updates", "3",
-                        "--warmup", "1", "--repeats", "1", "--online-steps", "5", "--json"],
+                        "--warmup", "1", "--repeats", "1", "--loop-steps", "5", "--json"],
                        capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert p.returncode == 0, p.stderr[-2000:]
     res = json.loads(p.stdout.strip().splitlines()[-1])

@@ -185,6 +185,17 @@ def test_os_errors_and_half_written_inputs_are_one_line(data, offline, tmp_path)
     assert run_script("report.py", rep, "--out", tmp_path / "o").returncode == 0  # its own files: replaced
 
 
+def test_a_multi_line_library_message_is_printed_as_one_line(capsys):
+    def main():  # e.g. imageio's "no backend" text, which lists plugins on several lines
+        raise C.UserError("cannot write x.mp4 (no backend.\n  FFMPEG:  pip install imageio[ffmpeg]\n\n)")
+
+    with pytest.raises(SystemExit) as e:
+        C.run_main(main)
+    assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert err == "error: cannot write x.mp4 (no backend. FFMPEG: pip install imageio[ffmpeg] )\n"
+
+
 def test_fractional_terminals_are_refused(tmp_path):
     p = write_d4rl(tmp_path / "hopper_medium-v2.hdf5")
     with h5py.File(p, "r+") as f:

@@ -1,0 +1,40 @@
+"""Figures: align.py's Q-vs-action plot (the paper's Figure 1 layout)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def plot_q_vs_action(path, x: np.ndarray, rows) -> None:
+    """One row of panels per state, one panel per action dim. `rows`: (state name, [(offline Q or
+    None, aligned Q, the dataset's action value) per dim]), each Q over the action values `x`.
+    The offline Q on the left axis, the aligned Q on the right (their scales differ), the dataset
+    action as a dashed line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n_dims = len(rows[0][1])
+    fig, axes = plt.subplots(len(rows), n_dims, figsize=(3.0 * n_dims, 2.6 * len(rows)), squeeze=False)
+    for r, (name, curves) in enumerate(rows):
+        for j, (q_off, q_al, a_data) in enumerate(curves):
+            ax = axes[r, j]
+            if q_off is not None:
+                ax.plot(x, q_off, color="tab:blue")
+            ax.set_yticks([])
+            ax2 = ax.twinx()
+            ax2.plot(x, q_al, color="tab:red")
+            ax2.set_yticks([])
+            ax.axvline(a_data, color="k", ls="--", lw=0.8)
+            ax.set_title(f"a[{j}] ({name})", fontsize=8)
+            if r == len(rows) - 1:
+                ax.set_xlabel("action value")
+    handles = [plt.Line2D([], [], color="tab:blue"), plt.Line2D([], [], color="tab:red"),
+               plt.Line2D([], [], color="k", ls="--")]
+    fig.legend(handles, ["offline Q (left axis)", "aligned Q (right axis)", "dataset action"], loc="lower center",
+               ncol=3)
+    fig.suptitle("Offline Q vs aligned Q; " + ", ".join(f"row {i + 1}: {n} state" for i, (n, _) in enumerate(rows)))
+    fig.tight_layout(rect=(0, 0.06, 1, 0.95))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

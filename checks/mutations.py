@@ -42,7 +42,7 @@ MUTATIONS = [
      "k schedule slope (A.2.2)"),
     ("k_twice", "aca_online.py", "k = k_schedule(k, k0, K, k_min)", "k = k_schedule(k_schedule(k, k0, K, k_min), k0, K, k_min)",
      "k decayed twice per update"),
-    ("beta_x15", "aca_online.py", "beta *= 1.5", "beta *= 1.0", "App. F's beta x 1.5 without offline data"),
+    ("beta_x15", "aca_online.py", "beta * 1.5 if level in", "beta * 1.0 if level in", "App. F's beta x 1.5 without offline data"),
     ("critic_reduction", "sac_ml.py", "return (q - y).pow(2).mean(1).sum(), q", "return (q - y).pow(2).mean(1).mean(), q",
      "wrong reduction over the ensemble (SAC+ML critic)"),
     ("z_target_logp", "sac_ml.py", "v2 = logp2 + v2", "v2 = v2", "dropped term: log pi(a'|s') in Eq. 14"),

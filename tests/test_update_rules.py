@@ -511,3 +511,16 @@ def test_balanced_replay_sampler_entry_write_back_and_fifo():
     f = br.FIFO(1, 1, 3, "cpu")
     f.add(torch.arange(5.0)[:, None], torch.arange(5.0)[:, None])
     assert f.size == 3 and sorted(f.s[:, 0].tolist()) == [2.0, 3.0, 4.0]
+
+
+def test_every_mutation_of_the_mutation_check_applies_exactly_once():
+    """checks/mutations.py finds each mistake's text once in its file (a refactor that moves the
+    text would otherwise leave that mutation untested)."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("mutations", ROOT / "checks" / "mutations.py")
+    mutations = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mutations)
+    assert len(mutations.MUTATIONS) >= 20
+    for name, path, old, new, _ in mutations.MUTATIONS:
+        assert (ROOT / path).read_text().count(old) == 1 and old != new, name

@@ -340,8 +340,11 @@ def main():
         top_n, beta = 0, beta * 1.5 if level in ("medium-replay", "medium-expert", "expert") else beta
         if args.top_n:
             raise C.UserError("--top-n > 0 contradicts --no-offline-data; drop one of them")
+    defaults = (beta, k0, K, k_min, top_n)
     beta, k0, K, k_min, top_n = (level_value if flag is None else flag for flag, level_value in zip(
-        (args.beta, args.k0, args.k_decay_k, args.k_min, args.top_n), (beta, k0, K, k_min, top_n)))
+        (args.beta, args.k0, args.k_decay_k, args.k_min, args.top_n), defaults))
+    changed = [f"{name}={v:g}" for name, v, d in zip(("beta", "k0", "K", "k_min", "top_n"), (beta, k0, K, k_min, top_n),
+                                                      defaults) if v != d] + ([f"rho={args.rho:g}"] if args.rho != 1 else [])
 
     env = C.make_env(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -444,7 +447,7 @@ def main():
     method = {"none": "ACA", "bc-only": "ACA (BC only)", "r-init-by-q": "ACA (R init by Q)"}[args.ablation]
     method = ("CQL->" if meta.get("offline_algo") == "cql" else "SAC->") + method
     variants = [v for v, on in (("consistent Z", (blob.get("report") or {}).get("z_target") == "consistent"),
-                                ("carried Adam", bool(blob.get("optimizers")))) if on]
+                                ("carried Adam", bool(blob.get("optimizers")))) if on] + changed
     method += f" [{', '.join(variants)}]" if variants else ""  # variants of the paper's defaults stay apart
     final = run.finish(script="aca_online.py", method=method, env=env_name, level=level, env_id=env_id,
                        dataset=meta.get("dataset"), seed=args.seed, steps=args.total_steps,

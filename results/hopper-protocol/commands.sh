@@ -9,11 +9,11 @@ SEED=${SEED:-1}
 OFF=$R/hopper-${LEVEL}__sac_ml__${SEED}
 
 # 1. offline SAC+ML, 500k updates, an evaluation (10 episodes) every 5000, a checkpoint every 25k.
-#    Seed 1 of both levels ran at commit dbf290c and stopped at the end of its session after its
-#    400k checkpoint; the committed runs/<dir>/offline.pt is that checkpoint. To continue it:
-#      mkdir -p $R && cp -r results/hopper-protocol/runs/hopper-${LEVEL}__sac_ml__1 $R/
-#    and add --resume below (the same update, bitwise: the optimiser and Polyak code changed form since,
-#    not arithmetic).
+#    Seed 1 of both levels ran at commit dbf290c to its 400k checkpoint, and was resumed from it with
+#    --resume at commit 0916713 (the same update, bitwise: the optimiser and Polyak code changed form,
+#    not arithmetic); the online phases of seed 1 ran at 0916713. To continue a committed checkpoint:
+#      mkdir -p $R && cp -r results/hopper-protocol/runs/hopper-${LEVEL}__sac_ml__${SEED} $R/
+#    and add --resume below.
 python sac_ml.py --env hopper --level $LEVEL --seed $SEED --total-steps 500000 --eval-every 5000 \
     --eval-episodes 10 --ckpt-every 25000 --run-dir $OFF --threads 1
 # 2. alignment, then the two online phases from the same checkpoints, 100k steps, an evaluation
@@ -26,3 +26,10 @@ python baselines/sac.py --ckpt $OFF/offline.pt --seed $SEED --run-dir $R/hopper-
 #      cp $d/{evals.csv,diagnostics.csv,summary.json,offline.pt,aligned.pt,align_report.json,align_figure1.png} \
 #         results/hopper-protocol/runs/$(basename $d)/ 2>/dev/null || true; done
 #    python report.py results/hopper-protocol/runs --out results/hopper-protocol/report
+# 4. short variants of ACA on hopper-medium seed 1, one change each, from the same aligned.pt, 20k
+#    online steps (the drop is in the first evaluations), at commit ed68ad6; a changed setting names
+#    the run's method (e.g. "SAC->ACA [top_n=50]"), so report.py keeps them apart:
+#    A=$R/hopper-medium__sac_ml__1/aligned.pt; V=runs/hopper-protocol-variants
+#    python aca_online.py --ckpt $A --seed 1 --total-steps 20000 --top-n 50 --run-dir $V/hopper-medium__aca_online_top50__1 --threads 1
+#    python aca_online.py --ckpt $A --seed 2 --total-steps 20000 --run-dir $V/hopper-medium__aca_online_seed2__2 --threads 1
+#    python report.py results/hopper-protocol/variants --out results/hopper-protocol/variants/report

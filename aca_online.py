@@ -456,5 +456,6 @@ def main():
     print(f"online: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}"
           + ("" if offline_score is None else f" (offline {offline_score:.1f})") + f"; {run.dir}", flush=True)
 
+
 if __name__ == "__main__":
     C.run_main(main)

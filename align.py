@@ -404,5 +404,6 @@ def figure1(path, blob, actor0, rf, ds, ood_ds, beta, device, seed):
         rows.append((name, curves))
     C.plot_q_vs_action(path, sweep.cpu().numpy(), rows)
 
+
 if __name__ == "__main__":
     C.run_main(main)

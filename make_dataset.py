@@ -324,9 +324,7 @@ def measure_snapshots(env: str, snaps: Path, episodes: int, seed: int) -> None:
         snap.update(sampled_return=float(rets.mean()), sampled_return_std=float(rets.std()), sampled_episodes=episodes)
         print(f"{snap['file']}: sampled {rets.mean():.1f} +- {rets.std():.1f} (deterministic {snap['eval_return']:.1f})",
               flush=True)
-    tmp = mf.with_name(".manifest.json.tmp")
-    tmp.write_text(json.dumps(man, indent=1))
-    os.replace(tmp, mf)
+    C.write_manifest(snaps, man)
     picks = C.pick_snapshots(dict(man, pinned={}))
     pins = C.load_manifest(snaps).get("pinned", {})
     for lv in ("medium", "expert"):
@@ -337,10 +335,6 @@ def measure_snapshots(env: str, snaps: Path, episodes: int, seed: int) -> None:
 
 def main():
     args = C.cli(Args, description=__doc__)
-    if args.steps_per_level is not None and args.steps_per_level < 1:
-        raise C.UserError(f"--steps-per-level must be >= 1, got {args.steps_per_level}")
-    if args.ref_episodes < 1:
-        raise C.UserError(f"--ref-episodes must be >= 1, got {args.ref_episodes}")
     C.setup_torch(args.seed, args.threads, "cpu")
     C.check_env_level(args.env, "medium")
     for level in args.levels:

@@ -374,5 +374,6 @@ def main():
     print(f"offline: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
           f"next: python align.py --ckpt {ckpt_path}", flush=True)
 
+
 if __name__ == "__main__":
     C.run_main(main)

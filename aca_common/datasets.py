@@ -353,6 +353,14 @@ def load_manifest(snapshots_dir) -> dict:
     return man
 
 
+def write_manifest(snapshots_dir, manifest: dict) -> None:
+    """Write a snapshot dir's manifest.json atomically (a temporary file, then a rename)."""
+    d = Path(snapshots_dir)
+    tmp = d / ".manifest.json.tmp"
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, d / "manifest.json")
+
+
 class PolicySnapshots:
     """A behaviour agent's snapshot dir (baselines/sac.py --snapshot-dir), which make_dataset.py
     reads: policy_<step>.pt files (actor_config, actor) and manifest.json, the env, the trainer,
@@ -377,9 +385,7 @@ class PolicySnapshots:
         snaps = [s for s in self.manifest["snapshots"] if s["step"] != step]
         self.manifest["snapshots"] = snaps + [dict(file=name, step=step, eval_return=float(row["return_mean"]),
                                                    eval_return_std=float(row["return_std"]))]
-        tmp = self.dir / ".manifest.json.tmp"
-        tmp.write_text(json.dumps(self.manifest, indent=1))
-        tmp.replace(self.dir / "manifest.json")
+        write_manifest(self.dir, self.manifest)
 
 
 def agent_manifest(env: str) -> dict:

@@ -255,7 +255,7 @@ class Run:
     def log_many(self, values: dict, step: int) -> None:
         """Log each name -> value (CleanRL's `losses/...`, `charts/...`) at `step`."""
         for name, v in values.items():
-            self.writer.add_scalar(name, v, step)
+            self.log(name, v, step)
 
     def evaluate(self, actor, env_id: str, phase: str, step: int, refs, own_refs=None, last_step=None,
                  device="cpu") -> dict:

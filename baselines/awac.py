@@ -279,5 +279,6 @@ def main():
                        checkpoint=str(on_path))
     print(f"AWAC: offline {offline_score:.1f} -> online {final['normalized_score']:.1f}; {run.dir}", flush=True)
 
+
 if __name__ == "__main__":
     C.run_main(main)

@@ -441,5 +441,6 @@ def main():
     print(f"online BR: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
           f"{run.dir}", flush=True)
 
+
 if __name__ == "__main__":
     C.run_main(main)

@@ -342,5 +342,6 @@ def main():
     print(f"offline CQL: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
           f"{ckpt_path}", flush=True)
 
+
 if __name__ == "__main__":
     C.run_main(main)

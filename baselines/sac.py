@@ -260,9 +260,9 @@ def main():
         blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
                                  instead="SAC->SAC needs sac_ml.py's offline.pt, CQL->SAC baselines/cql.py's")
         meta = blob["meta"]
-        env_name = meta["env"] if args.env == Args.env else args.env
-        level = args.level or meta["level"]
-        ds = C.checkpoint_dataset(blob, args.ckpt, None if args.env == Args.env else args.env, args.level, args.dataset)
+        env_flag = None if args.env == Args.env else args.env  # --env's default serves SAC from scratch only
+        env_name, level = env_flag or meta["env"], args.level or meta["level"]
+        ds = C.checkpoint_dataset(blob, args.ckpt, env_flag, args.level, args.dataset)
         env_id, ref_min, ref_max = ds.env_id, ds.ref_min, ds.ref_max
         script = "sac_from_" + blob["algo"]
     else:
@@ -383,6 +383,7 @@ def main():
                        updates_per_s=timer.rate())
     print(f"final return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
           f"{run.dir}", flush=True)
+
 
 if __name__ == "__main__":
     C.run_main(main)

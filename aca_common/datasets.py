@@ -335,6 +335,9 @@ def checkpoint_dataset(blob: dict, ckpt, env: Optional[str] = None, level: Optio
     """The dataset a checkpoint's phase trained on (its meta), unless --env / --level / --dataset
     name another, checked against the checkpoint's dims and env."""
     meta = blob["meta"]
+    if env is not None and meta.get("env") and env != meta["env"]:
+        raise UserError(f"checkpoint {ckpt} was trained on {meta.get('env_id') or meta['env']}, but --env {env}; "
+                        f"drop --env, or use a checkpoint trained on {env}")
     named = dataset or (meta.get("dataset") if env is None else None)
     ds = resolve_dataset(env or meta["env"], (level or meta["level"]) if named is None or dataset else None, named)
     check_ckpt_dims(blob, ckpt, ds.obs_dim, ds.act_dim, f"dataset {ds.source}")

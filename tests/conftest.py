@@ -2,8 +2,11 @@
 
 import json
 import os
+import select
+import signal
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import h5py
@@ -47,11 +50,60 @@ def write_d4rl(path, n=600, obs_dim=11, act_dim=3, dtype=np.float32, ep_len=100,
     return Path(path)
 
 
+BASE_ENV = dict(os.environ, ACA_NO_PROGRESS="1", PYTHONWARNINGS="ignore")
+
+
+class Zygote:
+    """tests/zygote.py, started once: scripts forked from it skip the imports of torch and MuJoCo.
+    Only variables the scripts read while running (ACA_*) may differ from its environment; a run
+    that changes any other (one read when the interpreter or a library starts) gets its own
+    interpreter."""
+
+    proc, buf = None, b""
+
+    @classmethod
+    def _line(cls, timeout=None):
+        """The zygote's next answer line, or None after `timeout` seconds."""
+        fd = cls.proc.stdout.fileno()
+        while b"\n" not in cls.buf:
+            if not select.select([fd], [], [], timeout)[0]:
+                return None
+            chunk = os.read(fd, 4096)
+            assert chunk, "tests/zygote.py exited"
+            cls.buf += chunk
+        line, cls.buf = cls.buf.split(b"\n", 1)
+        return json.loads(line)
+
+    @classmethod
+    def run(cls, argv, env, timeout):
+        if cls.proc is None or cls.proc.poll() is not None:
+            cls.proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "zygote.py")], stdin=subprocess.PIPE,
+                                        stdout=subprocess.PIPE, env=BASE_ENV, cwd=str(ROOT))
+            cls.buf = b""
+        with tempfile.TemporaryDirectory() as d:
+            out, err = Path(d) / "out", Path(d) / "err"
+            req = dict(argv=argv, cwd=str(ROOT), env=env, out=str(out), err=str(err))
+            cls.proc.stdin.write((json.dumps(req) + "\n").encode())
+            cls.proc.stdin.flush()
+            pid = cls._line()["pid"]
+            answer = cls._line(timeout)
+            timed_out = answer is None
+            if timed_out:
+                os.killpg(pid, signal.SIGKILL)
+                answer = cls._line()
+            p = subprocess.CompletedProcess([sys.executable, *argv], answer["rc"], out.read_text(), err.read_text())
+        if timed_out:
+            raise subprocess.TimeoutExpired(p.args, timeout, p.stdout, p.stderr)
+        return p
+
 def run_script(script, *args, env=None, timeout=600):
-    e = dict(os.environ, ACA_NO_PROGRESS="1", PYTHONWARNINGS="ignore")
-    e.update(env or {})
-    return subprocess.run([sys.executable, str(ROOT / script), *map(str, args)], capture_output=True, text=True,
-                          env=e, timeout=timeout, cwd=str(ROOT))
+    """`python <script> <args>` from the repository root: exit status, stdout and stderr."""
+    e = dict(BASE_ENV, **(env or {}))
+    argv = [str(ROOT / script), *map(str, args)]
+    if all(k.startswith("ACA_") for k, v in e.items() if BASE_ENV.get(k) != v):
+        return Zygote.run(argv, e, timeout)
+    return subprocess.run([sys.executable, *argv], capture_output=True, text=True, env=e, timeout=timeout,
+                          cwd=str(ROOT))
 
 
 def assert_user_error(proc, *needles):

@@ -215,3 +215,15 @@ def test_track_syncs_tensorboard_to_wandb_offline(tmp_path):
     assert files and all(f.read_bytes().count(b"eval/normalized_score") > 0 for f in files)
     run_id = (tmp_path / "r" / "wandb_id").read_text()
     assert files[0].name == f"run-{run_id}.wandb"
+
+
+def test_iqm_equals_rliables_aggregate_iqm():
+    """The written-out IQM against rliable's own (scipy's 25% trimmed mean), for run counts that do
+    and do not divide by four."""
+    metrics = pytest.importorskip("rliable.metrics")
+    import report
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 3, 5, 7, 10, 13):
+        x = rng.normal(50, 20, size=n)
+        assert report.iqm(x) == pytest.approx(float(metrics.aggregate_iqm(x)))

@@ -131,6 +131,9 @@ def test_checkpoint_from_another_env_with_the_same_dims_is_refused(tmp_path):
                       "trained on Walker2d")
     assert_user_error(run_script("align.py", "--ckpt", off / "offline.pt", "--dataset", cheetah, "--env",
                                  "halfcheetah"), "trained on Walker2d")
+    # --env alone is compared with the checkpoint's env before any dataset of that env is looked up
+    assert_user_error(run_script("baselines/sac.py", "--ckpt", off / "offline.pt", "--env", "halfcheetah",
+                                 "--total-steps", 5, *QUICK, "--run-dir", tmp_path / "y"), "trained on Walker2d")
 
 
 @pytest.mark.parametrize("script,flag,value", [
@@ -185,6 +188,19 @@ def test_os_errors_and_half_written_inputs_are_one_line(data, offline, tmp_path)
     assert run_script("report.py", rep, "--out", tmp_path / "o").returncode == 0  # its own files: replaced
 
 
+def test_a_read_only_run_dir_is_a_one_line_error(tmp_path, monkeypatch):
+    """What a non-root user meets in a read-only directory, simulated where permission bits are
+    ignored (as root): creating the run dir fails with EACCES."""
+    from pathlib import Path
+
+    def denied(self, *a, **k):
+        raise PermissionError(13, "Permission denied", str(self))
+
+    monkeypatch.setattr(Path, "mkdir", denied)
+    with pytest.raises(C.UserError, match=r"cannot use run dir .*PermissionError: Permission denied"):
+        C.Run(tmp_path / "ro" / "r", dict(a=1), "x")
+
+
 def test_a_multi_line_library_message_is_printed_as_one_line(capsys):
     def main():  # e.g. imageio's "no backend" text, which lists plugins on several lines
         raise C.UserError("cannot write x.mp4 (no backend.\n  FFMPEG:  pip install imageio[ffmpeg]\n\n)")
@@ -223,3 +239,28 @@ def test_sweep_rerun_continues_every_interrupted_step(tmp_path):
     log = (tmp_path / "logs" / "j.log").read_text()
     assert "['awac', '--resume']" in log and "['align', '--resume']" in log and "['fresh']" in log
     assert "--overwrite" not in log
+
+
+def test_stopping_the_sweep_stops_its_training_processes(tiny_data, tmp_path):
+    """SIGTERM to sweep.py reaches the run it started: the run writes its checkpoint and exits, its
+    run dir is left to a re-run (which resumes it, as the test above checks)."""
+    root = tmp_path / "sweep"
+    args = ("--envs", "hopper", "--levels", "medium", "--seeds", "1", "--methods", "SAC-ACA", "--offline-steps",
+            "100000", "--online-steps", "10", "--eval-every", "20", "--eval-episodes", "1", "--z-steps", "10",
+            "--dataset-template", str(tiny_data / "hopper-{level}.hdf5"), "--root", root, "--workers", "1")
+    sweep = start("sweep.py", *args)
+    run = root / "hopper-medium" / "sac_ml__1"
+    try:
+        wait_for(run / "evals.csv", sweep)
+        child = int((run / ".lock").read_text())
+        os.kill(sweep.pid, signal.SIGTERM)
+        sweep.communicate(timeout=120)
+    finally:
+        if sweep.poll() is None:
+            os.killpg(sweep.pid, signal.SIGKILL)
+    assert sweep.returncode == 128 + signal.SIGTERM
+    with pytest.raises(ProcessLookupError):
+        os.kill(child, 0)  # the training process is gone, not left writing beside a re-run
+    step = C.load_checkpoint(run / "offline.pt")["step"]
+    assert step > 0
+    assert "SIGTERM: stopped at step" in "".join(p.read_text() for p in (root / "logs").glob("*.log"))

@@ -73,6 +73,8 @@ MUTATIONS = [
      "flipped sign: the tanh correction (in one script's copy of the policy)"),
 ]
 
+# the test that each mutation's text occurs once fails on every mutated copy: it must not count as a kill
+SELF_CHECK = "tests/test_update_rules.py::test_every_mutation_of_the_mutation_check_applies_exactly_once"
 DEFAULT_TESTS = ["tests/test_update_rules.py", "tests/test_interfaces.py", "tests/test_facts.py"]  # --tests tests: all
 
 
@@ -111,7 +113,8 @@ def main():
                 continue
             path.write_text(text.replace(old, new))
             t0 = time.time()
-            p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *a.tests],
+            p = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", *a.tests,
+                                "--deselect", SELF_CHECK],
                                cwd=base, env=env, capture_output=True, text=True)
             path.write_text(text)
             killed = p.returncode != 0

@@ -239,9 +239,10 @@ def estimate_hours(steps: list, args: Args) -> float:
     return total / 3600.0
 
 
-def slurm_parameters(args: Args) -> dict:
-    """sbatch options for every job of the sweep (submitit's SlurmExecutor names)."""
-    extra = {}
+def slurm_parameters(args: Args, after: Optional[str] = None) -> dict:
+    """sbatch options for every job of the sweep (submitit's SlurmExecutor names); `after`: the
+    array job a wave of phase jobs waits for."""
+    extra = {"dependency": f"afterany:{after}"} if after else {}
     for kv in args.slurm_additional_parameters:
         k, sep, v = kv.partition("=")
         if not sep or not k:
@@ -264,10 +265,26 @@ def still_queued(state: str) -> bool:
                                         "SUSPENDED", "RESIZING")
 
 
+def parts(todo: list, args: Args) -> list:
+    """Each job as the parts it is submitted in: whole, or, where its estimated length exceeds
+    --slurm-time, one part per phase, so that no part needs more than one time limit (a single
+    phase longer than the limit is requeued and continues, see `submit`)."""
+    out = []
+    for name, steps in todo:
+        if estimate_hours(steps, args) * 60 > args.slurm_time and len(steps) > 1:
+            out.append([(f"{name}.{k}", [st]) for k, st in enumerate(steps)])
+        else:
+            out.append([(name, steps)])
+    return out
+
+
 def submit(args: Args, todo: list, log_dir: str) -> list:
-    """Submit the jobs as one SLURM array (or submitit's local executor), each a Checkpointable:
+    """Submit the jobs as SLURM arrays (or submitit's local executor), each task a Checkpointable:
     at its time limit it is requeued and continues where it stopped (every step resumes from its
-    checkpoint). Jobs still queued from an earlier run of the same sweep are not submitted again."""
+    checkpoint). A job split by phase (`parts`) goes in waves: wave k holds the k-th part of every
+    job, as one array that starts after wave k-1 has ended (SLURM's afterany: a part whose input
+    phase failed stops with a one-line error naming the missing checkpoint). Parts still queued from
+    an earlier run of the same sweep are not submitted again."""
     try:
         import submitit
     except ImportError:
@@ -280,11 +297,11 @@ def submit(args: Args, todo: list, log_dir: str) -> list:
     folder = Path(args.root) / "submitit"
     queued_file = folder / "queued.json"
     queued = json.loads(queued_file.read_text()) if queued_file.is_file() else {}
-    if args.executor == "slurm":
+    slurm = args.executor == "slurm"
+    if slurm:
         if shutil.which("sbatch") is None:
             raise C.UserError("--executor slurm: no SLURM cluster found here (sbatch missing); use --executor local")
         ex = submitit.SlurmExecutor(folder=folder)
-        ex.update_parameters(**slurm_parameters(args))
         waiting = {n: i for n, i in queued.items() if still_queued(submitit.SlurmJob(folder, i).state)}
     else:
         ex = submitit.LocalExecutor(folder=folder)
@@ -292,12 +309,34 @@ def submit(args: Args, todo: list, log_dir: str) -> list:
         waiting = {}
     for n, i in waiting.items():
         print(f"{n}: still queued as SLURM job {i}; not submitted again", flush=True)
-    todo = [(n, st) for n, st in todo if n not in waiting]
-    jobs = ex.map_array(Job(), [n for n, _ in todo], [st for _, st in todo], [log_dir] * len(todo)) if todo else []
-    folder.mkdir(parents=True, exist_ok=True)
-    queued_file.write_text(json.dumps({**waiting, **{n: j.job_id for (n, _), j in zip(todo, jobs)}}, indent=1))
+    split = parts(todo, args)
+    for job in split:
+        if len(job) > 1:
+            print(f"{job[0][0].rsplit('.', 1)[0]}: over --slurm-time {args.slurm_time} min, submitted as "
+                  f"{len(job)} phase jobs", flush=True)
+    failed, pending, submitted, after = [], [], dict(waiting), None
+    for k in range(max((len(job) for job in split), default=0)):
+        wave = [job[k] for job in split if len(job) > k and job[k][0] not in waiting]
+        if not wave:
+            continue
+        if slurm:
+            ex.update_parameters(**slurm_parameters(args, after))
+        jobs = ex.map_array(Job(), [n for n, _ in wave], [st for _, st in wave], [log_dir] * len(wave))
+        submitted.update({n: j.job_id for (n, _), j in zip(wave, jobs)})
+        folder.mkdir(parents=True, exist_ok=True)
+        queued_file.write_text(json.dumps(submitted, indent=1))
+        after = str(jobs[0].job_id).split("_")[0]  # the array's id
+        pending += [(n, j) for (n, _), j in zip(wave, jobs)]
+        if not slurm:  # locally, a wave ends before the next starts
+            failed += wait(pending)
+            pending = []
+    return failed + wait(pending)
+
+
+def wait(jobs: list) -> list:
+    """Wait for submitted jobs; the failures, one line each."""
     failed = []
-    for (n, _), job in zip(todo, jobs):
+    for n, job in jobs:
         try:
             print(f"done: {job.result()}", flush=True)
         except Exception as e:  # submitit wraps the job's exception
@@ -323,8 +362,8 @@ def main():
             for cmd, marker, _, _ in steps:
                 print(("# done: " if Path(marker).exists() else "") + shlex.join(cmd))
         print(f"# {len(todo)} jobs, about {sum(hours):.1f} CPU-core hours in all; the longest {max(hours, default=0):.1f} h"
-              + (f" (over --slurm-time {args.slurm_time} min: it will be requeued and continue)"
-                 if max(hours, default=0) * 60 > args.slurm_time else ""))
+              + (f" (over --slurm-time {args.slurm_time} min: submitted one phase per job, and a phase over the limit is "
+                 "requeued and continues)" if max(hours, default=0) * 60 > args.slurm_time else ""))
         return
     log_dir = str(Path(args.root) / "logs")
     t0 = time.time()

@@ -102,6 +102,9 @@ def test_slurm_script_has_account_memory_array_and_requeue_signal(tmp_path):
     for line in ("--account=acct", "--mem=16G", "--qos=normal", "--partition=gpu", "--array=0-11%4",
                  "--gpus-per-node=1", "--constraint=a100", "--signal=USR2@120", "--time=720"):
         assert f"#SBATCH {line}" in text, line
+    text = slurm._make_sbatch_string(command="python -m x", folder=tmp_path, map_count=3,
+                                     **sweep.slurm_parameters(args, after="4242"))
+    assert "#SBATCH --dependency=afterany:4242" in text  # a wave of phase jobs starts after the last
     assert sweep.still_queued("PENDING") and sweep.still_queued("REQUEUED") and not sweep.still_queued("COMPLETED")
     with pytest.raises(C.UserError):
         sweep.slurm_parameters(sweep.Args(slurm_additional_parameters=("noequals",)))
@@ -129,3 +132,27 @@ def test_sweep_run_from_another_directory_uses_one_absolute_root(tmp_path):
                         "--online-steps", "10", "--root", "rel", "--dry-run"], cwd=tmp_path, capture_output=True, text=True)
     assert p.returncode == 0, p.stderr[-2000:]
     assert f"--run-dir {tmp_path / 'rel'}/hopper-medium/sac_ml__1" in p.stdout
+
+
+def test_a_job_over_the_time_limit_is_split_by_phase(tiny_data, tmp_path):
+    """A job whose estimated length exceeds --slurm-time is submitted one phase per job, in waves
+    (locally: each wave after the last; on SLURM: each array after the last one ends), and the
+    phases still chain through their checkpoints."""
+    import sweep
+
+    args = sweep.Args(slurm_time=1, offline_steps=500_000, online_steps=100_000)
+    steps = [(["python", "sac_ml.py"], "a", None, None), (["python", "align.py"], "b", None, None),
+             (["python", "aca_online.py"], "c", None, None)]
+    split = sweep.parts([("long", steps), ("short", steps[2:])], args)
+    assert [[n for n, _ in job] for job in split] == [["long.0", "long.1", "long.2"], ["short"]]
+    assert [st for _, st in split[0]] == [[s] for s in steps]
+    root = tmp_path / "sweep"
+    p = run_script("sweep.py", *GRID, "--methods", "SAC-ACA", "--dataset-template",
+                   str(tiny_data / "hopper-{level}.hdf5"), "--root", root, "--executor", "submitit-local",
+                   "--slurm-time", 1)
+    assert p.returncode == 0, p.stderr[-3000:] + p.stdout[-3000:]
+    assert "submitted as 3 phase jobs" in p.stdout
+    assert (root / "hopper-medium" / "sac_ml_aca__1" / "summary.json").is_file()
+    queued = json.loads((root / "submitit" / "queued.json").read_text())
+    assert sorted(queued) == [f"hopper-medium-sac_ml-1.{k}" for k in range(3)]  # SAC+ML, align, ACA online
+    assert len(set(queued.values())) == 3  # three submissions

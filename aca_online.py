@@ -344,7 +344,9 @@ def main():
     beta, k0, K, k_min, top_n = (level_value if flag is None else flag for flag, level_value in zip(
         (args.beta, args.k0, args.k_decay_k, args.k_min, args.top_n), defaults))
     changed = [f"{name}={v:g}" for name, v, d in zip(("beta", "k0", "K", "k_min", "top_n"), (beta, k0, K, k_min, top_n),
-                                                      defaults) if v != d] + ([f"rho={args.rho:g}"] if args.rho != 1 else [])
+                                                      defaults) if v != d] + [
+        f"{f}={getattr(args, f):g}" for f in ("rho", "actor_lr", "critic_lr", "alpha_lr", "actor_grad_clip", "batch_size",
+                                               "gamma", "tau") if getattr(args, f) != getattr(Args, f)]
 
     env = C.make_env(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]

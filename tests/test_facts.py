@@ -92,10 +92,12 @@ def aligned(tiny_data, tmp_path_factory):
 def test_k_decays_once_per_update_in_the_loop(aligned, tmp_path):
     """k <- max(k - k0 / (K * 1000), k_min) once per update: after U updates, k = k0 - U k0/(K 1000)."""
     p = run_script("aca_online.py", "--ckpt", aligned, "--total-steps", 300, "--eval-every", 0, "--eval-episodes", 1,
-                   "--top-n", 3, "--k0", 1.0, "--k-decay-k", 1.0, "--k-min", 0.0, "--run-dir", tmp_path / "on")
+                   "--top-n", 3, "--k0", 1.0, "--k-decay-k", 1.0, "--k-min", 0.0, "--alpha-lr", 1e-4, "--run-dir", tmp_path / "on")
     assert p.returncode == 0, p.stderr[-2000:]
-    # a setting changed from the level's (medium-replay: k0 1, K 40, k_min 0.5, top-50) names the run's method
-    assert json.loads((tmp_path / "on" / "summary.json").read_text())["method"] == "SAC->ACA [K=1, k_min=0, top_n=3]"
+    # a setting changed from the level's (medium-replay: k0 1, K 40, k_min 0.5, top-50) or from the flags'
+    # defaults names the run's method
+    assert json.loads((tmp_path / "on" / "summary.json").read_text())["method"] == (
+        "SAC->ACA [K=1, k_min=0, top_n=3, alpha_lr=0.0001]")  # and a changed rate
     st = C.load_checkpoint(tmp_path / "on" / "online.pt")
     u = st["updates"]
     assert 0 < u <= 300

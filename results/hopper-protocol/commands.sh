@@ -33,4 +33,11 @@ python baselines/sac.py --ckpt $OFF/offline.pt --seed $SEED --run-dir $R/hopper-
 #    A=$R/hopper-medium__sac_ml__1/aligned.pt; V=runs/hopper-protocol-variants
 #    python aca_online.py --ckpt $A --seed 1 --total-steps 20000 --top-n 50 --run-dir $V/hopper-medium__aca_online_top50__1 --threads 1
 #    python aca_online.py --ckpt $A --seed 2 --total-steps 20000 --run-dir $V/hopper-medium__aca_online_seed2__2 --threads 1
+#    at commit fa8c376 (a changed rate also names the method), from a worktree of it:
+#    python aca_online.py --ckpt $A --seed 1 --total-steps 20000 --alpha-lr 1e-7 --run-dir $V/hopper-medium__aca_online_alpha_lr1e-7__1 --threads 1
+#    python aca_online.py --ckpt $A --seed 1 --total-steps 20000 --actor-lr 3e-5 --run-dir $V/hopper-medium__aca_online_actor_lr3e-5__1 --threads 1
+#    python aca_online.py --ckpt $A --seed 1 --total-steps 20000 --critic-lr 3e-5 --run-dir $V/hopper-medium__aca_online_critic_lr3e-5__1 --threads 1
+#    python align.py --ckpt $R/hopper-medium__sac_ml__1/offline.pt --seed 1 --threads 1 --carry-optimizers --run-dir $V/aligned_carried
+#    python aca_online.py --ckpt $V/aligned_carried/aligned.pt --seed 1 --total-steps 20000 --run-dir $V/hopper-medium__aca_online_carried__1 --threads 1
+#    python aca_online.py --ckpt $A --seed 1 --total-steps 20000 --actor-lr 1e-8 --run-dir $V/hopper-medium__aca_online_actor_lr1e-8__1 --threads 1
 #    python report.py results/hopper-protocol/variants --out results/hopper-protocol/variants/report

@@ -4,12 +4,13 @@ loop applies it, App. F's beta x 1.5, and report.py's statistics on a synthetic 
 
 import csv
 import json
+import sys
 
 import numpy as np
 import pytest
 import torch
 
-from conftest import C, run_script
+from conftest import C, ROOT, run_script, sac_ml
 
 # D4RL's infos.py REF_MIN_SCORE / REF_MAX_SCORE for the -v2 MuJoCo datasets
 D4RL_REFS = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0), "walker2d": (1.629008, 4592.3)}
@@ -229,3 +230,27 @@ def test_iqm_equals_rliables_aggregate_iqm():
     for n in (1, 2, 3, 5, 7, 10, 13):
         x = rng.normal(50, 20, size=n)
         assert report.iqm(x) == pytest.approx(float(metrics.aggregate_iqm(x)))
+
+
+def test_policy_fragility_check_shifts_the_mean_by_sigma_times_delta(aligned):
+    """checks/policy_fragility.py: at d = 0 the policy's own deterministic score; at d > 0 the
+    evaluated action is tanh(mu + sigma delta) with ||delta||^2 = d."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("policy_fragility", ROOT / "checks" / "policy_fragility.py")
+    pf = importlib.util.module_from_spec(spec)
+    sys.modules["policy_fragility"] = pf  # its dataclass looks its module up there
+    spec.loader.exec_module(pf)
+    blob = C.load_checkpoint(aligned)
+    actor = sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
+    obs = torch.randn(7, blob["actor_config"]["obs_dim"])
+    delta = torch.tensor([0.3, -0.4, 0.0])
+    mu, log_std = actor(obs)
+    assert torch.allclose(pf.Shifted(actor, delta).act(obs), torch.tanh(mu + log_std.exp() * delta))
+    p = run_script("checks/policy_fragility.py", aligned, "--drifts", 0, 0.25, "--directions", 2, "--episodes", 2)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rows = [ln.split("|")[1:-1] for ln in p.stdout.splitlines() if "aligned.pt" in ln]
+    assert [float(r[1]) for r in rows] == [0.0, 0.25]
+    info = C.check_env_level(blob["meta"]["env"], blob["meta"]["level"])
+    rets, _ = C.evaluate(actor, blob["meta"]["env_id"], 2, seed=0)
+    assert float(rows[0][2]) == pytest.approx(C.normalized_score(float(rets.mean()), info.ref_min, info.ref_max), abs=0.06)

@@ -41,3 +41,6 @@ python baselines/sac.py --ckpt $OFF/offline.pt --seed $SEED --run-dir $R/hopper-
 #    python aca_online.py --ckpt $V/aligned_carried/aligned.pt --seed 1 --total-steps 20000 --run-dir $V/hopper-medium__aca_online_carried__1 --threads 1
 #    python aca_online.py --ckpt $A --seed 1 --total-steps 20000 --actor-lr 1e-8 --run-dir $V/hopper-medium__aca_online_actor_lr1e-8__1 --threads 1
 #    python report.py results/hopper-protocol/variants --out results/hopper-protocol/variants/report
+# 5. how fragile the two offline policies are, without training (fragility.md):
+#    python checks/policy_fragility.py results/hopper-protocol/runs/hopper-medium__sac_ml__1/offline.pt \
+#      results/hopper-protocol/runs/hopper-expert__sac_ml__1/offline.pt > results/hopper-protocol/fragility.md

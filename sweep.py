@@ -358,7 +358,9 @@ def main():
     if args.dry_run:
         hours = [estimate_hours(st, args) for _, st in todo]
         for (name, steps), h in zip(todo, hours):
-            print(f"# job {name}: about {h:.1f} h on one CPU core (measured rates; a GPU is faster)")
+            split = h * 60 > args.slurm_time and len(steps) > 1
+            print(f"# job {name}: about {h:.1f} h on one CPU core (measured rates; a GPU is faster)"
+                  + (f"; over --slurm-time, submitted as {len(steps)} phase jobs" if split else ""))
             for cmd, marker, _, _ in steps:
                 print(("# done: " if Path(marker).exists() else "") + shlex.join(cmd))
         print(f"# {len(todo)} jobs, about {sum(hours):.1f} CPU-core hours in all; the longest {max(hours, default=0):.1f} h"

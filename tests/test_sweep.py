@@ -119,6 +119,8 @@ def test_dry_run_prints_jobs_and_hours(tmp_path):
     assert len(hours) == 4 and all(h > 1 for h in hours)
     # SAC+ML at 80 updates/s: 500k updates alone are 1.7 h; the CQL job is the longest
     assert "4 jobs" in p.stdout and "requeued" in p.stdout
+    split = [ln for ln in p.stdout.splitlines() if "submitted as" in ln]  # the jobs over 720 min: CQL's
+    assert len(split) == 2 and all("-cql-" in ln and max(hours) * 60 > 720 for ln in split)
 
 
 def test_sweep_run_from_another_directory_uses_one_absolute_root(tmp_path):

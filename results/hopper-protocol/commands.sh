@@ -14,7 +14,9 @@ OFF=$R/hopper-${LEVEL}__sac_ml__${SEED}
 #    not arithmetic); the online phases of seed 1 ran at 0916713. To continue a committed checkpoint:
 #      mkdir -p $R && cp -r results/hopper-protocol/runs/hopper-${LEVEL}__sac_ml__${SEED} $R/
 #    and add --resume below. Seed 2 of both levels ran at 0916713 and was stopped by SIGTERM at
-#    141,980 (medium) and 71,068 (expert) updates; its committed offline.pt continues the same way.
+#    141,980 (medium) and 71,068 (expert) updates; resumed from there (--resume, same worktree), the
+#    medium run finished and was aligned; the expert run was stopped again by SIGTERM (its committed
+#    offline.pt continues the same way). Seed 2's online phases also run at 0916713.
 python sac_ml.py --env hopper --level $LEVEL --seed $SEED --total-steps 500000 --eval-every 5000 \
     --eval-episodes 10 --ckpt-every 25000 --run-dir $OFF --threads 1
 # 2. alignment, then the two online phases from the same checkpoints, 100k steps, an evaluation

@@ -241,7 +241,7 @@ def estimate_hours(steps: list, args: Args) -> float:
 
 def slurm_parameters(args: Args, after: Optional[str] = None) -> dict:
     """sbatch options for every job of the sweep (submitit's SlurmExecutor names); `after`: the
-    array job a wave of phase jobs waits for."""
+    array jobs (colon-separated ids) a wave of phase jobs waits for."""
     extra = {"dependency": f"afterany:{after}"} if after else {}
     for kv in args.slurm_additional_parameters:
         k, sep, v = kv.partition("=")
@@ -265,25 +265,34 @@ def still_queued(state: str) -> bool:
                                         "SUSPENDED", "RESIZING")
 
 
+def split_by_phase(steps: list, args: Args) -> bool:
+    """Whether a job is submitted one phase per job: its estimated length exceeds --slurm-time
+    and it has more than one phase (a single phase longer than the limit is requeued and
+    continues, see `submit`)."""
+    return estimate_hours(steps, args) * 60 > args.slurm_time and len(steps) > 1
+
+
 def parts(todo: list, args: Args) -> list:
-    """Each job as the parts it is submitted in: whole, or, where its estimated length exceeds
-    --slurm-time, one part per phase, so that no part needs more than one time limit (a single
-    phase longer than the limit is requeued and continues, see `submit`)."""
-    out = []
-    for name, steps in todo:
-        if estimate_hours(steps, args) * 60 > args.slurm_time and len(steps) > 1:
-            out.append([(f"{name}.{k}", [st]) for k, st in enumerate(steps)])
-        else:
-            out.append([(name, steps)])
-    return out
+    """Each job as the parts it is submitted in: whole, or one part per phase (`split_by_phase`),
+    so that no part needs more than one time limit."""
+    return [[(f"{name}.{k}", [st]) for k, st in enumerate(steps)] if split_by_phase(steps, args)
+            else [(name, steps)] for name, steps in todo]
+
+
+def wave_after(split: list, k: int, submitted: dict) -> Optional[str]:
+    """The SLURM array ids (colon-separated) wave k waits for: those holding the k-1-th part of
+    every job that has a k-th, whether submitted by this run or still queued from an earlier one."""
+    ids = {str(submitted[job[k - 1][0]]).split("_")[0] for job in split if k and len(job) > k}
+    return ":".join(sorted(ids)) or None
 
 
 def submit(args: Args, todo: list, log_dir: str) -> list:
     """Submit the jobs as SLURM arrays (or submitit's local executor), each task a Checkpointable:
     at its time limit it is requeued and continues where it stopped (every step resumes from its
     checkpoint). A job split by phase (`parts`) goes in waves: wave k holds the k-th part of every
-    job, as one array that starts after wave k-1 has ended (SLURM's afterany: a part whose input
-    phase failed stops with a one-line error naming the missing checkpoint). Parts still queued from
+    job, as one array that starts after the arrays of the previous parts have ended (`wave_after`;
+    SLURM's afterany: a part whose input phase failed stops with a one-line error naming the
+    missing checkpoint). Parts still queued from
     an earlier run of the same sweep are not submitted again."""
     try:
         import submitit
@@ -314,18 +323,17 @@ def submit(args: Args, todo: list, log_dir: str) -> list:
         if len(job) > 1:
             print(f"{job[0][0].rsplit('.', 1)[0]}: over --slurm-time {args.slurm_time} min, submitted as "
                   f"{len(job)} phase jobs", flush=True)
-    failed, pending, submitted, after = [], [], dict(waiting), None
+    failed, pending, submitted = [], [], dict(waiting)
     for k in range(max((len(job) for job in split), default=0)):
         wave = [job[k] for job in split if len(job) > k and job[k][0] not in waiting]
         if not wave:
             continue
         if slurm:
-            ex.update_parameters(**slurm_parameters(args, after))
+            ex.update_parameters(**slurm_parameters(args, wave_after(split, k, submitted)))
         jobs = ex.map_array(Job(), [n for n, _ in wave], [st for _, st in wave], [log_dir] * len(wave))
         submitted.update({n: j.job_id for (n, _), j in zip(wave, jobs)})
         folder.mkdir(parents=True, exist_ok=True)
         queued_file.write_text(json.dumps(submitted, indent=1))
-        after = str(jobs[0].job_id).split("_")[0]  # the array's id
         pending += [(n, j) for (n, _), j in zip(wave, jobs)]
         if not slurm:  # locally, a wave ends before the next starts
             failed += wait(pending)
@@ -358,9 +366,9 @@ def main():
     if args.dry_run:
         hours = [estimate_hours(st, args) for _, st in todo]
         for (name, steps), h in zip(todo, hours):
-            split = h * 60 > args.slurm_time and len(steps) > 1
             print(f"# job {name}: about {h:.1f} h on one CPU core (measured rates; a GPU is faster)"
-                  + (f"; over --slurm-time, submitted as {len(steps)} phase jobs" if split else ""))
+                  + (f"; over --slurm-time, submitted as {len(steps)} phase jobs" if split_by_phase(steps, args)
+                     else ""))
             for cmd, marker, _, _ in steps:
                 print(("# done: " if Path(marker).exists() else "") + shlex.join(cmd))
         print(f"# {len(todo)} jobs, about {sum(hours):.1f} CPU-core hours in all; the longest {max(hours, default=0):.1f} h"

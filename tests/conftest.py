@@ -96,6 +96,7 @@ class Zygote:
             raise subprocess.TimeoutExpired(p.args, timeout, p.stdout, p.stderr)
         return p
 
+
 def run_script(script, *args, env=None, timeout=600):
     """`python <script> <args>` from the repository root: exit status, stdout and stderr."""
     e = dict(BASE_ENV, **(env or {}))

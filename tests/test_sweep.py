@@ -148,6 +148,11 @@ def test_a_job_over_the_time_limit_is_split_by_phase(tiny_data, tmp_path):
     split = sweep.parts([("long", steps), ("short", steps[2:])], args)
     assert [[n for n, _ in job] for job in split] == [["long.0", "long.1", "long.2"], ["short"]]
     assert [st for _, st in split[0]] == [[s] for s in steps]
+    # on SLURM, wave 1 waits for the array of long.0, also when that part is still queued from an
+    # earlier run of the sweep; the whole job "short" is no one's predecessor
+    assert sweep.wave_after(split, 0, {}) is None
+    assert sweep.wave_after(split, 1, {"long.0": "77_3", "short": "80_1"}) == "77"
+    assert sweep.wave_after(split, 2, {"long.1": "91_0"}) == "91"
     root = tmp_path / "sweep"
     p = run_script("sweep.py", *GRID, "--methods", "SAC-ACA", "--dataset-template",
                    str(tiny_data / "hopper-{level}.hdf5"), "--root", root, "--executor", "submitit-local",

@@ -12,13 +12,8 @@ One update per environment step; the buffer is prefilled with the top-N dataset 
 
     python aca_online.py --ckpt runs/hopper-medium__sac_ml__1/aligned.pt
 
-The env, dataset and level come from the checkpoint; flags override. Per-level defaults (Table 8):
-  level          beta  (k0, K, k_min)   top-N
-  random           7   (1, 10, 0)         0
-  medium           7   (1, 40, 0.5)       0
-  medium-replay    7   (1, 40, 0.5)      50
-  medium-expert   15   (1, 100, 1)       50
-  expert          15   (1, 100, 1)       50
+The env, dataset and level come from the checkpoint; flags override. The per-level defaults of
+beta, k and the prefill are LEVEL_SETTINGS (Table 8, the authors' configs; --help lists them).
 --no-offline-data: no prefill, beta x 1.5 for medium-replay, medium-expert and expert (App. F).
 --ablation bc-only | r-init-by-q: the paper's section 6.5 ablations (R initialised from the offline
 Q; bc-only also trains R with a plain SAC critic, Eqs. 32-33; r-init-by-q keeps Eqs. 34-35).
@@ -38,7 +33,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-LEVEL_SETTINGS = {  # beta, (k0, K, k_min), top-N episodes prefilled (the authors' configs)
+LEVEL_SETTINGS = {  # level: beta, (k0, K, k_min), top-N dataset episodes prefilled (Table 8)
     "random": (7.0, (1.0, 10.0, 0.0), 0),
     "medium": (7.0, (1.0, 40.0, 0.5), 0),
     "medium-replay": (7.0, (1.0, 40.0, 0.5), 50),
@@ -48,7 +43,9 @@ LEVEL_SETTINGS = {  # beta, (k0, K, k_min), top-N episodes prefilled (the author
 
 
 @dataclass
-class Args:
+class Args(C.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+
     ckpt: str
     """aligned checkpoint (aligned.pt from align.py)"""
     env: Optional[str] = None
@@ -103,26 +100,8 @@ class Args:
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__aca_online__<seed>)"""
-    resume: bool = False
-    """continue the run in --run-dir from its last checkpoint"""
-    overwrite: bool = False
-    """replace a run already in --run-dir"""
-    device: str = "cpu"
-    """torch device (cpu, cuda, ...)"""
     bf16: bool = False
     """run the twin critics' hidden layers in bf16 (output layers, losses and log-probs stay fp32; see benchmarks/RESULTS.md)"""
-    threads: int = 1
-    """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
-    capture_video: bool = False
-    """record one evaluation episode to <run dir>/videos/ at the first and the last evaluation (headless: MUJOCO_GL=egl)"""
-    track: bool = False
-    """log to Weights & Biases (needs wandb)"""
-    wandb_project_name: str = "aca"
-    """W&B project (with --track)"""
-    wandb_entity: Optional[str] = None
-    """W&B entity, a team or user (with --track)"""
-    wandb_group: Optional[str] = None
-    """W&B group (with --track; sweep.py passes one per sweep)"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -322,7 +301,8 @@ def diagnostics(net, batch, out: dict, k: float, beta: float, args, diag_states,
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
+    args = C.cli(Args, description=__doc__ + "\nPer-level defaults: " + "; ".join(
+        f"{lvl} beta {b:g}, (k0, K, k_min) {k}, top-{n}" for lvl, (b, k, n) in LEVEL_SETTINGS.items()) + ".")
     device = C.setup_torch(args.seed, args.threads, args.device)
     blob = C.load_checkpoint(args.ckpt, phases=("aligned",),
                              instead="run align.py --ckpt <offline.pt> first and pass the aligned.pt it writes")
@@ -361,13 +341,11 @@ def main():
     actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
     actor0 = Actor.from_state(blob["actor_config"], blob["actor0"], device).requires_grad_(False)  # theta_0
     rf = Twin(obs_dim + act_dim, bf16=args.bf16).to(device)
-    if args.ablation == "none":
-        rf.load_state_dict(blob["rf"])  # R_i(s,a) == Z_i(s) (Algorithm 2)
-    else:
-        if "qf_offline" not in blob:
-            raise C.UserError(f"--ablation {args.ablation} needs the offline Q, which {args.ckpt} does not keep; "
-                              "align a checkpoint that has one (sac_ml.py or baselines/cql.py)")
-        rf.load_state_dict(blob["qf_offline"])  # R_i initialised from the offline Q_mu_i
+    r_init = "rf" if args.ablation == "none" else "qf_offline"  # R_i(s,a) == Z_i(s) (Algorithm 2), or the offline Q_i
+    if r_init not in blob:
+        raise C.UserError(f"--ablation {args.ablation} needs the offline Q, which {args.ckpt} does not keep; "
+                          "align a checkpoint that has one (sac_ml.py or baselines/cql.py)")
+    rf.load_state_dict(blob[r_init])
     rf_target = copy.deepcopy(rf).requires_grad_(False)
     log_alpha = torch.zeros(1, device=device, requires_grad=True)  # alpha reset to 1
     opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
@@ -409,21 +387,12 @@ def main():
     batch, out = None, None
     if step0 == 0:
         do_eval(0)
-    obs, _ = env.reset(seed=args.seed + step0)
-    ep_ret, ep_len = 0.0, 0
+    episodes = C.Episodes(env, run, seed=args.seed + step0)
     timer = C.Timer()
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, rf))
     for step in run.steps(step0, args.total_steps, save, args.ckpt_every):
-        action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None],
-                           deterministic=False)[0].cpu().numpy()
-        next_obs, reward, term, trunc, _ = env.step(action)
-        rb.add(obs, action, reward, next_obs, term)  # a time-limit truncation is not terminal
-        ep_ret, ep_len, obs = ep_ret + reward, ep_len + 1, next_obs
-        if term or trunc:
-            run.log_many({"charts/episodic_return": ep_ret, "charts/episodic_length": ep_len}, step)
-            obs, _ = env.reset()
-            ep_ret, ep_len = 0.0, 0
-
+        obs = torch.as_tensor(episodes.obs, dtype=torch.float32, device=device)[None]
+        rb.add(*episodes.step(actor.act(obs, deterministic=False)[0].cpu().numpy(), step))
         if rb.size > args.batch_size:
             with timer:
                 batch = rb.sample(args.batch_size)
@@ -432,12 +401,10 @@ def main():
                 n_updates += 1
             guard.update(n_updates, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"], alpha_loss=out["alpha_loss"])
             if n_updates % 1000 == 0 or n_updates <= 10:
-                run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
-                              "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
-                              "losses/alpha_loss": out["alpha_loss"].item(),
-                              "losses/actor_grad_norm": out["grad_norm"].item(),
-                              "losses/C_beta": out["c_beta"].mean().item(), "charts/k": k,
-                              "charts/SPS": run.sps(step + 1)}, step + 1)
+                run.log_many({f"losses/{n}": out[n].item() for n in ("actor_loss", "alpha", "alpha_loss")} | {
+                    "losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
+                    "losses/actor_grad_norm": out["grad_norm"].item(), "losses/C_beta": out["c_beta"].mean().item(),
+                    "charts/k": k, "charts/SPS": run.sps(step + 1)}, step + 1)
         done = step + 1
         if C.due(done, args.eval_every, args.total_steps):
             if out is not None:
@@ -451,12 +418,10 @@ def main():
     variants = [v for v, on in (("consistent Z", (blob.get("report") or {}).get("z_target") == "consistent"),
                                 ("carried Adam", bool(blob.get("optimizers")))) if on] + changed
     method += f" [{', '.join(variants)}]" if variants else ""  # variants of the paper's defaults stay apart
-    final = run.finish(script="aca_online.py", method=method, env=env_name, level=level, env_id=env_id,
-                       dataset=meta.get("dataset"), seed=args.seed, steps=args.total_steps,
-                       offline_normalized_score=offline_score, offline_run_dir=meta.get("offline_run_dir"),
-                       settings=settings, updates_per_s=timer.rate(), checkpoint=str(ckpt_path))
-    print(f"online: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}"
-          + ("" if offline_score is None else f" (offline {offline_score:.1f})") + f"; {run.dir}", flush=True)
+    run.finish(script="aca_online.py", method=method, env=env_name, level=level, env_id=env_id,
+               dataset=meta.get("dataset"), seed=args.seed, steps=args.total_steps,
+               offline_normalized_score=offline_score, offline_run_dir=meta.get("offline_run_dir"),
+               settings=settings, updates_per_s=timer.rate(), checkpoint=str(ckpt_path))
 
 
 if __name__ == "__main__":

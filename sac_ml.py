@@ -37,7 +37,9 @@ import torch.nn.functional as F
 
 
 @dataclass
-class Args:
+class Args(C.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+
     env: str = "hopper"
     """environment: hopper, halfcheetah or walker2d"""
     level: Optional[str] = None
@@ -86,26 +88,8 @@ class Args:
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__sac_ml__<seed>)"""
-    resume: bool = False
-    """continue the run in --run-dir from its last checkpoint"""
-    overwrite: bool = False
-    """replace a run already in --run-dir"""
-    device: str = "cpu"
-    """torch device (cpu, cuda, cuda:1, ...)"""
     bf16: bool = False
     """run the twin critics' hidden layers in bf16 (output layers, losses and log-probs stay fp32; see benchmarks/RESULTS.md)"""
-    threads: int = 1
-    """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
-    capture_video: bool = False
-    """record one evaluation episode to <run dir>/videos/ at the first and the last evaluation (headless: MUJOCO_GL=egl)"""
-    track: bool = False
-    """log to Weights & Biases (needs wandb)"""
-    wandb_project_name: str = "aca"
-    """W&B project (with --track)"""
-    wandb_entity: Optional[str] = None
-    """W&B entity, a team or user (with --track)"""
-    wandb_group: Optional[str] = None
-    """W&B group (with --track; sweep.py passes one per sweep)"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -368,11 +352,9 @@ def main():
             do_eval(done)
     guard.check(args.total_steps)
     save(args.total_steps)
-    final = run.finish(script="sac_ml.py", method="SAC+ML", env=meta["env"], level=meta["level"], env_id=ds.env_id,
-                       dataset=ds.source, seed=args.seed, steps=args.total_steps, updates_per_s=timer.rate(),
-                       checkpoint=str(ckpt_path))
-    print(f"offline: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
-          f"next: python align.py --ckpt {ckpt_path}", flush=True)
+    run.finish(script="sac_ml.py", method="SAC+ML", env=meta["env"], level=meta["level"], env_id=ds.env_id,
+               dataset=ds.source, seed=args.seed, steps=args.total_steps, updates_per_s=timer.rate(),
+               checkpoint=str(ckpt_path), next_step=f"python align.py --ckpt {ckpt_path}")
 
 
 if __name__ == "__main__":

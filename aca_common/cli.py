@@ -4,6 +4,7 @@ torch's set-up (seeds, threads, device)."""
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
 from typing import Callable, Optional
 
 import numpy as np
@@ -19,6 +20,31 @@ class AlreadyDone(Exception):
 
 class NonFiniteError(Exception):
     """Training diverged (a non-finite loss or parameter): one line, exit status 3."""
+
+
+@dataclass(kw_only=True)
+class RunFlags:
+    """The run flags every training script shares (where it runs, how it logs); a script's `Args`
+    adds its own flags to these (`class Args(C.RunFlags)`)."""
+
+    resume: bool = False
+    """continue the run in --run-dir from its last checkpoint"""
+    overwrite: bool = False
+    """replace a run already in --run-dir"""
+    device: str = "cpu"
+    """torch device (cpu, cuda, cuda:1, ...)"""
+    threads: int = 1
+    """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
+    capture_video: bool = False
+    """record one evaluation episode to <run dir>/videos/ at the first and the last evaluation (headless: MUJOCO_GL=egl)"""
+    track: bool = False
+    """log to Weights & Biases (needs wandb)"""
+    wandb_project_name: str = "aca"
+    """W&B project (with --track)"""
+    wandb_entity: Optional[str] = None
+    """W&B entity, a team or user (with --track)"""
+    wandb_group: Optional[str] = None
+    """W&B group (with --track; sweep.py passes one per sweep)"""
 
 
 # What every numeric flag of every script must satisfy, by its name; checked before any work starts.

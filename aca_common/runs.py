@@ -1,5 +1,5 @@
 """Run directories (tensorboard, evals.csv, diagnostics.csv, summary.json), the non-finite
-guard, the progress bar and the update timer."""
+guard, the progress bar, the online environment's episodes and the update timer."""
 
 from __future__ import annotations
 
@@ -299,19 +299,22 @@ class Run:
         tmp.write_text(json.dumps(summary, indent=2, default=float))
         os.replace(tmp, self.dir / "summary.json")
 
-    def finish(self, **summary) -> dict:
+    def finish(self, next_step: Optional[str] = None, **summary) -> dict:
         """The end of a run: summary.json with the fields given, the last evaluation's return and
         normalised score, the change from `offline_normalized_score` where one is given (`delta`),
-        the wall time of the training loop and every flag; then the directory is released.
-        Returns the last evaluation."""
+        the wall time of the training loop and every flag; then the directory is released, and one
+        line says the result (and `next_step`, the command to run next). Returns the last evaluation."""
         final = self.evals[-1]
         summary.update(final_return=final["return_mean"], final_normalized_score=final["normalized_score"])
+        off = summary.get("offline_normalized_score")
         if "offline_normalized_score" in summary:
-            off = summary["offline_normalized_score"]
             summary["delta"] = None if off is None else final["normalized_score"] - off
         summary.setdefault("wall_s", time.time() - self.t_loop)
         self.write_summary(**summary)
         self.close()
+        print(f"{summary.get('method', self.script)}: return {final['return_mean']:.1f}, normalised score "
+              f"{final['normalized_score']:.1f}" + ("" if off is None else f" (offline {off:.1f})") + f"; {self.dir}"
+              + (f"\nnext: {next_step}" if next_step else ""), flush=True)
         return final
 
     def close(self) -> None:
@@ -390,6 +393,29 @@ class LineProgress:
 
     def close(self) -> None:
         pass
+
+
+class Episodes:
+    """The online environment, one transition at a time: `obs` is the current observation, a
+    finished episode resets the env and logs charts/episodic_return and charts/episodic_length."""
+
+    def __init__(self, env, run: "Run", seed: int, log_offset: int = 0):
+        self.env, self.run, self.log_offset = env, run, log_offset
+        self.obs, _ = env.reset(seed=seed)
+        self.ret, self.len = 0.0, 0
+
+    def step(self, action, step: int):
+        """Take `action` at env step `step`; returns (obs, action, reward, next_obs, terminated) for
+        the buffer: a time-limit truncation is not terminal (we bootstrap through it)."""
+        obs = self.obs
+        next_obs, reward, term, trunc, _ = self.env.step(action)
+        self.ret, self.len, self.obs = self.ret + reward, self.len + 1, next_obs
+        if term or trunc:
+            self.run.log_many({"charts/episodic_return": self.ret, "charts/episodic_length": self.len},
+                              self.log_offset + step)
+            self.obs, _ = self.env.reset()
+            self.ret, self.len = 0.0, 0
+        return obs, action, reward, next_obs, term
 
 
 def due(done: int, every: int, total: int) -> bool:

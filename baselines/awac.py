@@ -32,7 +32,9 @@ import torch.nn.functional as F  # noqa: E402
 
 
 @dataclass
-class Args:
+class Args(C.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+
     env: str = "hopper"
     """environment: hopper, halfcheetah or walker2d"""
     level: Optional[str] = None
@@ -71,24 +73,6 @@ class Args:
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__awac__<seed>)"""
-    resume: bool = False
-    """continue the run in --run-dir from its last checkpoint"""
-    overwrite: bool = False
-    """replace a run already in --run-dir"""
-    device: str = "cpu"
-    """torch device (cpu, cuda, ...)"""
-    threads: int = 1
-    """torch CPU threads"""
-    capture_video: bool = False
-    """record one evaluation episode to <run dir>/videos/ at the first and the last evaluation (headless: MUJOCO_GL=egl)"""
-    track: bool = False
-    """log to Weights & Biases (needs wandb)"""
-    wandb_project_name: str = "aca"
-    """W&B project (with --track)"""
-    wandb_entity: Optional[str] = None
-    """W&B entity, a team or user (with --track)"""
-    wandb_group: Optional[str] = None
-    """W&B group (with --track; sweep.py passes one per sweep)"""
 
 
 class AWACPolicy(nn.Module):
@@ -248,18 +232,11 @@ def main():
     # ---- online ----------------------------------------------------------------------------
     if on_start == 0:
         do_eval("online", 0)
-    obs, _ = env.reset(seed=args.seed + on_start)
-    ep_ret = 0.0
+    episodes = C.Episodes(env, run, seed=args.seed + on_start, log_offset=args.offline_steps)
     timer_on = C.Timer()
     for step in run.steps(on_start, args.total_steps, save_online, args.ckpt_every, desc="awac online"):
-        action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None], False)[0].cpu().numpy()
-        next_obs, reward, term, trunc, _ = env.step(action)
-        rb.add(obs, action, reward, next_obs, term)
-        ep_ret, obs = ep_ret + reward, next_obs
-        if term or trunc:
-            run.log("charts/episodic_return", ep_ret, args.offline_steps + step)
-            obs, _ = env.reset()
-            ep_ret = 0.0
+        obs = torch.as_tensor(episodes.obs, dtype=torch.float32, device=device)[None]
+        rb.add(*episodes.step(actor.act(obs, deterministic=False)[0].cpu().numpy(), step))
         with timer_on:
             out = update(net, opts, rb.sample(args.batch_size), args)
         done = step + 1
@@ -271,13 +248,11 @@ def main():
             do_eval("online", done)
     guard.check(args.offline_steps + args.total_steps)
     save_online(args.total_steps)
-    final = run.finish(script="baselines/awac.py", method="AWAC", env=meta["env"], level=meta["level"], env_id=ds.env_id,
-                       dataset=ds.source, seed=args.seed, steps=args.total_steps, offline_steps=args.offline_steps,
-                       offline_normalized_score=offline_score, offline_run_dir=str(run.dir),
-                       updates_per_s=timer_on.rate() if timer_on.count else timer.rate(),
-                       offline_updates_per_s=timer.rate(), wall_s=time.time() - t0,
-                       checkpoint=str(on_path))
-    print(f"AWAC: offline {offline_score:.1f} -> online {final['normalized_score']:.1f}; {run.dir}", flush=True)
+    run.finish(script="baselines/awac.py", method="AWAC", env=meta["env"], level=meta["level"], env_id=ds.env_id,
+               dataset=ds.source, seed=args.seed, steps=args.total_steps, offline_steps=args.offline_steps,
+               offline_normalized_score=offline_score, offline_run_dir=str(run.dir),
+               updates_per_s=timer_on.rate() if timer_on.count else timer.rate(), offline_updates_per_s=timer.rate(),
+               wall_s=time.time() - t0, checkpoint=str(on_path))
 
 
 if __name__ == "__main__":

@@ -40,7 +40,9 @@ import torch.nn.functional as F  # noqa: E402
 
 
 @dataclass
-class Args:
+class Args(C.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+
     ckpt: str
     """offline checkpoint (baselines/cql.py's offline.pt; sac_ml.py's for the paper's Figure 3)"""
     env: Optional[str] = None
@@ -91,24 +93,6 @@ class Args:
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__br_from_<algo>__<seed>)"""
-    resume: bool = False
-    """continue the run in --run-dir from its last checkpoint"""
-    overwrite: bool = False
-    """replace a run already in --run-dir"""
-    device: str = "cpu"
-    """torch device (cpu, cuda, ...)"""
-    threads: int = 1
-    """torch CPU threads"""
-    capture_video: bool = False
-    """record one evaluation episode to <run dir>/videos/ at the first and the last evaluation (headless: MUJOCO_GL=egl)"""
-    track: bool = False
-    """log to Weights & Biases (needs wandb)"""
-    wandb_project_name: str = "aca"
-    """W&B project (with --track)"""
-    wandb_entity: Optional[str] = None
-    """W&B entity, a team or user (with --track)"""
-    wandb_group: Optional[str] = None
-    """W&B group (with --track; sweep.py passes one per sweep)"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -396,21 +380,13 @@ def main():
 
     if step0 == 0:
         do_eval(0)
-    obs, _ = env.reset(seed=args.seed + step0)
-    ep_ret = 0.0
+    episodes = C.Episodes(env, run, seed=args.seed + step0)
     timer = C.Timer()
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf, wnet))
     for step in run.steps(step0, args.total_steps, save, args.ckpt_every):
-        action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None],
-                           deterministic=False)[0].cpu().numpy()
-        next_obs, reward, term, trunc, _ = env.step(action)
-        i_new = pb.add(obs, action, reward, next_obs, term)
+        obs = torch.as_tensor(episodes.obs, dtype=torch.float32, device=device)[None]
+        i_new = pb.add(*episodes.step(actor.act(obs, deterministic=False)[0].cpu().numpy(), step))
         on_fifo.add(rb.obs[i_new:i_new + 1], rb.act[i_new:i_new + 1])
-        ep_ret, obs = ep_ret + reward, next_obs
-        if term or trunc:
-            run.log("charts/episodic_return", ep_ret, step)
-            obs, _ = env.reset()
-            ep_ret = 0.0
         with timer:
             idx = pb.draw(args.batch_size)
             out = update(net, opts, pb.batch(idx), off_fifo, on_fifo, args, target_entropy)
@@ -434,12 +410,10 @@ def main():
     guard.check(n_updates)
     save(args.total_steps)
     method = {"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]] + (" [carried Adam]" if args.carry_optimizers else "")
-    final = run.finish(script="baselines/balanced_replay.py", method=method, env=env_name, level=level,
-                       env_id=ds.env_id, dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
-                       offline_normalized_score=offline_evals[-1]["normalized_score"] if offline_evals else None,
-                       offline_run_dir=meta["offline_run_dir"], updates_per_s=timer.rate(), checkpoint=str(ckpt_path))
-    print(f"online BR: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
-          f"{run.dir}", flush=True)
+    run.finish(script="baselines/balanced_replay.py", method=method, env=env_name, level=level,
+               env_id=ds.env_id, dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
+               offline_normalized_score=offline_evals[-1]["normalized_score"] if offline_evals else None,
+               offline_run_dir=meta["offline_run_dir"], updates_per_s=timer.rate(), checkpoint=str(ckpt_path))
 
 
 if __name__ == "__main__":

@@ -37,7 +37,9 @@ import torch.nn.functional as F  # noqa: E402
 
 
 @dataclass
-class Args:
+class Args(C.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+
     env: str = "hopper"
     """environment: hopper, halfcheetah or walker2d"""
     level: Optional[str] = None
@@ -84,26 +86,8 @@ class Args:
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__cql__<seed>)"""
-    resume: bool = False
-    """continue the run in --run-dir from its last checkpoint"""
-    overwrite: bool = False
-    """replace a run already in --run-dir"""
-    device: str = "cpu"
-    """torch device (cpu, cuda, ...)"""
-    threads: int = 1
-    """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
     bf16: bool = False
     """score the penalty's sampled actions with bf16 hidden layers (fast on AMX CPUs and GPUs; see benchmarks/RESULTS.md)"""
-    capture_video: bool = False
-    """record one evaluation episode to <run dir>/videos/ at the first and the last evaluation (headless: MUJOCO_GL=egl)"""
-    track: bool = False
-    """log to Weights & Biases (needs wandb)"""
-    wandb_project_name: str = "aca"
-    """W&B project (with --track)"""
-    wandb_entity: Optional[str] = None
-    """W&B entity, a team or user (with --track)"""
-    wandb_group: Optional[str] = None
-    """W&B group (with --track; sweep.py passes one per sweep)"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -336,11 +320,9 @@ def main():
             do_eval(done)
     guard.check(args.total_steps)
     save(args.total_steps)
-    final = run.finish(script="baselines/cql.py", method="CQL", env=meta["env"], level=meta["level"], env_id=ds.env_id,
-                       dataset=ds.source, seed=args.seed, steps=args.total_steps, updates_per_s=timer.rate(),
-                       checkpoint=str(ckpt_path))
-    print(f"offline CQL: return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
-          f"{ckpt_path}", flush=True)
+    run.finish(script="baselines/cql.py", method="CQL", env=meta["env"], level=meta["level"], env_id=ds.env_id,
+               dataset=ds.source, seed=args.seed, steps=args.total_steps, updates_per_s=timer.rate(),
+               checkpoint=str(ckpt_path), next_step=f"python baselines/balanced_replay.py --ckpt {ckpt_path}")
 
 
 if __name__ == "__main__":

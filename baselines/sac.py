@@ -35,7 +35,9 @@ import torch.nn.functional as F  # noqa: E402
 
 
 @dataclass
-class Args:
+class Args(C.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+
     env: str = "hopper"
     """environment: hopper, halfcheetah or walker2d"""
     level: Optional[str] = None
@@ -82,24 +84,6 @@ class Args:
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__sac__<seed>, or __sac_scratch__ without --ckpt)"""
-    resume: bool = False
-    """continue the run in --run-dir from its last checkpoint"""
-    overwrite: bool = False
-    """replace a run already in --run-dir"""
-    device: str = "cpu"
-    """torch device (cpu, cuda, cuda:1, ...)"""
-    threads: int = 1
-    """torch CPU threads (set explicitly: spin-waiting threads collapse on a busy machine)"""
-    capture_video: bool = False
-    """record one evaluation episode to <run dir>/videos/ at the first and the last evaluation (headless: MUJOCO_GL=egl)"""
-    track: bool = False
-    """log to Weights & Biases (needs wandb)"""
-    wandb_project_name: str = "aca"
-    """W&B project (with --track)"""
-    wandb_entity: Optional[str] = None
-    """W&B entity, a team or user (with --track)"""
-    wandb_group: Optional[str] = None
-    """W&B group (with --track; sweep.py passes one per sweep)"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -332,24 +316,16 @@ def main():
         if snaps is not None:
             snaps.add(0, actor, row)
 
-    obs, _ = env.reset(seed=args.seed + start_step)
-    ep_ret, ep_len = 0.0, 0
+    episodes = C.Episodes(env, run, seed=args.seed + start_step)
     timer = C.Timer()
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf))
     for step in run.steps(start_step, args.total_steps, save, args.ckpt_every):
         if step < args.random_steps:
             action = np.random.uniform(-1, 1, act_dim).astype(np.float32)
         else:
-            action = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None],
-                               deterministic=False)[0].cpu().numpy()
-        next_obs, reward, term, trunc, _ = env.step(action)
-        rb.add(obs, action, reward, next_obs, term)  # a time-limit truncation is not terminal
-        ep_ret, ep_len, obs = ep_ret + reward, ep_len + 1, next_obs
-        if term or trunc:
-            run.log_many({"charts/episodic_return": ep_ret, "charts/episodic_length": ep_len}, step)
-            obs, _ = env.reset()
-            ep_ret, ep_len = 0.0, 0
-
+            obs = torch.as_tensor(episodes.obs, dtype=torch.float32, device=device)[None]
+            action = actor.act(obs, deterministic=False)[0].cpu().numpy()
+        rb.add(*episodes.step(action, step))
         if rb.size > args.batch_size:
             with timer:
                 batch = rb.sample(args.batch_size)
@@ -376,13 +352,10 @@ def main():
     offline_evals = blob.get("evals", []) if blob is not None else []
     method = {"sac_scratch": "SAC", "sac_from_sac_ml": "SAC->SAC", "sac_from_cql": "CQL->SAC"}[script]
     method += " [carried Adam]" if blob is not None and args.carry_optimizers else ""
-    final = run.finish(script=f"baselines/sac.py ({script})", method=method, env=env_name, level=level, env_id=env_id,
-                       dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
-                       offline_normalized_score=offline_evals[-1]["normalized_score"] if offline_evals else None,
-                       offline_run_dir=str(Path(args.ckpt).resolve().parent) if args.ckpt else None,
-                       updates_per_s=timer.rate())
-    print(f"final return {final['return_mean']:.1f}, normalised score {final['normalized_score']:.1f}; "
-          f"{run.dir}", flush=True)
+    run.finish(script=f"baselines/sac.py ({script})", method=method, env=env_name, level=level, env_id=env_id,
+               dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
+               offline_normalized_score=offline_evals[-1]["normalized_score"] if offline_evals else None,
+               offline_run_dir=str(Path(args.ckpt).resolve().parent) if args.ckpt else None, updates_per_s=timer.rate())
 
 
 if __name__ == "__main__":

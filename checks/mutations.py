@@ -62,7 +62,7 @@ MUTATIONS = [
     ("br_exponent", "baselines/balanced_replay.py", "t = 1.0 / temperature", "t = temperature", "priority exponent 1/T"),
     ("br_entry", "baselines/balanced_replay.py", "self.prio[i] = self.max_prio", "self.prio[i] = 1.0",
      "new samples not at the max priority"),
-    ("r_init_by_q", "aca_online.py", 'rf.load_state_dict(blob["qf_offline"])', 'rf.load_state_dict(blob["rf"])',
+    ("r_init_by_q", "aca_online.py", 'r_init = "rf" if args.ablation == "none" else "qf_offline"', 'r_init = "rf"',
      "ablation R init by Q starting from Z instead"),
     ("score_x10", "aca_common/envs.py", "return 100.0 * (ret - ref_min) / (ref_max - ref_min)",
      "return 1000.0 * (ret - ref_min) / (ref_max - ref_min)", "normalised score x 10"),

@@ -189,14 +189,20 @@ def test_help_lists_every_flag_with_its_docstring(script):
 
     from conftest import ROOT
 
-    tree = ast.parse((ROOT / script).read_text())
-    cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Args")
-    fields = []
-    for i, node in enumerate(cls.body):
-        if isinstance(node, ast.AnnAssign):
-            doc = cls.body[i + 1]
-            assert isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant), f"{node.target.id} has no docstring"
-            fields.append((node.target.id, doc.value.value))
+    def fields_of(path, name):
+        cls = next(n for n in ast.parse(path.read_text()).body if isinstance(n, ast.ClassDef) and n.name == name)
+        out = [f for b in cls.bases if ast.unparse(b) == "C.RunFlags"  # the shared run flags' own class body
+               for f in fields_of(ROOT / "aca_common/cli.py", "RunFlags")]
+        for i, node in enumerate(cls.body):
+            if isinstance(node, ast.AnnAssign):
+                doc = cls.body[i + 1]
+                assert isinstance(doc, ast.Expr) and isinstance(doc.value, ast.Constant), f"{node.target.id} has no docstring"
+                out.append((node.target.id, doc.value.value))
+        return out
+
+    fields = fields_of(ROOT / script, "Args")
+    if script in ("sac_ml.py", "aca_online.py") or script.startswith("baselines/"):  # the training scripts
+        assert {"resume", "device", "threads", "track"} <= {f for f, _ in fields}, script
     p = run_script(script, "--help")
     assert p.returncode == 0, p.stderr[-2000:]
     text = re.sub(r"[\s│─╭╮╰╯]+", " ", p.stdout)

@@ -62,3 +62,42 @@ def test_capture_video_writes_mp4_or_says_why(tmp_path):
     vids = sorted(f.name for f in (tmp_path / "r" / "videos").iterdir())
     assert vids == ["offline-0000000.mp4", "offline-0000010.mp4"]
     assert all((tmp_path / "r" / "videos" / v).stat().st_size > 1000 for v in vids)
+
+
+def test_episodes_log_each_finished_episode_and_keep_truncation_non_terminal():
+    """A scripted env ends its first episode by termination after 2 steps and its second by a
+    time-limit truncation after 3; rewards are 1, 2, 3, ...: the logged returns are 1+2 and 3+4+5,
+    the lengths 2 and 3, at the env step (plus the offset) where each episode ended; the transition
+    returned is (obs before, action, reward, obs after, terminated), truncation not terminal."""
+
+    class Scripted:
+        ends = {2: (True, False), 5: (False, True)}  # step count -> (terminated, truncated)
+
+        def __init__(self):
+            self.t, self.resets = 0, []
+
+        def reset(self, seed=None):
+            self.resets.append(seed)
+            return f"o{self.t}", {}
+
+        def step(self, action):
+            self.t += 1
+            term, trunc = self.ends.get(self.t, (False, False))
+            return f"o{self.t}", float(self.t), term, trunc, {}
+
+    class Log:
+        def __init__(self):
+            self.rows = []
+
+        def log_many(self, values, step):
+            self.rows.append((step, values))
+
+    env, log = Scripted(), Log()
+    ep = C.Episodes(env, log, seed=7, log_offset=100)
+    out = [ep.step(f"a{i}", i) for i in range(5)]
+    assert env.resets == [7, None, None]
+    assert [o[4] for o in out] == [False, True, False, False, False]  # terminated only; truncated stays False
+    assert out[0] == ("o0", "a0", 1.0, "o1", False) and out[2][0] == "o2"  # after reset, obs is the reset's
+    assert log.rows == [(101, {"charts/episodic_return": 3.0, "charts/episodic_length": 2}),
+                        (104, {"charts/episodic_return": 12.0, "charts/episodic_length": 3})]
+    assert ep.ret == 0.0 and ep.len == 0

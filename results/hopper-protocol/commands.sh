@@ -17,7 +17,19 @@ OFF=$R/hopper-${LEVEL}__sac_ml__${SEED}
 #    141,980 (medium) and 71,068 (expert) updates; resumed from there (--resume, same worktree), the
 #    medium run finished and was aligned; the expert run was stopped again by SIGTERM (its committed
 #    offline.pt continues the same way). Seed 2's online phases also run at 0916713.
-python sac_ml.py --env hopper --level $LEVEL --seed $SEED --total-steps 500000 --eval-every 5000 \
+# 0. The study's data. It ran on the built-in hopper data of its time, whose medium level is rolled
+#    out from the agent's 120k snapshot; the built-in medium now comes from the 190k snapshot (the
+#    sampled-return rule, README "Datasets"), expert is unchanged. For medium, rebuild the study's
+#    file from the committed agent with the old pin (the same 1M transitions, bitwise, as the
+#    study's cached file) and train on it.
+DATA=()
+if [ "$LEVEL" = medium ]; then
+  A=$R/agent-hopper-120k; mkdir -p $A; cp agents/hopper/* $A/
+  echo '{"medium": "policy_0120000.pt", "expert": "policy_0240000.pt"}' > $A/levels.json
+  [ -f $R/data/hopper-medium.hdf5 ] || python make_dataset.py --env hopper --snapshots $A --levels medium --out $R/data
+  DATA=(--dataset $R/data/hopper-medium.hdf5)
+fi
+python sac_ml.py --env hopper --level $LEVEL "${DATA[@]}" --seed $SEED --total-steps 500000 --eval-every 5000 \
     --eval-episodes 10 --ckpt-every 25000 --run-dir $OFF --threads 1
 # 2. alignment, then the two online phases from the same checkpoints, 100k steps, an evaluation
 #    every 1000, both with fresh Adam states (the rule for every transfer)

@@ -415,7 +415,10 @@ def main():
     save(args.total_steps)
     method = {"none": "ACA", "bc-only": "ACA (BC only)", "r-init-by-q": "ACA (R init by Q)"}[args.ablation]
     method = ("CQL->" if meta.get("offline_algo") == "cql" else "SAC->") + method
-    variants = [v for v, on in (("consistent Z", (blob.get("report") or {}).get("z_target") == "consistent"),
+    rep = blob.get("report") or {}
+    variants = [v for v, on in (("consistent Z", rep.get("z_target") == "consistent"),
+                                (f"Z refined {rep.get('z_fit_steps')}", rep.get("z_source") == "offline checkpoint"
+                                 and bool(rep.get("z_fit_steps"))),
                                 ("carried Adam", bool(blob.get("optimizers")))) if on] + changed
     method += f" [{', '.join(variants)}]" if variants else ""  # variants of the paper's defaults stay apart
     run.finish(script="aca_online.py", method=method, env=env_name, level=level, env_id=env_id,

@@ -114,6 +114,19 @@ def test_no_offline_data_raises_beta_by_half_where_appendix_f_says(aligned, tmp_
     assert f"beta {expect}," in p.stdout and "top-0 episodes" in p.stdout, p.stdout
 
 
+def test_a_refined_z_names_the_online_runs_method(aligned, tmp_path):
+    """Z refined in align.py (--refine-steps) is a variant of the paper's alignment: the online run's
+    method says so, as it does for a changed setting."""
+    off = aligned.parent / "offline.pt"
+    p = run_script("align.py", "--ckpt", off, "--refine-steps", 5, "--diag-samples", 200, "--no-figure",
+                   "--run-dir", tmp_path / "al")
+    assert p.returncode == 0, p.stderr[-2000:]
+    p = run_script("aca_online.py", "--ckpt", tmp_path / "al" / "aligned.pt", "--total-steps", 30, "--eval-every", 0,
+                   "--eval-episodes", 1, "--run-dir", tmp_path / "on")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads((tmp_path / "on" / "summary.json").read_text())["method"] == "SAC->ACA [Z refined 5]"
+
+
 def _fake_run(root, name, method, seed, offline, online, level="medium"):
     d = root / name
     d.mkdir(parents=True)

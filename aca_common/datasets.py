@@ -367,17 +367,20 @@ def write_manifest(snapshots_dir, manifest: dict) -> None:
 class PolicySnapshots:
     """A behaviour agent's snapshot dir (baselines/sac.py --snapshot-dir), which make_dataset.py
     reads: policy_<step>.pt files (actor_config, actor) and manifest.json, the env, the trainer,
-    a uniform-random policy's return and each snapshot's evaluated return. A dir that already
-    holds a manifest is continued only with `resume`."""
+    a uniform-random policy's return, the uniform-random warm-up steps (medium-replay rolls them out
+    too), the training command, and each snapshot's evaluated return. A dir that already holds a
+    manifest is continued only with `resume`."""
 
-    def __init__(self, directory, resume: bool, env: str, env_id: str, seed: int, episodes: int):
+    def __init__(self, directory, resume: bool, env: str, env_id: str, seed: int, episodes: int,
+                 random_steps: int = 0):
         self.dir = Path(directory)
         self.dir.mkdir(parents=True, exist_ok=True)
         mf = self.dir / "manifest.json"
         if mf.is_file() and not resume:
             raise UserError(f"snapshot dir {self.dir} already holds a manifest; use another --snapshot-dir or --resume")
         self.manifest = json.loads(mf.read_text()) if mf.is_file() else dict(
-            env=env, env_id=env_id, seed=seed, trainer="baselines/sac.py", snapshots=[],
+            env=env, env_id=env_id, seed=seed, trainer="baselines/sac.py", snapshots=[], random_steps=random_steps,
+            training_command=" ".join(["python", *sys.argv]),
             random_return=float(evaluate(None, env_id, episodes, 10_000, random_actions=True)[0].mean()))
 
     def add(self, step: int, actor, row: dict) -> None:

@@ -290,7 +290,7 @@ def main():
         rb.add_dataset(ds)  # SAC->SAC / CQL->SAC: prefill with ALL dataset transitions
 
     snaps = None if args.snapshot_dir is None else C.PolicySnapshots(args.snapshot_dir, args.resume, env_name, env_id,
-                                                                     args.seed, args.eval_episodes)
+                                                                     args.seed, args.eval_episodes, args.random_steps)
 
     ckpt_path = run.dir / "online.pt"
     modules = dict(actor=actor, qf=qf, qf_target=qf_target, log_temperature=log_alpha, buffer=rb)

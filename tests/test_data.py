@@ -284,3 +284,19 @@ def test_measure_snapshots_writes_sampled_returns(tiny_agent, tmp_path):
     man = json.loads((agent / "manifest.json").read_text())
     assert all("sampled_return" in s and s["sampled_episodes"] == 2 for s in man["snapshots"])
     assert "medium:" in p.stdout and "expert:" in p.stdout
+
+
+def test_a_behaviour_agent_records_what_make_dataset_needs(tmp_path):
+    """baselines/sac.py --snapshot-dir writes a snapshot and its evaluation every --snapshot-every
+    steps, and the manifest keeps the uniform-random warm-up length (medium-replay rolls it out
+    first) and the command that trained the agent."""
+    snaps = tmp_path / "agent"
+    p = run_script("baselines/sac.py", "--env", "hopper", "--total-steps", 300, "--random-steps", 100, "--batch-size", 32,
+                   "--eval-every", 150, "--eval-episodes", 1, "--snapshot-dir", snaps, "--snapshot-every", 150,
+                   "--run-dir", tmp_path / "run")
+    assert p.returncode == 0, p.stderr[-2000:]
+    man = json.loads((snaps / "manifest.json").read_text())
+    assert [s["step"] for s in man["snapshots"]] == [0, 150, 300]
+    assert all((snaps / s["file"]).is_file() for s in man["snapshots"])
+    assert man["random_steps"] == 100 and "--snapshot-dir" in man["training_command"]
+    assert man["env"] == "hopper" and man["env_id"] == "Hopper-v4"

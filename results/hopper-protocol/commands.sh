@@ -15,8 +15,9 @@ OFF=$R/hopper-${LEVEL}__sac_ml__${SEED}
 #      mkdir -p $R && cp -r results/hopper-protocol/runs/hopper-${LEVEL}__sac_ml__${SEED} $R/
 #    and add --resume below. Seed 2 of both levels ran at 0916713 and was stopped by SIGTERM at
 #    141,980 (medium) and 71,068 (expert) updates; resumed from there (--resume, same worktree), the
-#    medium run finished and was aligned; the expert run was stopped again by SIGTERM (its committed
-#    offline.pt continues the same way). Seed 2's online phases also run at 0916713.
+#    medium run finished and was aligned; the expert run was stopped again by SIGTERM at 411,619 and
+#    resumed the same way to its end. Seed 2's online phases also ran at 0916713 (expert's ACA and
+#    SAC->SAC as two processes side by side; the order does not matter, each has its own seed).
 # 0. The study's data. It ran on the built-in hopper data of its time, whose medium level is rolled
 #    out from the agent's 120k snapshot; the built-in medium now comes from the 190k snapshot (the
 #    sampled-return rule, README "Datasets"), expert is unchanged. For medium, rebuild the study's

@@ -309,10 +309,7 @@ def main():
     meta = dict(blob["meta"])
     env_name = args.env or meta["env"]
     level = args.level or meta["level"]
-    if not level:
-        raise C.UserError(f"the level of {meta.get('dataset')} is unknown (neither its name nor its metadata says); "
-                          f"pass --level {{{','.join(C.LEVELS)}}} for the per-level settings (beta, k, prefill)")
-    info = C.check_env_level(env_name, level)
+    info = C.check_env_level(env_name, level)  # the level picks beta, k and the prefill
     env_id = meta.get("env_id", info.env_id) if args.env is None else info.env_id
 
     beta, (k0, K, k_min), top_n = LEVEL_SETTINGS[level]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Optional
 
 import numpy as np
 import torch
@@ -29,9 +30,12 @@ ENVS = {
 LEVELS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 
 
-def check_env_level(env: str, level: str) -> EnvInfo:
+def check_env_level(env: str, level: Optional[str]) -> EnvInfo:
     if env not in ENVS:
         raise UserError(f"unknown env {env!r}; choose one of {', '.join(ENVS)}")
+    if level is None:  # a dataset whose level neither its name nor its metadata gives
+        raise UserError(f"the dataset's level is unknown (neither its name nor its metadata says); pass --level "
+                        f"{{{','.join(LEVELS)}}}")
     if level not in LEVELS:
         raise UserError(f"unknown level {level!r}; choose one of {', '.join(LEVELS)}")
     return ENVS[env]

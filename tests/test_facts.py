@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import C, ROOT, run_script, sac_ml
+from conftest import C, ROOT, assert_user_error, run_script, sac_ml
 
 # D4RL's infos.py REF_MIN_SCORE / REF_MAX_SCORE for the -v2 MuJoCo datasets
 D4RL_REFS = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0), "walker2d": (1.629008, 4592.3)}
@@ -267,3 +267,18 @@ def test_policy_fragility_check_shifts_the_mean_by_sigma_times_delta(aligned):
     info = C.check_env_level(blob["meta"]["env"], blob["meta"]["level"])
     rets, _ = C.evaluate(actor, blob["meta"]["env_id"], 2, seed=0)
     assert float(rows[0][2]) == pytest.approx(C.normalized_score(float(rets.mean()), info.ref_min, info.ref_max), abs=0.06)
+
+
+def test_an_aligned_checkpoint_of_unknown_level_asks_for_level(aligned, tmp_path):
+    """The per-level settings need a level: an aligned checkpoint whose dataset has none (a file
+    named neither by D4RL's nor by our scheme, no metadata) is a one-line error asking for --level,
+    and --level makes it run."""
+    blob = C.load_checkpoint(aligned)
+    blob["meta"]["level"] = None
+    bad = tmp_path / "aligned.pt"
+    torch.save(blob, bad)
+    assert_user_error(run_script("aca_online.py", "--ckpt", bad, "--total-steps", 5, "--run-dir", tmp_path / "a"),
+                      "pass --level")
+    p = run_script("aca_online.py", "--ckpt", bad, "--level", "medium", "--total-steps", 5, "--eval-every", 0,
+                   "--eval-episodes", 1, "--run-dir", tmp_path / "b")
+    assert p.returncode == 0, p.stderr[-2000:]

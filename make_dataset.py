@@ -221,7 +221,7 @@ def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level:
                 seed: int = 0, refs: Optional[tuple] = None) -> Path:
     """Write one D4RL-layout HDF5 file for env/level built from the behaviour snapshots."""
     info = C.check_env_level(env, level)
-    snapshots = Path(snapshots) if snapshots is not None else C.AGENTS_DIR / env
+    snapshots = Path(snapshots) if snapshots is not None else C.agents_dir() / env
     if not (snapshots / "manifest.json").is_file():
         raise C.UserError(f"no manifest.json in snapshot dir {snapshots}; train with `python baselines/sac.py "
                         f"--env {env} --random-steps 5000 --snapshot-dir {snapshots}`")
@@ -339,7 +339,7 @@ def main():
     C.check_env_level(args.env, "medium")
     for level in args.levels:
         C.check_env_level(args.env, level)
-    snaps = Path(args.snapshots) if args.snapshots else C.AGENTS_DIR / args.env
+    snaps = Path(args.snapshots) if args.snapshots else C.agents_dir() / args.env
     if args.snapshots is None:
         C.agent_manifest(args.env)  # says which command builds the agent when none is committed
     elif not (snaps / "manifest.json").is_file():

@@ -22,7 +22,12 @@ from .cli import UserError
 from .envs import ENVS, LEVELS, EnvInfo, check_env_level, evaluate, normalized_score
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
-AGENTS_DIR = Path(os.environ.get("ACA_AGENTS_DIR", REPO_ROOT / "agents"))  # committed behaviour agents
+
+
+def agents_dir() -> Path:
+    """The committed behaviour agents (agents/<env>/), or $ACA_AGENTS_DIR (read at each call)."""
+    return Path(os.environ.get("ACA_AGENTS_DIR", REPO_ROOT / "agents"))
+
 
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
 
@@ -396,7 +401,7 @@ class PolicySnapshots:
 
 def agent_manifest(env: str) -> dict:
     """The committed behaviour-agent snapshots of `env` (agents/<env>/manifest.json)."""
-    f = AGENTS_DIR / env / "manifest.json"
+    f = agents_dir() / env / "manifest.json"
     if not f.is_file():
         raise UserError(f"no behaviour agent for {env} is committed (agents/{env}/manifest.json); build one with "
                         f"`python baselines/sac.py --env {env} --total-steps 1000000 --random-steps 5000 "
@@ -417,10 +422,10 @@ def builtin_path(env: str, level: str) -> Path:
     h = hashlib.sha256(f"{level}:{level_size(env, level, None)}".encode())
     for snap in base:
         h.update(snap["file"].encode())
-        h.update((AGENTS_DIR / env / snap["file"]).read_bytes())
+        h.update((agents_dir() / env / snap["file"]).read_bytes())
     # every level's metadata carries the expert's reference return
     h.update(picks["expert"]["file"].encode())
-    h.update((AGENTS_DIR / env / picks["expert"]["file"]).read_bytes())
+    h.update((agents_dir() / env / picks["expert"]["file"]).read_bytes())
     return builtin_dir() / f"{env}-{level}-{h.hexdigest()[:10]}.hdf5"
 
 

@@ -499,7 +499,7 @@ def eval_cost():
     actor = sac_ml.Actor(OBS, ACT)
     try:
         picks = C.pick_snapshots(C.agent_manifest("hopper"))
-        actor = make_dataset.load_snapshot_policy("hopper", picks["expert"], C.AGENTS_DIR / "hopper")
+        actor = make_dataset.load_snapshot_policy("hopper", picks["expert"], C.agents_dir() / "hopper")
     except C.UserError:
         pass
     t = time.perf_counter()

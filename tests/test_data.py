@@ -129,9 +129,6 @@ def test_pick_snapshots(tiny_agent):
 def test_builtin_source_builds_once_and_caches(tmp_path, tiny_agent, monkeypatch):
     """builtin:<env>-<level> is built on first use (by make_dataset.py --cache, in a subprocess
     that sees the same environment) and served from the cache afterwards."""
-    import aca_common.datasets as D
-
-    monkeypatch.setattr(D, "AGENTS_DIR", tiny_agent.parent)
     monkeypatch.setenv("ACA_AGENTS_DIR", str(tiny_agent.parent))
     monkeypatch.setenv("ACA_BUILTIN_STEPS", "500")
     monkeypatch.setenv("ACA_DATA_DIR", str(tmp_path / "cache"))

@@ -398,10 +398,12 @@ def main():
                 n_updates += 1
             guard.update(n_updates, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"], alpha_loss=out["alpha_loss"])
             if n_updates % 1000 == 0 or n_updates <= 10:
-                run.log_many({f"losses/{n}": out[n].item() for n in ("actor_loss", "alpha", "alpha_loss")} | {
-                    "losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
-                    "losses/actor_grad_norm": out["grad_norm"].item(), "losses/C_beta": out["c_beta"].mean().item(),
-                    "charts/k": k, "charts/SPS": run.sps(step + 1)}, step + 1)
+                run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
+                              "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
+                              "losses/alpha_loss": out["alpha_loss"].item(),
+                              "losses/actor_grad_norm": out["grad_norm"].item(),
+                              "losses/C_beta": out["c_beta"].mean().item(), "charts/k": k,
+                              "charts/SPS": run.sps(step + 1)}, step + 1)
         done = step + 1
         if C.due(done, args.eval_every, args.total_steps):
             if out is not None:

@@ -33,7 +33,7 @@ LEVELS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 def check_env_level(env: str, level: Optional[str]) -> EnvInfo:
     if env not in ENVS:
         raise UserError(f"unknown env {env!r}; choose one of {', '.join(ENVS)}")
-    if level is None:  # a dataset whose level neither its name nor its metadata gives
+    if not level:  # None or "": a dataset whose level neither its name nor its metadata gives
         raise UserError(f"the dataset's level is unknown (neither its name nor its metadata says); pass --level "
                         f"{{{','.join(LEVELS)}}}")
     if level not in LEVELS:

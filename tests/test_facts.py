@@ -269,12 +269,13 @@ def test_policy_fragility_check_shifts_the_mean_by_sigma_times_delta(aligned):
     assert float(rows[0][2]) == pytest.approx(C.normalized_score(float(rets.mean()), info.ref_min, info.ref_max), abs=0.06)
 
 
-def test_an_aligned_checkpoint_of_unknown_level_asks_for_level(aligned, tmp_path):
+@pytest.mark.parametrize("unknown", [None, ""])
+def test_an_aligned_checkpoint_of_unknown_level_asks_for_level(aligned, tmp_path, unknown):
     """The per-level settings need a level: an aligned checkpoint whose dataset has none (a file
     named neither by D4RL's nor by our scheme, no metadata) is a one-line error asking for --level,
     and --level makes it run."""
     blob = C.load_checkpoint(aligned)
-    blob["meta"]["level"] = None
+    blob["meta"]["level"] = unknown
     bad = tmp_path / "aligned.pt"
     torch.save(blob, bad)
     assert_user_error(run_script("aca_online.py", "--ckpt", bad, "--total-steps", 5, "--run-dir", tmp_path / "a"),

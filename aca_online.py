@@ -307,8 +307,7 @@ def main():
     blob = C.load_checkpoint(args.ckpt, phases=("aligned",),
                              instead="run align.py --ckpt <offline.pt> first and pass the aligned.pt it writes")
     meta = dict(blob["meta"])
-    env_name = args.env or meta["env"]
-    level = args.level or meta["level"]
+    env_name, level = args.env or meta["env"], args.level or meta["level"]
     info = C.check_env_level(env_name, level)  # the level picks beta, k and the prefill
     env_id = meta.get("env_id", info.env_id) if args.env is None else info.env_id
 
@@ -321,19 +320,15 @@ def main():
     beta, k0, K, k_min, top_n = (level_value if flag is None else flag for flag, level_value in zip(
         (args.beta, args.k0, args.k_decay_k, args.k_min, args.top_n), defaults))
     changed = [f"{name}={v:g}" for name, v, d in zip(("beta", "k0", "K", "k_min", "top_n"), (beta, k0, K, k_min, top_n),
-                                                      defaults) if v != d] + [
-        f"{f}={getattr(args, f):g}" for f in ("rho", "actor_lr", "critic_lr", "alpha_lr", "actor_grad_clip", "batch_size",
-                                               "gamma", "tau") if getattr(args, f) != getattr(Args, f)]
+                                                      defaults) if v != d] + C.changed_flags(args, (
+        "rho", "actor_lr", "critic_lr", "alpha_lr", "actor_grad_clip", "batch_size", "gamma", "tau"))
 
     env = C.make_env(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    C.check_ckpt_dims(blob, args.ckpt, obs_dim, act_dim, env_id)
-    C.check_ckpt_env(blob, args.ckpt, env_id)
+    C.check_ckpt_env(blob, args.ckpt, env_id, obs_dim, act_dim)
     ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset) if top_n > 0 else None
     script = "aca_online" if args.ablation == "none" else f"aca_{args.ablation.replace('-', '_')}"
-    run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
-    run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track,
-                ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps)
+    run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps)
 
     actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
     actor0 = Actor.from_state(blob["actor_config"], blob["actor0"], device).requires_grad_(False)  # theta_0
@@ -356,8 +351,7 @@ def main():
     if ds is not None:
         rb.add_dataset(ds, ds.top_episodes(top_n))
 
-    dinfo = meta.get("dataset_info") or {}
-    own_refs = (dinfo.get("own_ref_min"), dinfo.get("own_ref_max"))  # the dataset's own references, if any
+    own_refs = tuple((meta.get("dataset_info") or {}).get(k) for k in ("own_ref_min", "own_ref_max"))  # if any
     offline_evals = blob.get("offline_evals", [])
     offline_score = offline_evals[-1]["normalized_score"] if offline_evals else None
     ckpt_path = run.dir / "online.pt"
@@ -396,14 +390,13 @@ def main():
                 out = update(net, opts, batch, k, beta, args, target_entropy)
                 k = k_schedule(k, k0, K, k_min)
                 n_updates += 1
-            guard.update(n_updates, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"], alpha_loss=out["alpha_loss"])
+            guard.update(n_updates, out)
             if n_updates % 1000 == 0 or n_updates <= 10:
                 run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
                               "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
-                              "losses/alpha_loss": out["alpha_loss"].item(),
-                              "losses/actor_grad_norm": out["grad_norm"].item(),
-                              "losses/C_beta": out["c_beta"].mean().item(), "charts/k": k,
-                              "charts/SPS": run.sps(step + 1)}, step + 1)
+                              "losses/alpha_loss": out["alpha_loss"].item(), "losses/actor_grad_norm": out["grad_norm"].item(),
+                              "losses/C_beta": out["c_beta"].mean().item(), "charts/k": k, "charts/SPS": run.sps(step + 1)},
+                             step + 1)
         done = step + 1
         if C.due(done, args.eval_every, args.total_steps):
             if out is not None:
@@ -412,13 +405,9 @@ def main():
             do_eval(done)
     guard.check(n_updates)
     save(args.total_steps)
-    method = {"none": "ACA", "bc-only": "ACA (BC only)", "r-init-by-q": "ACA (R init by Q)"}[args.ablation]
-    method = ("CQL->" if meta.get("offline_algo") == "cql" else "SAC->") + method
-    rep = blob.get("report") or {}
-    variants = [v for v, on in (("consistent Z", rep.get("z_target") == "consistent"),
-                                (f"Z refined {rep.get('z_fit_steps')}", rep.get("z_source") == "offline checkpoint"
-                                 and bool(rep.get("z_fit_steps"))),
-                                ("carried Adam", bool(blob.get("optimizers")))) if on] + changed
+    method = ("CQL->" if meta.get("offline_algo") == "cql" else "SAC->") + {
+        "none": "ACA", "bc-only": "ACA (BC only)", "r-init-by-q": "ACA (R init by Q)"}[args.ablation]
+    variants = C.aligned_variants(blob) + changed
     method += f" [{', '.join(variants)}]" if variants else ""  # variants of the paper's defaults stay apart
     run.finish(script="aca_online.py", method=method, env=env_name, level=level, env_id=env_id,
                dataset=meta.get("dataset"), seed=args.seed, steps=args.total_steps,

@@ -278,7 +278,7 @@ def main():
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
-            guard.update(it + 1, z_loss=loss)
+            guard.update(it + 1, dict(z_loss=loss))
             if (it + 1) % 1000 == 0:
                 bar.set_postfix(z_loss=f"{loss.item() / 2:.3g}")
             if args.ckpt_every and (it + 1) % args.ckpt_every == 0 and it + 1 < steps:

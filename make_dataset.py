@@ -61,6 +61,9 @@ class Args:
     episodes, write it into the manifest (sampled_return, its std), print the levels the rule picks, and exit"""
     measure_episodes: int = 20
     """episodes per snapshot for --measure-snapshots"""
+    describe: bool = False
+    """print what the files already in --out for --levels hold (episodes, complete episodes, their mean return and
+    scores: the lines a build ends with) and exit, building nothing"""
     cache: bool = False
     """build into the built-in cache ($ACA_DATA_DIR or ~/.cache/aca/datasets) under its cache-key names (--out unused)"""
     threads: int = 1
@@ -313,6 +316,26 @@ def install(tmp: Path, out_path: Path, env: str, level: str) -> None:
     os.replace(tmp, out_path)
 
 
+def complete_episodes(ds: C.Dataset, max_steps: int = 1000) -> np.ndarray:
+    """Which episodes are whole: ended by a termination or by the env's time limit (`max_steps`).
+    The others are cut by the step budget (each rollout env's last episode), and their returns
+    are not an episode's."""
+    return np.array([bool(ds.terminals[e - 1]) or e - s >= max_steps for s, e in ds.episode_bounds()], dtype=bool)
+
+
+def describe(path, env: str, level: str) -> str:
+    """One line on a built file, read as every script reads it: transitions, episodes, and the
+    mean return and D4RL- / own-reference-normalised scores of its complete episodes."""
+    ds = C.read_d4rl_hdf5(path, env, level)
+    rets, whole = ds.episode_returns(), complete_episodes(ds)
+    ret = rets[whole].mean() if whole.any() else rets.mean()
+    return (f"{path}: {len(ds)} transitions, {len(rets)} episodes ({whole.sum()} complete), mean return "
+            + (f"{ret:.1f} over the complete ones ({rets.mean():.1f} over all)" if whole.any()
+               else f"{ret:.1f} (no complete episode: over all)")
+            + f", D4RL score {ds.score(ret):.1f}"
+            + ("" if ds.own_score(ret) is None else f", own-reference score {ds.own_score(ret):.1f}"))
+
+
 def measure_snapshots(env: str, snaps: Path, episodes: int, seed: int) -> None:
     """Return with sampled actions of every snapshot (mean and std over `episodes`), into the
     manifest; then the medium and expert snapshots the selection rule picks from them."""
@@ -347,6 +370,13 @@ def main():
     if args.measure_snapshots:
         return measure_snapshots(args.env, snaps, args.measure_episodes, args.seed)
     out = Path(args.out)
+    if args.describe:
+        missing = [str(out / f"{args.env}-{lv}.hdf5") for lv in args.levels if not (out / f"{args.env}-{lv}.hdf5").is_file()]
+        if missing:
+            raise C.UserError(f"--describe: no {', '.join(missing)}; build them first (drop --describe), or pass --out / --levels")
+        for lv in args.levels:
+            print(describe(out / f"{args.env}-{lv}.hdf5", args.env, lv), flush=True)
+        return
     if args.cache:  # the built-in cache, under the names scripts look for; present levels are kept
         if args.snapshots is not None or args.steps_per_level is not None:
             raise C.UserError("--cache builds the committed agent's levels at D4RL sizes; drop --snapshots / "
@@ -388,11 +418,7 @@ def main():
         else:
             build_level(args.env, level, path, snapshots=snaps, steps_per_level=args.steps_per_level,
                         seed=args.seed, refs=refs)
-        ds = C.read_d4rl_hdf5(path, args.env, level)  # the file as every script reads it
-        rets = ds.episode_returns()
-        score, own = ds.score(rets.mean()), ds.own_score(rets.mean())
-        print(f"{path}: {len(ds)} transitions, {len(rets)} episodes, mean return {rets.mean():.1f}, "
-              f"D4RL score {score:.1f}, own-reference score {own:.1f}", flush=True)
+        print(describe(path, args.env, level), flush=True)
     if tmpdir is not None:
         shutil.rmtree(tmpdir)
 

@@ -297,9 +297,7 @@ def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
-    run_dir = args.run_dir or C.default_run_dir(args.env, ds.level, "sac_ml", args.seed, args.dataset)
-    run = C.Run(run_dir, args, "sac_ml", resume=args.resume, overwrite=args.overwrite, track=args.track,
-                ckpts=("offline.pt",), total_steps=args.total_steps)
+    run = C.Run.of(args, "sac_ml", args.env, ds.level, args.dataset, ckpts=("offline.pt",), total_steps=args.total_steps)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
 
     actor = Actor(obs_dim, act_dim, log_std_min=args.log_std_min).to(device)
@@ -340,8 +338,7 @@ def main():
         with timer:
             out = update(net, opts, rb.sample(args.batch_size), args, target_entropy)
         done = it + 1
-        guard.update(done, qf_loss=out["qf_loss"], z_loss=out["z_loss"], actor_loss=out["actor_loss"],
-                     alpha_loss=out["alpha_loss"])
+        guard.update(done, out)
         if done % 1000 == 0 or done == args.total_steps:
             run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
                           "losses/z_loss": out["z_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import Optional
 
 import torch
 
@@ -110,9 +111,12 @@ def say_carried(carried: list, flag: str = "--carry-optimizers") -> None:
         print(f"fresh Adam states (pass {flag} to carry the offline ones, as the authors' code did)", flush=True)
 
 
-def check_ckpt_env(blob: dict, path, env_id: str) -> None:
+def check_ckpt_env(blob: dict, path, env_id: str, obs_dim: Optional[int] = None, act_dim: Optional[int] = None) -> None:
     """A checkpoint runs only on the env family it was trained on (Walker2d and HalfCheetah share
-    their dims, so dims alone cannot tell); versions of one env (Hopper-v4 / -v5) may differ."""
+    their dims, so dims alone cannot tell); versions of one env (Hopper-v4 / -v5) may differ.
+    With `obs_dim` and `act_dim`, its policy's dims are checked against them first."""
+    if obs_dim is not None:
+        check_ckpt_dims(blob, path, obs_dim, act_dim, env_id)
     trained = (blob.get("meta") or {}).get("env_id")
     if trained and trained.split("-v")[0] != env_id.split("-v")[0]:
         raise UserError(f"checkpoint {path} was trained on {trained}, but this run is on {env_id}; use a checkpoint "
@@ -125,3 +129,14 @@ def check_ckpt_dims(blob: dict, path, obs_dim: int, act_dim: int, what: str) -> 
         raise UserError(f"checkpoint {path} has obs/act dims {cfg['obs_dim']}/{cfg['act_dim']}, but {what} "
                         f"has {obs_dim}/{act_dim}; use a checkpoint trained on this env, or drop --env/--dataset")
 
+
+
+def aligned_variants(blob: dict) -> list:
+    """Labels of the ways an aligned checkpoint departs from the paper's alignment (Z refitted with
+    the consistent target, Z refined from the offline one, offline Adam states carried), for the
+    method name an online run reports, so that variants stay apart from the paper's runs."""
+    rep = blob.get("report") or {}
+    return [label for label, on in (
+        ("consistent Z", rep.get("z_target") == "consistent"),
+        (f"Z refined {rep.get('z_fit_steps')}", rep.get("z_source") == "offline checkpoint" and bool(rep.get("z_fit_steps"))),
+        ("carried Adam", bool(blob.get("optimizers")))) if on]

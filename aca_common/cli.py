@@ -4,7 +4,7 @@ torch's set-up (seeds, threads, device)."""
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import Callable, Optional
 
 import numpy as np
@@ -136,3 +136,10 @@ def setup_torch(seed: int, threads: int, device: str) -> torch.device:
         raise UserError(f"--device {device} asked for, but CUDA is not available here; use --device cpu")
     return dev
 
+
+
+def changed_flags(args, names) -> list:
+    """'name=value' for each flag in `names` whose value differs from its default in `args`'s
+    dataclass (to label a run that changed them)."""
+    defaults = {f.name: f.default for f in fields(args)}
+    return [f"{n}={getattr(args, n):g}" for n in names if getattr(args, n) != defaults[n]]

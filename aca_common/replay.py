@@ -9,12 +9,16 @@ import torch
 
 from .datasets import Dataset
 
+
 def diagnostic_states(ds: "Dataset", device, n: int = 2048, seed: int = 0) -> torch.Tensor:
     """A fixed sample of the dataset's states (the same for every run on that dataset), on which
     the online phases measure how far the policy drifted from where it started."""
     g = torch.Generator().manual_seed(seed)
     idx = torch.randperm(len(ds), generator=g)[:n]
     return torch.as_tensor(ds.observations[idx.numpy()], device=device)
+
+
+TRANSITION_FIELDS = ("obs", "act", "rew", "next_obs", "done")  # a transition's fields, in the order `sample` returns them
 
 
 class ReplayBuffer:
@@ -49,17 +53,26 @@ class ReplayBuffer:
                        ds.terminals[rows].astype(np.float32))
 
     def sample(self, batch_size: int, generator: Optional[torch.Generator] = None):
-        idx = torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator)
+        return self.at(torch.randint(0, self.size, (batch_size,), device=self.device, generator=generator))
+
+    def at(self, idx):
+        """The transitions (obs, act, rew, next_obs, done) at row indices `idx`."""
         return self.obs[idx], self.act[idx], self.rew[idx], self.next_obs[idx], self.done[idx]
 
+    def rows(self, start: int = 0) -> dict:
+        """Rows start..size as CPU tensors by field, for a checkpoint (cloned: torch.save of a slice
+        would write the whole capacity's storage); `add_rows` appends them again."""
+        return {k: getattr(self, k)[start:self.size].clone().cpu() for k in TRANSITION_FIELDS}
+
+    def add_rows(self, rows: dict) -> None:
+        self.add_batch(*(rows[k] for k in TRANSITION_FIELDS))
+
     def state_dict(self) -> dict:
-        n = self.size  # clone: torch.save of a slice would write the whole capacity's storage
-        return dict(obs=self.obs[:n].clone().cpu(), act=self.act[:n].clone().cpu(), rew=self.rew[:n].clone().cpu(),
-                    next_obs=self.next_obs[:n].clone().cpu(), done=self.done[:n].clone().cpu(), ptr=self.ptr, size=n)
+        return dict(self.rows(), ptr=self.ptr, size=self.size)
 
     def load_state_dict(self, s: dict) -> None:
         n = s["size"]
-        for k in ("obs", "act", "rew", "next_obs", "done"):
+        for k in TRANSITION_FIELDS:
             getattr(self, k)[:n] = s[k].to(self.device)
         self.ptr, self.size = s["ptr"], n
 

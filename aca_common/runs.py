@@ -90,6 +90,13 @@ class Run:
         for sig in (signal.SIGINT, signal.SIGTERM):
             signal.signal(sig, self._on_signal)
 
+    @classmethod
+    def of(cls, args, script: str, env: str, level: str, dataset: Optional[str] = None, **kw) -> "Run":
+        """The run a script's `args` ask for: `--run-dir`, or runs/<env>-<level>__<script>__<seed>
+        (see `default_run_dir`), with `--resume`, `--overwrite` and `--track` from `args`; `kw` as for `Run`."""
+        run_dir = args.run_dir or default_run_dir(env, level, script, args.seed, dataset)
+        return cls(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track, **kw)
+
     def _lock(self) -> None:
         """Create the directory and hold an exclusive lock on its `.lock` file for the life of the
         process (the OS releases it however the process ends)."""
@@ -324,15 +331,17 @@ class Run:
 
 
 class FiniteGuard:
-    """Stops a run on a non-finite loss or parameter, naming it and the step. Losses are
-    accumulated on the device each update (no host sync); they are read every `every` updates,
-    together with the parameters of `modules`. The last good checkpoint is left as it is."""
+    """Stops a run on a non-finite loss or parameter, naming it and the step. The losses (every
+    entry of an update's dict whose name ends in `_loss`) are accumulated on the device each update
+    (no host sync); they are read every `every` updates, together with the parameters of
+    `modules`. The last good checkpoint is left as it is."""
 
     def __init__(self, every: int, ckpt_path, modules=()):
         self.every, self.ckpt_path, self.modules = max(1, int(every)), Path(ckpt_path), list(modules)
         self.ok, self.names, self.last_checked = None, None, 0
 
-    def update(self, step: int, **losses) -> None:
+    def update(self, step: int, out: dict) -> None:
+        losses = {k: v for k, v in out.items() if k.endswith("_loss")}
         ok = torch.stack([torch.isfinite(v.detach()).all() for v in losses.values()])
         if self.ok is None:
             self.ok, self.names = ok, list(losses)
@@ -351,11 +360,14 @@ class FiniteGuard:
                     bad.append(f"parameter {type(m).__name__}.{name}")
                     break
         if bad:
-            when = f"step {step}" if step - self.last_checked <= 1 else f"steps {self.last_checked + 1}-{step}"
-            kept = self.ckpt_path if self.ckpt_path.exists() else "none written yet"
-            raise NonFiniteError(f"non-finite {', '.join(bad)} at {when}; stopped, the last good checkpoint is "
-                                 f"{kept} (lower the learning rates, or check the data's reward scale)")
+            self.stop(", ".join(bad), f"step {step}" if step - self.last_checked <= 1
+                      else f"steps {self.last_checked + 1}-{step}")
         self.last_checked = step
+
+    def stop(self, what: str, when: str, hint: str = "lower the learning rates, or check the data's reward scale"):
+        """Raise the guard's error for a non-finite `what` found at `when` (e.g. "step 12")."""
+        kept = self.ckpt_path if self.ckpt_path.exists() else "none written yet"
+        raise NonFiniteError(f"non-finite {what} at {when}; stopped, the last good checkpoint is {kept} ({hint})")
 
 
 def progress(total: int, initial: int = 0, desc: str = ""):

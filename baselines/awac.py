@@ -166,9 +166,7 @@ def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
-    run_dir = args.run_dir or C.default_run_dir(args.env, ds.level, "awac", args.seed, args.dataset)
-    run = C.Run(run_dir, args, "awac", resume=args.resume, overwrite=args.overwrite, track=args.track,
-                ckpts=("offline.pt", "online.pt"))
+    run = C.Run.of(args, "awac", args.env, ds.level, args.dataset, ckpts=("offline.pt", "online.pt"))
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
     env = C.make_env(ds.env_id)
 
@@ -219,7 +217,7 @@ def main():
             with timer:
                 out = update(net, opts, rb.sample(args.batch_size), args)
             done = it + 1
-            guard.update(done, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"])
+            guard.update(done, out)
             if done % 1000 == 0:
                 run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
                               "losses/qf_values": out["q"].mean().item(), "charts/SPS": run.sps(done)}, done)
@@ -240,7 +238,7 @@ def main():
         with timer_on:
             out = update(net, opts, rb.sample(args.batch_size), args)
         done = step + 1
-        guard.update(args.offline_steps + done, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"])
+        guard.update(args.offline_steps + done, out)
         if done % 1000 == 0:
             run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
                           "charts/SPS": run.sps(args.offline_steps + done)}, args.offline_steps + done)

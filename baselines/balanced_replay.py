@@ -254,18 +254,14 @@ class Prioritised:
     def draw(self, n: int) -> torch.Tensor:
         return torch.multinomial(self.prio[:self.rb.size], n, replacement=True)
 
-    def batch(self, idx):
-        rb = self.rb
-        return rb.obs[idx], rb.act[idx], rb.rew[idx], rb.next_obs[idx], rb.done[idx]
-
-    def set(self, idx, new_p) -> None:
-        """Write the drawn rows' priorities; a non-finite one is a NonFiniteError (multinomial
-        would raise on the next draw)."""
+    def set(self, idx, new_p) -> bool:
+        """Write the drawn rows' priorities; False, writing nothing, if one is non-finite
+        (multinomial would raise on the next draw)."""
         top = float(new_p.max())  # NaN if any is NaN (torch's max propagates it)
-        if not math.isfinite(top):
-            raise C.NonFiniteError("non-finite balanced-replay priority")
-        self.prio[idx] = new_p
-        self.max_prio = max(self.max_prio, top)
+        if math.isfinite(top):
+            self.prio[idx] = new_p
+            self.max_prio = max(self.max_prio, top)
+        return math.isfinite(top)
 
 
 def update(net, opts, batch, off_fifo, on_fifo, args, target_entropy: float) -> dict:
@@ -323,9 +319,7 @@ def main():
     env = C.make_env(ds.env_id)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
     script = f"br_from_{blob['algo']}"
-    run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
-    run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track,
-                ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps)
+    run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps)
 
     actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
     qf = Twin(obs_dim + act_dim).to(device)
@@ -358,9 +352,8 @@ def main():
     st = run.restore(ckpt_path, "online", script, modules, opts, (obs_dim, act_dim, f"dataset {ds.source}"))
     step0, n_updates = (st["step"], st["updates"]) if st else (0, 0)
     if st:  # the online rows, their priorities and the running max (the dataset is read again)
-        online = st["online"]
-        rb.add_batch(*(online[k].numpy() for k in ("obs", "act", "rew", "next_obs", "done")))
-        on_fifo.add(online["obs"].to(device), online["act"].to(device))
+        rb.add_rows(st["online"])
+        on_fifo.add(rb.obs[len(ds):rb.size], rb.act[len(ds):rb.size])
         pb.prio[:rb.size] = st["priorities"].to(device)
         pb.max_prio = st["max_prio"]
     meta.update(env=env_name, level=level, dataset=ds.source, seed=args.seed,
@@ -369,8 +362,7 @@ def main():
     offline_evals = blob.get("evals", [])
 
     def save(step):
-        online = {k: getattr(rb, k)[len(ds):rb.size].clone().cpu() for k in ("obs", "act", "rew", "next_obs", "done")}
-        run.save(ckpt_path, "online", script, meta, modules, opts, actor_config=actor.config, online=online,
+        run.save(ckpt_path, "online", script, meta, modules, opts, actor_config=actor.config, online=rb.rows(len(ds)),
                  priorities=pb.prio[:rb.size].clone().cpu(), max_prio=pb.max_prio, step=step, updates=n_updates,
                  offline_evals=offline_evals)
 
@@ -389,16 +381,11 @@ def main():
         on_fifo.add(rb.obs[i_new:i_new + 1], rb.act[i_new:i_new + 1])
         with timer:
             idx = pb.draw(args.batch_size)
-            out = update(net, opts, pb.batch(idx), off_fifo, on_fifo, args, target_entropy)
-            try:
-                pb.set(idx, out["priorities"])
-            except C.NonFiniteError as e:
-                raise C.NonFiniteError(f"{e} at step {step + 1}; stopped, the last good checkpoint is "
-                                       f"{ckpt_path if ckpt_path.exists() else 'none written yet'} "
-                                       "(check the density-ratio net)") from None
+            out = update(net, opts, rb.at(idx), off_fifo, on_fifo, args, target_entropy)
+            if not pb.set(idx, out["priorities"]):
+                guard.stop("balanced-replay priority", f"step {step + 1}", "check the density-ratio net")
             n_updates += 1
-        guard.update(n_updates, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"], alpha_loss=out["alpha_loss"],
-                     density_loss=out["density_loss"])
+        guard.update(n_updates, out)
         if n_updates % 1000 == 0 or n_updates <= 10:
             run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
                           "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),

@@ -269,9 +269,7 @@ def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
-    run_dir = args.run_dir or C.default_run_dir(args.env, ds.level, "cql", args.seed, args.dataset)
-    run = C.Run(run_dir, args, "cql", resume=args.resume, overwrite=args.overwrite, track=args.track,
-                ckpts=("offline.pt",), total_steps=args.total_steps)
+    run = C.Run.of(args, "cql", args.env, ds.level, args.dataset, ckpts=("offline.pt",), total_steps=args.total_steps)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
 
     actor = Actor(obs_dim, act_dim).to(device)
@@ -310,7 +308,7 @@ def main():
         with timer:
             out = update(net, opts, rb.sample(args.batch_size), args)
         done = it + 1
-        guard.update(done, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"], temp_loss=out["temp_loss"])
+        guard.update(done, out)
         if done % 1000 == 0 or done == args.total_steps:
             run.log_many({"losses/qf_loss": out["td"].item() / 2, "losses/cql_penalty": out["penalty"].item(),
                           "losses/qf_values": out["q"].mean().item(), "losses/actor_loss": out["actor_loss"].item(),

@@ -254,10 +254,8 @@ def main():
         env_name, level, ds = args.env, args.level or "medium", None
         env_id, ref_min, ref_max = info.env_id, info.ref_min, info.ref_max
         script = "sac_scratch"
-    run_dir = args.run_dir or C.default_run_dir(env_name, level, script, args.seed)
-    run = C.Run(run_dir, args, script, resume=args.resume, overwrite=args.overwrite, track=args.track,
-                ckpts=("online.pt",), inputs=(args.ckpt,) if args.ckpt else (),
-                total_steps=args.total_steps)
+    run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,) if args.ckpt else (),
+                   total_steps=args.total_steps)
 
     env = C.make_env(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -331,8 +329,7 @@ def main():
                 batch = rb.sample(args.batch_size)
                 out = update(net, opts, batch, args, target_entropy)
                 global_update += 1
-            guard.update(global_update, qf_loss=out["qf_loss"], actor_loss=out["actor_loss"],
-                         alpha_loss=out["alpha_loss"])
+            guard.update(global_update, out)
             if global_update % 1000 == 0 or global_update <= 10:
                 run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
                               "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),

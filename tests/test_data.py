@@ -297,3 +297,31 @@ def test_a_behaviour_agent_records_what_make_dataset_needs(tmp_path):
     assert all((snaps / s["file"]).is_file() for s in man["snapshots"])
     assert man["random_steps"] == 100 and "--snapshot-dir" in man["training_command"]
     assert man["env"] == "hopper" and man["env_id"] == "Hopper-v4"
+
+
+def test_complete_episodes_leave_out_the_budget_cut(tmp_path):
+    """A built level's mean return counts only whole episodes: ended by a termination or at the
+    1000-step limit, not the last one of a rollout cut short by the step budget."""
+    import make_dataset
+    # episodes: 1000 steps (time limit), 300 steps ending in a termination, 250 steps cut by the budget
+    n = 1550
+    ends = [1000, 1300, 1550]
+    path = write_d4rl(tmp_path / "hopper_medium-v2.hdf5", n=n, ep_len=n)
+    with h5py.File(path, "r+") as f:
+        term, tout, rew = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, np.float32)
+        tout[999], term[1299], tout[1549] = True, True, True
+        rew[:1000], rew[1000:1300], rew[1300:] = 2.0, 1.0, 4.0
+        f["terminals"][...], f["timeouts"][...], f["rewards"][...] = term, tout, rew
+        f["observations"][1:] = f["next_observations"][:-1]  # rows continue each other
+    ds = C.read_d4rl_hdf5(path, "hopper", "medium")
+    assert [e for _, e in ds.episode_bounds()] == ends
+    assert make_dataset.complete_episodes(ds).tolist() == [True, True, False]
+    line = make_dataset.describe(path, "hopper", "medium")
+    whole = (2000.0 + 300.0) / 2  # the two whole episodes' returns; the cut one (1000) is left out
+    assert "3 episodes (2 complete)" in line and f"mean return {whole:.1f} over the complete ones" in line
+    assert f"D4RL score {C.normalized_score(whole, ds.ref_min, ds.ref_max):.1f}" in line
+
+
+def test_describe_names_missing_files(tmp_path):
+    p = run_script("make_dataset.py", "--env", "hopper", "--out", tmp_path, "--levels", "medium", "--describe")
+    assert_user_error(p, "hopper-medium.hdf5")

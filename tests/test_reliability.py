@@ -166,6 +166,15 @@ def test_non_finite_guard_names_loss_and_step(tmp_path):
     assert not (tmp_path / "r" / "offline.pt").exists()
 
 
+def test_non_finite_guard_reads_only_losses(tmp_path):
+    """The guard checks the entries of an update's dict named *_loss, and names the first bad one."""
+    import torch
+    g = C.FiniteGuard(1, tmp_path / "none.pt")
+    g.update(1, dict(qf_loss=torch.tensor(1.0), actor_loss=torch.tensor(0.0), q=torch.tensor(float("nan"))))  # q: no loss
+    with pytest.raises(C.NonFiniteError, match=r"non-finite actor_loss at step 2; .*none written yet"):
+        g.update(2, dict(qf_loss=torch.tensor(1.0), actor_loss=torch.tensor(float("inf"))))
+
+
 def test_non_finite_guard_keeps_last_good_checkpoint(tmp_path):
     """A run that diverges after a checkpoint: the message points at it, and it is intact."""
     p = write_d4rl(tmp_path / "hopper_medium-v2.hdf5")

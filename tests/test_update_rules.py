@@ -505,8 +505,8 @@ def test_balanced_replay_sampler_entry_write_back_and_fifo():
     freq = torch.bincount(idx, minlength=6).double() / 200_000
     p = torch.tensor([0.1, 0.5, 1.0, 1.0, 2.0, 6.0], dtype=torch.float64)
     torch.testing.assert_close(freq, p / p.sum(), atol=4e-3, rtol=0)
-    with pytest.raises(C.NonFiniteError):
-        pb.set(torch.tensor([2]), torch.tensor([float("nan")]))
+    assert not pb.set(torch.tensor([2]), torch.tensor([float("nan")]))  # refused, nothing written
+    assert pb.prio[2].item() == 1.0 and pb.max_prio == 6.0
     # the FIFO keeps the last `cap` entries
     f = br.FIFO(1, 1, 3, "cpu")
     f.add(torch.arange(5.0)[:, None], torch.arange(5.0)[:, None])

@@ -6,6 +6,7 @@ checkpoint format.
   envs         env ids, D4RL's reference returns, normalised scores, batched evaluation
   checkpoints  the versioned `.pt` format, validated on load; optimiser states by role
   datasets     D4RL / Minari / built-in data as one validated `Dataset`
+  agents       behaviour agents' snapshot dirs, manifests and the level-selection rule
   replay       the replay buffer
   runs         run directories, the training loop's steps, the non-finite guard, progress, the timer
   plots        align.py's Q-vs-action figure
@@ -22,6 +23,7 @@ os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 from .cli import *  # noqa: E402,F401,F403
 from .envs import *  # noqa: E402,F401,F403
 from .checkpoints import *  # noqa: E402,F401,F403
+from .agents import *  # noqa: E402,F401,F403
 from .datasets import *  # noqa: E402,F401,F403
 from .replay import *  # noqa: E402,F401,F403
 from .runs import *  # noqa: E402,F401,F403

@@ -4,7 +4,8 @@
 
 Checks `--old` out into a temporary git worktree, then runs `benchmarks/throughput.py --json`
 (that update only, no online loop, no evaluation) in the old tree and in this one, one after the
-other, `--pairs` times, each run in its own process. Per pair: our update's ms and the plain
+other (the old first in odd pairs, the new first in even ones), `--pairs` times, each run in its
+own process. Per pair: our update's ms and the plain
 reference's ms (the same update written plainly, around each tree's own policy; its time also
 shows how busy the machine was).
 Over the pairs: the mean change of our ms (new against old, in %) and of the ratio to the plain
@@ -28,8 +29,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 import aca_common as C  # noqa: E402
 
-# two-sided 95% quantiles of Student's t for 1-10 degrees of freedom (beyond: about 2)
-T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228}
+# two-sided 95% quantiles of Student's t for 1-20 degrees of freedom (beyond: 2.09, that of 20, a little wide)
+T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
+       11: 2.201, 12: 2.179, 13: 2.160, 14: 2.145, 15: 2.131, 16: 2.120, 17: 2.110, 18: 2.101, 19: 2.093, 20: 2.086}
 
 
 @dataclass
@@ -64,7 +66,7 @@ def run_throughput(tree: Path, args: Args) -> dict:
 def interval(xs: list) -> tuple:
     """Mean, standard deviation and the half-width of the 95% interval of the mean."""
     m, sd = statistics.mean(xs), statistics.stdev(xs)
-    return m, sd, T95.get(len(xs) - 1, 2.0) * sd / len(xs) ** 0.5
+    return m, sd, T95.get(len(xs) - 1, 2.086) * sd / len(xs) ** 0.5
 
 
 def main():
@@ -84,7 +86,10 @@ def main():
         print(f"{'pair':>4}{'old ours':>10}{'old plain':>11}{'new ours':>10}{'new plain':>11}{'change':>9}"
               f"{'old ratio':>11}{'new ratio':>11}")
         for i in range(args.pairs):
-            old, new = run_throughput(tmp, args), run_throughput(ROOT, args)
+            if i % 2 == 0:  # alternate which tree runs first, so that an order effect cancels over the pairs
+                old, new = run_throughput(tmp, args), run_throughput(ROOT, args)
+            else:
+                new, old = run_throughput(ROOT, args), run_throughput(tmp, args)
             rows.append((old, new))
             print(f"{i + 1:>4}{old['ms_per_update']:>10.2f}{old['plain_ms_per_update']:>11.2f}{new['ms_per_update']:>10.2f}"
                   f"{new['plain_ms_per_update']:>11.2f}{100 * (new['ms_per_update'] / old['ms_per_update'] - 1):>8.1f}%"
@@ -95,9 +100,10 @@ def main():
     ratio = [n["speedup"] - o["speedup"] for o, n in rows]
     for what, xs, unit in (("our ms, new against old", change, "%"), ("ratio to the plain reference, new - old", ratio, "")):
         m, sd, hw = interval(xs)
+        med = statistics.median(xs)
         verdict = "holds 0: no change the pairs can tell from their noise" if abs(m) <= hw else (
             "slower" if (m > 0) == (unit == "%") else "faster")
-        print(f"{what}: mean {m:+.2f}{unit}, sd {sd:.2f}{unit}, 95% interval {m - hw:+.2f}{unit} to {m + hw:+.2f}{unit} "
+        print(f"{what}: mean {m:+.2f}{unit}, median {med:+.2f}{unit}, sd {sd:.2f}{unit}, 95% interval {m - hw:+.2f}{unit} to {m + hw:+.2f}{unit} "
               f"over {len(xs)} pairs ({verdict})")
 
 

@@ -36,3 +36,35 @@ def test_every_actor_reads_every_policy_checkpoint(src):
         for x, y in zip(d.sample(noise, with_u=True), ref_sample):
             assert torch.equal(x, y), (src, dst)
         assert torch.equal(other.act(s), made.act(s))
+
+
+PLUMBING = sorted((ROOT / "aca_common").glob("*.py"))
+SCRIPT_FILES = [ROOT / f"{s}.py" for s in ("sac_ml", "align", "aca_online", "make_dataset")] + sorted(
+    (ROOT / "baselines").glob("*.py"))
+
+
+def test_plumbing_defines_no_network_and_no_loss():
+    """aca_common holds no nn.Module subclass and computes no loss (no torch.nn.functional losses)."""
+    import ast
+    for f in PLUMBING:
+        tree = ast.parse(f.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, ast.ClassDef):
+                bases = [ast.unparse(b) for b in node.bases]
+                assert not any(b.endswith("Module") for b in bases), f"{f.name}: class {node.name}({bases})"
+            if isinstance(node, ast.Attribute):
+                assert not node.attr.endswith("_loss") or node.attr == "log_loss", f"{f.name}: {ast.unparse(node)}"
+
+
+def test_scripts_import_only_the_plumbing_and_no_private_torch():
+    """No script imports another script; no file calls a private torch._* function."""
+    import ast
+    names = {f.stem for f in SCRIPT_FILES}
+    for f in SCRIPT_FILES + PLUMBING:
+        tree = ast.parse(f.read_text())
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.Import, ast.ImportFrom)):
+                mods = [a.name for a in node.names] if isinstance(node, ast.Import) else [node.module or ""]
+                assert not any(m.split(".")[0] in names for m in mods), f"{f.name} imports {mods}"
+            if isinstance(node, ast.Attribute) and node.attr.startswith("_") and not node.attr.startswith("__"):
+                assert ast.unparse(node.value).split(".")[0] != "torch", f"{f.name}: {ast.unparse(node)}"

@@ -5,13 +5,12 @@
 Checks `--old` out into a temporary git worktree, then runs `benchmarks/throughput.py --json`
 (that update only, no online loop, no evaluation) in the old tree and in this one, one after the
 other (the old first in odd pairs, the new first in even ones), `--pairs` times, each run in its
-own process. Per pair: our update's ms and the plain
-reference's ms (the same update written plainly, around each tree's own policy; its time also
-shows how busy the machine was).
-Over the pairs: the mean change of our ms (new against old, in %) and of the ratio to the plain
-reference, each with its standard deviation and the 95% interval of the mean (Student's t), so
-that a slowdown can be told from run-to-run noise: an interval that holds 0 is no slowdown the
-pairs can see.
+own process; the old commit needs a benchmarks/throughput.py with --json. Per pair: our update's
+ms and the plain reference's ms (the same update written plainly, around each tree's own policy;
+its time also shows how busy the machine was). Over the pairs: the mean and median change of our
+ms (new against old, in %) and of the ratio to the plain reference, each with its standard
+deviation and the 95% interval of the mean (Student's t), so that a slowdown can be told from
+run-to-run noise: an interval that holds 0 is no slowdown the pairs can see.
 """
 
 from __future__ import annotations

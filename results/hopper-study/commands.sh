@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The hopper study of issue 6, exactly as run (2026-12-13, 2-core CPU, torch 2.13, about 2 hours):
+# The hopper study, exactly as run (2026-12-13, 2-core CPU, torch 2.13, about 2 hours):
 # hopper medium and expert (built-in data), seeds 1-3, SAC->ACA, SAC->SAC, CQL->SAC, CQL->BR, AWAC,
 # reduced protocol: 5,000 offline iterations and 5,000 online steps per phase, an evaluation
 # (10 episodes) every 250 steps. Run from the repository root.

@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# SAC+ML fp32 vs --bf16 on built-in hopper-medium, 50k offline iterations, seeds 1-3 (issue 4).
+# SAC+ML fp32 vs --bf16 on built-in hopper-medium, 50k offline iterations, seeds 1-3.
 # Two chains run side by side (one per core): fp32 seeds 1,2,3 and bf16 seeds 1,2,3.
 # Re-running resumes: a finished run (summary.json) is skipped, a started one continues from its checkpoint.
 set -u

@@ -325,15 +325,18 @@ def complete_episodes(ds: C.Dataset, max_steps: int = 1000) -> np.ndarray:
 
 def describe(path, env: str, level: str) -> str:
     """One line on a built file, read as every script reads it: transitions, episodes, and the
-    mean return and D4RL- / own-reference-normalised scores of its complete episodes."""
+    mean return and D4RL- / own-reference-normalised scores, of its complete episodes for a level
+    rolled out from one policy, of all its episodes for medium-replay (many short rollouts, one per
+    snapshot and env, whose complete episodes are mostly the early failures)."""
     ds = C.read_d4rl_hdf5(path, env, level)
     rets, whole = ds.episode_returns(), complete_episodes(ds)
-    ret = rets[whole].mean() if whole.any() else rets.mean()
-    return (f"{path}: {len(ds)} transitions, {len(rets)} episodes ({whole.sum()} complete), mean return "
-            + (f"{ret:.1f} over the complete ones ({rets.mean():.1f} over all)" if whole.any()
-               else f"{ret:.1f} (no complete episode: over all)")
-            + f", D4RL score {ds.score(ret):.1f}"
-            + ("" if ds.own_score(ret) is None else f", own-reference score {ds.own_score(ret):.1f}"))
+    over_all = level == "medium-replay" or not whole.any()
+    ret = rets.mean() if over_all else rets[whole].mean()
+    means = (f"{ret:.1f} over all" + (f" ({rets[whole].mean():.1f} over the complete ones)" if whole.any() else "")
+             if over_all else f"{ret:.1f} over the complete ones ({rets.mean():.1f} over all)")
+    return (f"{path}: {len(ds)} transitions, {len(rets)} episodes ({whole.sum()} complete), mean return {means}, "
+            f"D4RL score {ds.score(ret):.1f}" + ("" if ds.own_score(ret) is None else f", own-reference score "
+                                                f"{ds.own_score(ret):.1f}"))
 
 
 def measure_snapshots(env: str, snaps: Path, episodes: int, seed: int) -> None:

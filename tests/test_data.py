@@ -301,7 +301,8 @@ def test_a_behaviour_agent_records_what_make_dataset_needs(tmp_path):
 
 def test_complete_episodes_leave_out_the_budget_cut(tmp_path):
     """A built level's mean return counts only whole episodes: ended by a termination or at the
-    1000-step limit, not the last one of a rollout cut short by the step budget."""
+    1000-step limit, not the last one of a rollout cut short by the step budget (medium-replay
+    excepted, whose score is over all its episodes)."""
     import make_dataset
     # episodes: 1000 steps (time limit), 300 steps ending in a termination, 250 steps cut by the budget
     n = 1550
@@ -320,6 +321,13 @@ def test_complete_episodes_leave_out_the_budget_cut(tmp_path):
     whole = (2000.0 + 300.0) / 2  # the two whole episodes' returns; the cut one (1000) is left out
     assert "3 episodes (2 complete)" in line and f"mean return {whole:.1f} over the complete ones" in line
     assert f"D4RL score {C.normalized_score(whole, ds.ref_min, ds.ref_max):.1f}" in line
+    # medium-replay (many short rollouts, whose complete episodes are mostly early failures): over all
+    mr = tmp_path / "hopper_medium-replay-v2.hdf5"
+    mr.write_bytes(path.read_bytes())
+    line = make_dataset.describe(mr, "hopper", "medium-replay")
+    every = (2000.0 + 300.0 + 1000.0) / 3
+    assert f"mean return {every:.1f} over all ({whole:.1f} over the complete ones)" in line
+    assert f"D4RL score {C.normalized_score(every, ds.ref_min, ds.ref_max):.1f}" in line
 
 
 def test_describe_names_missing_files(tmp_path):

@@ -330,13 +330,15 @@ def describe(path, env: str, level: str) -> str:
     snapshot and env, whose complete episodes are mostly the early failures)."""
     ds = C.read_d4rl_hdf5(path, env, level)
     rets, whole = ds.episode_returns(), complete_episodes(ds)
-    over_all = level == "medium-replay" or not whole.any()
-    ret = rets.mean() if over_all else rets[whole].mean()
-    means = (f"{ret:.1f} over all" + (f" ({rets[whole].mean():.1f} over the complete ones)" if whole.any() else "")
-             if over_all else f"{ret:.1f} over the complete ones ({rets.mean():.1f} over all)")
+    all_mean = f"{rets.mean():.1f} over all"
+    whole_mean = f"{rets[whole].mean():.1f} over the complete ones" if whole.any() else None
+    if level == "medium-replay" or whole_mean is None:
+        ret, means = rets.mean(), all_mean + (f" ({whole_mean})" if whole_mean else "")
+    else:
+        ret, means = rets[whole].mean(), f"{whole_mean} ({all_mean})"
+    own = ds.own_score(ret)
     return (f"{path}: {len(ds)} transitions, {len(rets)} episodes ({whole.sum()} complete), mean return {means}, "
-            f"D4RL score {ds.score(ret):.1f}" + ("" if ds.own_score(ret) is None else f", own-reference score "
-                                                f"{ds.own_score(ret):.1f}"))
+            f"D4RL score {ds.score(ret):.1f}" + ("" if own is None else f", own-reference score {own:.1f}"))
 
 
 def measure_snapshots(env: str, snaps: Path, episodes: int, seed: int) -> None:
@@ -365,6 +367,14 @@ def main():
     C.check_env_level(args.env, "medium")
     for level in args.levels:
         C.check_env_level(args.env, level)
+    if args.describe:  # files already built: no behaviour agent needed
+        files = {lv: Path(args.out) / f"{args.env}-{lv}.hdf5" for lv in args.levels}
+        missing = [str(p) for p in files.values() if not p.is_file()]
+        if missing:
+            raise C.UserError(f"--describe: no {', '.join(missing)}; build them first (drop --describe), or pass --out / --levels")
+        for lv, p in files.items():
+            print(describe(p, args.env, lv), flush=True)
+        return
     snaps = Path(args.snapshots) if args.snapshots else C.agents_dir() / args.env
     if args.snapshots is None:
         C.agent_manifest(args.env)  # says which command builds the agent when none is committed
@@ -373,13 +383,6 @@ def main():
     if args.measure_snapshots:
         return measure_snapshots(args.env, snaps, args.measure_episodes, args.seed)
     out = Path(args.out)
-    if args.describe:
-        missing = [str(out / f"{args.env}-{lv}.hdf5") for lv in args.levels if not (out / f"{args.env}-{lv}.hdf5").is_file()]
-        if missing:
-            raise C.UserError(f"--describe: no {', '.join(missing)}; build them first (drop --describe), or pass --out / --levels")
-        for lv in args.levels:
-            print(describe(out / f"{args.env}-{lv}.hdf5", args.env, lv), flush=True)
-        return
     if args.cache:  # the built-in cache, under the names scripts look for; present levels are kept
         if args.snapshots is not None or args.steps_per_level is not None:
             raise C.UserError("--cache builds the committed agent's levels at D4RL sizes; drop --snapshots / "

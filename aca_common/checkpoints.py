@@ -130,7 +130,6 @@ def check_ckpt_dims(blob: dict, path, obs_dim: int, act_dim: int, what: str) -> 
                         f"has {obs_dim}/{act_dim}; use a checkpoint trained on this env, or drop --env/--dataset")
 
 
-
 def aligned_variants(blob: dict) -> list:
     """Labels of the ways an aligned checkpoint departs from the paper's alignment (Z refitted with
     the consistent target, Z refined from the offline one, offline Adam states carried), for the

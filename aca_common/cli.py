@@ -137,7 +137,6 @@ def setup_torch(seed: int, threads: int, device: str) -> torch.device:
     return dev
 
 
-
 def changed_flags(args, names) -> list:
     """'name=value' for each flag in `names` whose value differs from its default in `args`'s
     dataclass (to label a run that changed them)."""

@@ -258,10 +258,11 @@ class Prioritised:
         """Write the drawn rows' priorities; False, writing nothing, if one is non-finite
         (multinomial would raise on the next draw)."""
         top = float(new_p.max())  # NaN if any is NaN (torch's max propagates it)
-        if math.isfinite(top):
+        finite = math.isfinite(top)
+        if finite:
             self.prio[idx] = new_p
             self.max_prio = max(self.max_prio, top)
-        return math.isfinite(top)
+        return finite
 
 
 def update(net, opts, batch, off_fifo, on_fifo, args, target_entropy: float) -> dict:

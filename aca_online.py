@@ -13,7 +13,7 @@ One update per environment step; the buffer is prefilled with the top-N dataset 
     python aca_online.py --ckpt runs/hopper-medium__sac_ml__1/aligned.pt
 
 The env, dataset and level come from the checkpoint; flags override. The per-level defaults of
-beta, k and the prefill are LEVEL_SETTINGS (Table 8, the authors' configs; --help lists them).
+beta, k and the prefill are C.ACA_LEVEL_SETTINGS (Table 8, the authors' configs; --help lists them).
 --no-offline-data: no prefill, beta x 1.5 for medium-replay, medium-expert and expert (App. F).
 --ablation bc-only | r-init-by-q: the paper's section 6.5 ablations (R initialised from the offline
 Q; bc-only also trains R with a plain SAC critic, Eqs. 32-33; r-init-by-q keeps Eqs. 34-35).
@@ -32,15 +32,6 @@ import aca_common as C
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
-
-LEVEL_SETTINGS = {  # level: beta, (k0, K, k_min), top-N dataset episodes prefilled (Table 8)
-    "random": (7.0, (1.0, 10.0, 0.0), 0),
-    "medium": (7.0, (1.0, 40.0, 0.5), 0),
-    "medium-replay": (7.0, (1.0, 40.0, 0.5), 50),
-    "medium-expert": (15.0, (1.0, 100.0, 1.0), 50),
-    "expert": (15.0, (1.0, 100.0, 1.0), 50),
-}
-
 
 @dataclass
 class Args(C.RunFlags):
@@ -102,6 +93,8 @@ class Args(C.RunFlags):
     """run directory (default runs/<env>-<level>__aca_online__<seed>)"""
     bf16: bool = False
     """run the twin critics' hidden layers in bf16 (output layers, losses and log-probs stay fp32; see benchmarks/RESULTS.md)"""
+    force_bf16: bool = False
+    """run --bf16 even where bf16 is not native (an AVX2-only CPU, where it is about 12x slower than fp32)"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -302,7 +295,8 @@ def diagnostics(net, batch, out: dict, k: float, beta: float, args, diag_states,
 
 def main():
     args = C.cli(Args, description=__doc__ + "\nPer-level defaults: " + "; ".join(
-        f"{lvl} beta {b:g}, (k0, K, k_min) {k}, top-{n}" for lvl, (b, k, n) in LEVEL_SETTINGS.items()) + ".")
+        f"{lvl} beta {c.beta:g}, (k0, K, k_min) ({c.k0:g}, {c.K:g}, {c.k_min:g}), top-{c.top_n}"
+        for lvl, c in C.ACA_LEVEL_SETTINGS.items()) + ".")
     device = C.setup_torch(args.seed, args.threads, args.device)
     blob = C.load_checkpoint(args.ckpt, phases=("aligned",),
                              instead="run align.py --ckpt <offline.pt> first and pass the aligned.pt it writes")
@@ -311,7 +305,7 @@ def main():
     info = C.check_env_level(env_name, level)  # the level picks beta, k and the prefill
     env_id = meta.get("env_id", info.env_id) if args.env is None else info.env_id
 
-    beta, (k0, K, k_min), top_n = LEVEL_SETTINGS[level]
+    beta, k0, K, k_min, top_n = C.ACA_LEVEL_SETTINGS[level]
     if args.no_offline_data:  # App. F: no prefill, and beta x 1.5 on the three levels with good data
         top_n, beta = 0, beta * 1.5 if level in ("medium-replay", "medium-expert", "expert") else beta
         if args.top_n:
@@ -328,7 +322,8 @@ def main():
     C.check_ckpt_env(blob, args.ckpt, env_id, obs_dim, act_dim)
     ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset) if top_n > 0 else None
     script = "aca_online" if args.ablation == "none" else f"aca_{args.ablation.replace('-', '_')}"
-    run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps)
+    run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps,
+                   data=ds.identity() if ds is not None else None, env_id=env_id)
 
     actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
     actor0 = Actor.from_state(blob["actor_config"], blob["actor0"], device).requires_grad_(False)  # theta_0
@@ -379,11 +374,14 @@ def main():
     if step0 == 0:
         do_eval(0)
     episodes = C.Episodes(env, run, seed=args.seed + step0)
-    timer = C.Timer()
+    timer = C.Timer(device)
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, rf))
-    for step in run.steps(step0, args.total_steps, save, args.ckpt_every):
-        obs = torch.as_tensor(episodes.obs, dtype=torch.float32, device=device)[None]
-        rb.add(*episodes.step(actor.act(obs, deterministic=False)[0].cpu().numpy(), step))
+    for step in run.steps(step0, args.total_steps, save):
+        obs = episodes.obs
+        action = actor.act(episodes.obs_tensor(device), deterministic=False)[0].cpu().numpy()  # the step's one sync
+        next_obs, reward, terminated, truncated = episodes.step(action, step)
+        # a time-limit truncation is not a terminal: the target bootstraps through it (only `terminated` ends it)
+        rb.add(obs, action, reward, next_obs, terminated)
         if rb.size > args.batch_size:
             with timer:
                 batch = rb.sample(args.batch_size)
@@ -403,6 +401,8 @@ def main():
                 diag_gen.manual_seed(args.seed * 1_000_003 + done)
                 run.log_diagnostics("online", done, diagnostics(net, batch, out, k, beta, args, diag_states, diag_gen))
             do_eval(done)
+        if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
+            save(done)
     guard.check(n_updates)
     save(args.total_steps)
     method = ("CQL->" if meta.get("offline_algo") == "cql" else "SAC->") + {

@@ -37,12 +37,10 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-# beta per level (Table 8 / the authors' configs); the report compares it with the suggestion
-LEVEL_BETA = {"random": 7.0, "medium": 7.0, "medium-replay": 7.0, "medium-expert": 15.0, "expert": 15.0}
-
-
 @dataclass
-class Args:
+class Args(C.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+
     ckpt: str
     """offline checkpoint (offline.pt of sac_ml.py or baselines/cql.py)"""
     env: Optional[str] = None
@@ -79,16 +77,10 @@ class Args:
     """Z-fitting steps between resumable checkpoints (align_zfit.pt; removed when aligned.pt is written)"""
     check_every: int = 1000
     """Z-fitting steps between non-finite checks"""
-    resume: bool = False
-    """continue an interrupted Z fit from align_zfit.pt"""
     run_dir: Optional[str] = None
-    """where aligned.pt goes (default: the offline checkpoint's directory)"""
-    overwrite: bool = False
-    """replace an existing aligned.pt"""
-    device: str = "cpu"
-    """torch device (cpu, cuda, ...)"""
-    threads: int = 1
-    """torch CPU threads"""
+    """where aligned.pt goes (default: the offline checkpoint's directory); --resume continues an interrupted Z fit there"""
+    allow_partial: bool = False
+    """align an offline checkpoint whose run stopped before its --total-steps"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -217,83 +209,121 @@ def clip_beta(logp0: torch.Tensor, cb: torch.Tensor) -> torch.Tensor:
 def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
-    blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
-                             instead="align.py takes an offline.pt from sac_ml.py or baselines/cql.py")
+    blob, ds = load_offline(args)
     meta = dict(blob["meta"])
     env, level = args.env or meta["env"], args.level or meta["level"]
-    ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
     out_dir = Path(args.run_dir) if args.run_dir else Path(args.ckpt).resolve().parent
-    out = out_dir / "aligned.pt"
-    if out.exists() and not args.overwrite:
-        raise C.UserError(f"{out} already exists; pass --overwrite to replace it, or --run-dir elsewhere")
-    out_dir.mkdir(parents=True, exist_ok=True)
-
+    if (out_dir / "aligned.pt").exists() and not args.overwrite:  # --resume continues a Z fit, never replaces
+        raise C.UserError(f"{out_dir / 'aligned.pt'} already exists; pass --overwrite to align again, or --run-dir "
+                          "elsewhere")
+    own = ("aligned.pt", "align_report.json", "align_figure1.png", "align_zfit.pt")
+    run = C.Run(out_dir, args, "align", resume=args.resume, overwrite=args.overwrite, track=args.track,
+                ckpts=("align_zfit.pt",), inputs=(args.ckpt,), data=ds.identity(), record="align.json",
+                markers=("aligned.pt", "align_zfit.pt"), own=own, beside_input=True, tb_dir="align")
     actor0 = Actor.from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)  # theta_0
     alpha_off = float(blob["log_temperature"].exp().item()) if "log_temperature" in blob else 1.0
-    obs_t = torch.as_tensor(ds.observations, device=device)
-    act_t = torch.as_tensor(ds.actions, device=device)
-    rew_t = torch.as_tensor(ds.rewards, device=device)
-    nxt_t = torch.as_tensor(ds.next_observations, device=device)
-    done_t = torch.as_tensor(ds.terminals.astype(np.float32), device=device)
+    data = tuple(torch.as_tensor(x, device=device) for x in (
+        ds.observations, ds.actions, ds.rewards, ds.next_observations, ds.terminals.astype(np.float32)))
+    t0 = time.time()
+    zf, steps = fit_z(run, args, blob, data, actor0, alpha_off, device)
+    rf, max_diff, g = align(zf, data[0], act_dim, obs_dim, args.seed, device)
+    report = t0_report(args, blob, ds, level, data, actor0, zf, rf, steps, max_diff, g, alpha_off, device)
+    report["seconds"] = time.time() - t0
+    (out_dir / "align_report.json").write_text(json.dumps(report, indent=2))
+    if args.figure:
+        ood_ds = C.resolve_dataset(env, level, args.ood_dataset, quiet=True) if args.ood_dataset else ds
+        figure1(out_dir / "align_figure1.png", blob, actor0, rf, ds, ood_ds, report["beta"], device, args.seed)
+    out = out_dir / "aligned.pt"
+    write_aligned(out, args, blob, meta, env, level, ds, zf, rf, report)
+    (out_dir / "align_zfit.pt").unlink(missing_ok=True)
+    run.close()
+    print(f"aligned: max|R-Z| = {max_diff:.2e}, Bellman residual at t=0 = {report['bellman_residual_t0']:.4g} "
+          f"(unclipped {report['bellman_residual_t0_unclipped']:.4g}), median |C_beta| = "
+          f"{report['C_beta_abs_median']:.3g} vs median |Z| = {report['Z_abs_median']:.3g} (beta {report['beta']}; "
+          f"suggested {report['beta_suggested']})", flush=True)
+    print(f"wrote {out} and {out_dir / 'align_report.json'}; next: python aca_online.py --ckpt {out}", flush=True)
 
-    # ---- Z: from the checkpoint, or fitted here with pi0 frozen (Eqs. 13-15) -----------------
+
+def load_offline(args):
+    """The offline checkpoint and its dataset; an unfinished offline run only with --allow-partial."""
+    blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
+                             instead="align.py takes an offline.pt from sac_ml.py or baselines/cql.py")
+    total = blob.get("total_steps") or (blob["meta"].get("args") or {}).get("total_steps")
+    if total and blob.get("step", total) < total and not args.allow_partial:
+        raise C.UserError(f"{args.ckpt} stopped at step {blob['step']} of {total} (an unfinished offline run); "
+                          "--resume that run to its end, or pass --allow-partial to align it as it is")
+    return blob, C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
+
+
+def fit_z(run, args, blob, data, actor0, alpha_off, device):
+    """Z from the checkpoint, or fitted here with pi0 frozen (Eqs. 13-15): --z-steps from scratch
+    (a CQL checkpoint has no Z), --refine-steps on top of the offline Z. Resumable: align_zfit.pt
+    every --ckpt-every steps and on SIGINT / SIGTERM / SIGUSR2. Returns Z and the steps fitted."""
+    obs_t, act_t, rew_t, nxt_t, done_t = data
     from_scratch = "zf" not in blob
-    zf = Twin(obs_dim).to(device)
+    zf = Twin(obs_t.shape[1]).to(device)
     if not from_scratch:
         zf.load_state_dict(blob["zf"])
     steps = args.z_steps if from_scratch else args.refine_steps
-    # section 6.3: a CQL policy's log-density is clipped at 0 from below when Z is fitted here
+    # section 6.3: a CQL policy's log-density is clipped at 0 from below when Z is fitted here, in
+    # both places where log pi0 stands for the critic Q = log pi0 + Z (Eq. 13 at (s,a), Eq. 14 at (s',a'))
     lp = (lambda x: x.clamp_min(0.0)) if from_scratch else (lambda x: x)
-    t0 = time.time()
-    zfit_path = out_dir / "align_zfit.pt"
-    if zfit_path.exists() and not args.resume:
-        raise C.UserError(f"{zfit_path} holds an interrupted Z fit; pass --resume to continue it, or delete it")
-    if steps > 0:
-        opt = torch.optim.Adam(zf.parameters(), lr=args.z_lr)
-        gen = torch.Generator(device=device).manual_seed(args.seed)
-        start = 0
-        if args.resume and zfit_path.exists():
-            st = C.load_checkpoint(zfit_path, phases=("zfit",))
-            zf.load_state_dict(st["zf"])
-            opt.load_state_dict(st["optimizer"])
-            gen.set_state(st["rng"])
-            start = st["step"]
-            print(f"resumed the Z fit at step {start}", flush=True)
-        guard = C.FiniteGuard(args.check_every, zfit_path, (zf,))
-        bar = C.progress(steps, start, desc="fit Z")
-        for it in range(start, steps):
-            idx = torch.randint(0, len(ds), (args.batch_size,), device=device, generator=gen)
-            s, a, r, s2, d = obs_t[idx], act_t[idx], rew_t[idx], nxt_t[idx], done_t[idx]
-            with torch.no_grad():
-                a2, logp2 = actor0.dist(s2).sample(noise=torch.randn(s2.shape[0], act_dim, device=device, generator=gen))
-                v2 = zf(s2).min(0).values
-                if args.z_target != "consistent":  # consistent: the t=0 online target of Eq. 31
-                    v2 = lp(logp2) + v2
-                if args.z_target == "code":
-                    v2 = v2 - alpha_off * logp2
-                y = r + args.gamma * (1.0 - d) * v2
-                logp0 = lp(actor0.dist(s).log_prob(a))
-            loss = (logp0 + zf(s) - y).pow(2).mean(1).sum()  # Eq. 13, semi-gradient
-            opt.zero_grad(set_to_none=True)
-            loss.backward()
-            opt.step()
-            guard.update(it + 1, dict(z_loss=loss))
-            if (it + 1) % 1000 == 0:
-                bar.set_postfix(z_loss=f"{loss.item() / 2:.3g}")
-            if args.ckpt_every and (it + 1) % args.ckpt_every == 0 and it + 1 < steps:
-                C.save_checkpoint(zfit_path, "zfit", "align", meta, actor_config=blob["actor_config"],
-                                  actor=blob["actor"], zf=zf.state_dict(), optimizer=opt.state_dict(),
-                                  rng=gen.get_state(), step=it + 1)
-            bar.update(1)
-        bar.close()
-        guard.check(steps)
+    zfit_path = run.dir / "align_zfit.pt"
+    if steps == 0:
+        return zf, steps
+    opt = torch.optim.Adam(zf.parameters(), lr=args.z_lr)
+    gen = torch.Generator(device=device).manual_seed(args.seed)
+    start = 0
+    if run.resuming:
+        st = C.load_checkpoint(zfit_path, phases=("zfit",))
+        zf.load_state_dict(st["zf"])
+        opt.load_state_dict(st["optimizer"])
+        gen.set_state(st["rng"])
+        start = st["step"]
+        run.write_record()
+        print(f"resumed the Z fit at step {start}", flush=True)
 
-    # ---- Algorithm 2 ------------------------------------------------------------------------
+    def save(step):
+        C.save_checkpoint(zfit_path, "zfit", "align", blob["meta"], actor_config=blob["actor_config"],
+                          actor=blob["actor"], zf=zf.state_dict(), optimizer=opt.state_dict(), rng=gen.get_state(),
+                          step=step)
+
+    guard = C.FiniteGuard(args.check_every, zfit_path, (zf,))
+    act_dim = act_t.shape[1]
+    for it in run.steps(start, steps, save, desc="fit Z"):
+        idx = torch.randint(0, len(obs_t), (args.batch_size,), device=device, generator=gen)
+        s, a, r, s2, d = obs_t[idx], act_t[idx], rew_t[idx], nxt_t[idx], done_t[idx]
+        with torch.no_grad():
+            a2, logp2 = actor0.dist(s2).sample(noise=torch.randn(s2.shape[0], act_dim, device=device, generator=gen))
+            v2 = zf(s2).min(0).values
+            if args.z_target != "consistent":  # consistent: the t=0 online target of Eq. 31
+                v2 = lp(logp2) + v2
+            if args.z_target == "code":  # SAC's entropy bonus (Eq. 10), not a term of Q: never clipped
+                v2 = v2 - alpha_off * logp2
+            y = r + args.gamma * (1.0 - d) * v2
+            logp0 = lp(actor0.dist(s).log_prob(a))
+        loss = (logp0 + zf(s) - y).pow(2).mean(1).sum()  # Eq. 13, semi-gradient
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        done = it + 1
+        guard.update(done, dict(z_loss=loss))
+        if done % 1000 == 0:
+            run.log("align/z_loss", loss.item() / 2, done)
+            run.bar.set_postfix(z_loss=f"{loss.item() / 2:.3g}")
+        if args.ckpt_every and done % args.ckpt_every == 0 and done < steps:  # resumable (the last: aligned.pt)
+            save(done)
+    guard.check(steps)
+    return zf, steps
+
+
+def align(zf, obs_t, act_dim: int, obs_dim: int, seed: int, device):
+    """Algorithm 2: R_i from Z_i exactly (Eq. 16), checked on dataset states and random states with
+    random actions. Returns R, max |R - Z| over the check, and the generator the report goes on with."""
     rf = r_from_z(zf, act_dim)
-    rf_target = copy.deepcopy(rf)
-    g = torch.Generator(device="cpu").manual_seed(args.seed)
-    m = min(4096, len(ds))
+    g = torch.Generator(device="cpu").manual_seed(seed)
+    m = min(4096, len(obs_t))
     s_test = torch.cat([obs_t[:m], torch.randn(m, obs_dim, generator=g).to(device) * obs_t.std(0) * 3 + obs_t.mean(0)])
     a_test = (torch.rand(2 * m, act_dim, generator=g) * 2 - 1).to(device)
     with torch.no_grad():  # R(s,a) == Z(s) for dataset and random states, random actions
@@ -302,39 +332,37 @@ def main():
     # exact up to float rounding (a matmul over obs+act columns may sum in another order)
     if not max_diff <= 1e-5 * (1.0 + z_test.abs().max().item()):
         raise RuntimeError(f"alignment failed: max |R - Z| = {max_diff}")
+    return rf, max_diff, g
 
-    # ---- diagnostics ---------------------------------------------------------------------------
-    if args.beta is None and level not in LEVEL_BETA:
+
+def t0_report(args, blob, ds, level, data, actor0, zf, rf, steps, max_diff, g, alpha_off, device) -> dict:
+    """align_report.json: the t=0 online TD error on dataset transitions (mean square, mean, std;
+    clipped and not), |C_beta| beside |Z| (Appendix G/H: the offline choice of beta) with a
+    suggested beta, and what the alignment started from."""
+    if args.beta is None and level not in C.ACA_LEVEL_SETTINGS:
         raise C.UserError(f"the level of {ds.source} is unknown (neither its name nor its metadata says); pass "
                           f"--level {{{','.join(C.LEVELS)}}} or --beta")
-    beta = args.beta if args.beta is not None else LEVEL_BETA[level]
+    beta = args.beta if args.beta is not None else C.ACA_LEVEL_SETTINGS[level].beta
+    obs_t, act_t, rew_t, nxt_t, done_t = data
     n = min(args.diag_samples, len(ds))
     idx = torch.randperm(len(ds), generator=g)[:n].to(device)
     s, a, r, s2, d = obs_t[idx], act_t[idx], rew_t[idx], nxt_t[idx], done_t[idx]
     with torch.no_grad():
-        pi0_s, pi0_s2 = actor0.dist(s), actor0.dist(s2)
-        cb_s, cb_s2 = c_beta(pi0_s, beta), c_beta(pi0_s2, beta)
-        logp_a = pi0_s.log_prob(a)
-        a2, logp2 = pi0_s2.sample()
-        logp0_a2 = pi0_s2.log_prob(a2)
-        r_sa = rf(torch.cat([s, a], -1))  # (2, n)
-        r_next = rf_target(torch.cat([s2, a2], -1)).min(0).values
+        pi0_s = actor0.dist(s)
+        cb_s, logp_a = c_beta(pi0_s, beta), pi0_s.log_prob(a)
         z_s = zf(s).min(0).values
-        # t=0 online critic (k = 1, alpha = 1, pi = pi0), Eqs. 30-31 with CLIP_beta (Eq. 21)
-        q_clip = clip_beta(logp_a, cb_s) + r_sa
-        y_clip = r + args.gamma * (1 - d) * (r_next + clip_beta(logp0_a2, cb_s2) - logp2)
-        td0 = q_clip - y_clip  # (2, n): a constant bias (mean) and noise (std) are different problems
-        res_clip = td0.pow(2).mean().item()
-        # the same without clipping (Eqs. 17-18)
-        res_raw = ((logp_a + r_sa) - (r + args.gamma * (1 - d) * (r_next + logp0_a2 - logp2))).pow(2).mean().item()
+        noise = torch.randn(n, ds.act_dim, device=device)  # the same a' ~ pi0(s') for both
+        td0, y_clip = t0_td_error(actor0, rf, rf, (s, a, r, s2, d), beta, args.gamma, noise)  # Rbar = R at t=0
+        td_raw, _ = t0_td_error(actor0, rf, rf, (s, a, r, s2, d), None, args.gamma, noise)  # Eqs. 17-18
+        res_clip, res_raw = td0.pow(2).mean().item(), td_raw.pow(2).mean().item()
         y_var = y_clip.var().item()
         grid = [1.0, 2.0, 3.0, 5.0, 7.0, 10.0, 15.0, 20.0, 30.0]
         z_med = z_s.abs().median().item()
         cmeds = {b: c_beta(pi0_s, b).abs().median().item() for b in grid}
         suggested = next((b for b in grid if cmeds[b] >= z_med), grid[-1])
-    report = dict(
+    return dict(
         checkpoint=str(Path(args.ckpt)), offline_algo=blob["algo"], dataset=ds.source, level=level,
-        z_source="fitted here (section 6.3, log pi0 clipped at 0)" if from_scratch else "offline checkpoint",
+        z_source="fitted here (section 6.3, log pi0 clipped at 0)" if "zf" not in blob else "offline checkpoint",
         z_fit_steps=steps, max_abs_R_minus_Z=max_diff, beta=beta,
         bellman_residual_t0=res_clip, bellman_residual_t0_unclipped=res_raw,
         td_error_t0_mean=td0.mean().item(), td_error_t0_std=td0.std().item(),
@@ -345,22 +373,21 @@ def main():
         Z_abs_median=z_med, Z_abs_quartiles=[torch.quantile(z_s.abs(), q).item() for q in (0.25, 0.75)],
         log_pi0_data_median=logp_a.median().item(),
         C_beta_abs_median_by_beta=cmeds, beta_suggested=suggested,
-        offline_alpha=alpha_off, diag_samples=n, seconds=time.time() - t0,
+        offline_alpha=alpha_off, diag_samples=n,
     )
-    (out_dir / "align_report.json").write_text(json.dumps(report, indent=2))
 
-    if args.figure:
-        ood_ds = C.resolve_dataset(env, level, args.ood_dataset, quiet=True) if args.ood_dataset else ds
-        figure1(out_dir / "align_figure1.png", blob, actor0, rf, ds, ood_ds, beta, device, args.seed)
 
-    # ---- the aligned checkpoint -----------------------------------------------------------------
+def write_aligned(out, args, blob, meta, env, level, ds, zf, rf, report) -> None:
+    """aligned.pt: pi0 (the policy, also its starting point), R and its target (both R at t=0),
+    Z, alpha = 1, the offline Adam states only with --carry-optimizers, the offline evaluations,
+    the drift diagnostic's states, the report, and the offline Q for the ablations."""
     optimizers = {}
     if args.carry_optimizers:  # the authors' code: every offline Adam state carried, by role
         optimizers = {k: v for k, v in blob.get("optimizers", {}).items() if k in C.OPTIMIZER_ROLES}
         print(f"carrying the offline Adam states of: {', '.join(optimizers) or 'none (the checkpoint has none)'}",
               flush=True)
     payload = dict(actor_config=blob["actor_config"], actor=blob["actor"], actor0=blob["actor"],
-                   rf=rf.state_dict(), rf_target=rf_target.state_dict(), zf=zf.state_dict(),
+                   rf=rf.state_dict(), rf_target=copy.deepcopy(rf).state_dict(), zf=zf.state_dict(),
                    log_temperature=torch.zeros(1), optimizers=optimizers, offline_evals=blob.get("evals", []),
                    diag_states=C.diagnostic_states(ds, "cpu"), report=report)
     if "qf" in blob:  # kept aside for the ablations (R init by Q, BC only) and Figure 1
@@ -368,11 +395,23 @@ def main():
     meta.update(env=env, level=level, dataset=ds.source, offline_ckpt=str(args.ckpt),
                 offline_algo=blob["algo"], offline_run_dir=str(Path(args.ckpt).resolve().parent))
     C.save_checkpoint(out, "aligned", "align", meta, **payload)
-    zfit_path.unlink(missing_ok=True)
-    print(f"aligned: max|R-Z| = {max_diff:.2e}, Bellman residual at t=0 = {res_clip:.4g} "
-          f"(unclipped {res_raw:.4g}), median |C_beta| = {report['C_beta_abs_median']:.3g} vs median |Z| = "
-          f"{z_med:.3g} (beta {beta}; suggested {suggested})", flush=True)
-    print(f"wrote {out} and {out_dir / 'align_report.json'}; next: python aca_online.py --ckpt {out}", flush=True)
+
+
+def t0_td_error(actor0, rf, rf_target, batch, beta: Optional[float], gamma: float, noise=None):
+    """The online critic's TD error at its first update (t = 0: k = 1, alpha = 1, pi = pi0), per
+    critic, (2, B), and its target y: Q = CLIP_beta(log pi0(a|s)) + R_i(s,a) (Eq. 28) against
+    y = r + gamma (1-d) (min Rbar(s',a') - log pi0(a'|s') + CLIP_beta(log pi0(a'|s'))), a' ~ pi0(s')
+    (Eqs. 30-31), in aca_online.update's order of operations, log pi0(a'|s') from the pre-tanh u'
+    exactly as there. `beta` None: unclipped (Eqs. 17-18). A constant bias (the mean) and noise
+    (the std) are different problems."""
+    s, a, r, s2, d = batch
+    pi0_s, pi0_s2 = actor0.dist(s), actor0.dist(s2)
+    clip = (lambda x, pi: clip_beta(x, c_beta(pi, beta))) if beta is not None else (lambda x, pi: x)
+    a2, logp2, u2 = pi0_s2.sample(noise, with_u=True)
+    v2 = rf_target(torch.cat([s2, a2], -1)).min(0).values - logp2 + clip(pi0_s2.log_prob_u(u2), pi0_s2)
+    y = r + gamma * (1.0 - d) * v2
+    q = rf(torch.cat([s, a], -1)) + clip(pi0_s.log_prob(a), pi0_s)
+    return q - y, y
 
 
 def figure1(path, blob, actor0, rf, ds, ood_ds, beta, device, seed):

@@ -54,35 +54,52 @@ def read_evals(run_dir: Path) -> list:
     f = run_dir / "evals.csv"
     if not f.is_file():
         return []
+    bad = (f"{f} is empty, truncated or not an evals.csv (a row lacks phase/step/normalized_score); re-run or "
+           "--resume that run, or move it out of the report's folders")
     with f.open() as fh:
         try:
-            return [dict(phase=r["phase"], step=int(r["step"]), score=float(r["normalized_score"]))
+            rows = [dict(phase=r["phase"], step=int(r["step"]), score=float(r["normalized_score"]))
                     for r in csv.DictReader(fh)]
-        except (KeyError, TypeError, ValueError):
-            raise C.UserError(f"{f} is truncated or not an evals.csv (a row lacks phase/step/normalized_score); "
-                              "re-run or --resume that run, or move it out of the report's folders") from None
+        except (KeyError, TypeError, ValueError, csv.Error):
+            raise C.UserError(bad) from None
+    if not rows:
+        raise C.UserError(bad)
+    return rows
 
 
 def read_summary(f: Path) -> dict:
     try:
-        return json.loads(f.read_text())
+        s = json.loads(f.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError):
-        raise C.UserError(f"{f} is truncated or not JSON; re-run or --resume that run, or move it out of the "
-                          "report's folders") from None
+        s = None
+    if not isinstance(s, dict):
+        raise C.UserError(f"{f} is truncated or not a run's summary (JSON object); re-run or --resume that run, or "
+                          "move it out of the report's folders")
+    return s
 
 
 def collect(run_dirs) -> list:
     """One record per finished online run: method, dataset, seed, scores and curves."""
-    recs = []
+    recs, seen, unfinished = [], set(), []
     for root in run_dirs:
         root = Path(root)
         if not root.exists():
             raise C.UserError(f"{root} does not exist")
+        for ckpt in sorted(root.rglob("online.pt")):  # an online run without a summary has not finished
+            if not (ckpt.parent / "summary.json").is_file() and ckpt.parent.resolve() not in seen:
+                unfinished.append(ckpt.parent.resolve())
         for summ in sorted(root.rglob("summary.json")):
+            d = summ.parent
+            if d.resolve() in seen:  # overlapping folders name a run once
+                continue
+            seen.add(d.resolve())
             s = read_summary(summ)
             if "method" not in s or s.get("offline_normalized_score", "absent") == "absent":
                 continue  # an offline run: reached through its online runs
-            d = summ.parent
+            missing = [k for k in ("seed", "final_normalized_score") if k not in s]
+            if missing:
+                raise C.UserError(f"{summ} lacks {', '.join(missing)}; re-run or --resume that run, or move it out of "
+                                  "the report's folders")
             ev = read_evals(d)
             online = [e for e in ev if e["phase"] == "online"]
             offline = [e for e in ev if e["phase"] == "offline"]  # AWAC keeps both phases in one dir
@@ -110,6 +127,8 @@ def collect(run_dirs) -> list:
         rows = [(lv, src) for (env, lv), srcs in sorted(sources.items()) if env == r["env"] for src in sorted(srcs)]
         for lv, src in rows or [(r["level"], "")]:
             recs.append(dict(r, level=lv, source=src, dataset=label(r["env"], lv, src, sources)))
+    for d in dict.fromkeys(unfinished):
+        print(f"left out (not finished: online.pt, no summary.json): {d}", flush=True)
     if not recs:
         raise C.UserError(f"no finished online runs (summary.json with a method) under {', '.join(map(str, run_dirs))}")
     return recs

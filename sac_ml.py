@@ -14,8 +14,8 @@ Where the paper and the authors' code differ (see --help of each flag):
                code    ... - alpha log pi(a'|s') as well (authors' code)
                consistent  y_Z = r + g(1-d) min Z(s'): the online target of Eq. 31 at t=0
                            (alpha = 1, k = 1, pi = pi0), so the aligned critic starts with no TD bias
-  --update-order authors  temperature, critics, Z, actor, each seeing the last one's step (default)
-                 paper    temperature, critics, actor, Z (Algorithm 1)
+  --update-order authors  temperature, critics, Z, actor, each seeing the last one's step (default: `update`)
+                 paper    temperature, critics, actor, Z (Algorithm 1)         (`update_variant`)
                  joint    every loss on one parameter snapshot, one optimiser step (rlkit's order)
 Transitions: the dataset's next_observations; timeouts are not terminals (we bootstrap).
 """
@@ -90,6 +90,8 @@ class Args(C.RunFlags):
     """run directory (default runs/<env>-<level>__sac_ml__<seed>)"""
     bf16: bool = False
     """run the twin critics' hidden layers in bf16 (output layers, losses and log-probs stay fp32; see benchmarks/RESULTS.md)"""
+    force_bf16: bool = False
+    """run --bf16 even where bf16 is not native (an AVX2-only CPU, where it is about 12x slower than fp32)"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -188,7 +190,7 @@ class Twin(nn.Module):
 
 
 def alpha_loss_fn(net, pi_s, target_entropy):
-    """Temperature (11): -log_alpha * (log pi(a~|s) - H_bar), a~ ~ pi(s), H_bar = -|A|."""
+    """Temperature (11): -log_alpha * (log pi(a~|s) - H_bar), a~ ~ pi(s), H_bar = |A| (target_entropy = -H_bar)."""
     with torch.no_grad():
         _, logp = pi_s.sample()
     return -(net.log_alpha * (logp + target_entropy)).mean()
@@ -237,49 +239,70 @@ def actor_loss_fn(net, pi_s, s, a, alpha, omega, lambda_form):
     return lam * (alpha * logp_b - q_b).mean() - ml, ml, lam
 
 
+def step(opts: dict, loss: torch.Tensor, *roles: str) -> None:
+    """One optimiser step of `loss` for the optimisers of `roles`."""
+    for k in roles:
+        opts[k].zero_grad(set_to_none=True)
+    loss.backward()
+    for k in roles:
+        opts[k].step()
+
+
 def update(net, opts, batch, args, target_entropy) -> dict:
-    """One SAC+ML iteration (Algorithm 1) in the order --update-order names; returns the losses.
-    pi(.|s) and pi(.|s') are computed once per actor parameter snapshot and shared by every loss
-    (each loss still draws its own actions, as the authors' code does)."""
-    def step_(loss, *keys):
-        for k in keys:
-            opts[k].zero_grad(set_to_none=True)
-        loss.backward()
-        for k in keys:
-            opts[k].step()
+    """One SAC+ML iteration (Algorithm 1) in the authors' order: temperature, critics, Z, actor,
+    each seeing the previous one's step; returns the losses. pi(.|s) and pi(.|s') are computed once
+    and shared by every loss (each loss draws its own actions, as the authors' code does).
+    --update-order paper / joint run `update_variant` instead."""
+    if args.update_order != "authors":
+        return update_variant(net, opts, batch, args, target_entropy)
+    s, a = batch[0], batch[1]
+    pi_s = net.actor.dist(s)  # keeps its graph for the actor loss
+    with torch.no_grad():
+        pi_s2 = net.actor.dist(batch[3])  # only ever a target
+    a_loss = alpha_loss_fn(net, pi_s, target_entropy)  # temperature (11)
+    step(opts, a_loss, "temperature")
+    alpha = net.log_alpha.detach().exp()
+    q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)  # critics (9)-(10)
+    step(opts, q_loss, "critic")
+    z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)  # Z (13)-(15)
+    step(opts, z_loss, "z")
+    pi_loss, ml, lam = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)  # actor (7)-(8)
+    step(opts, pi_loss, "actor")
+    with torch.no_grad():  # Polyak on the Q targets
+        for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
+            t.lerp_(p, args.tau)
+    return dict(alpha_loss=a_loss, qf_loss=q_loss, q=q, z_loss=z_loss, z_res=z_res, actor_loss=pi_loss, ml=ml,
+                lam=lam, alpha=alpha)
 
-    def dists():  # pi(.|s) keeps its graph for the actor loss; pi(.|s') is only ever a target
-        with torch.no_grad():
-            pi_s2 = net.actor.dist(s2)
-        return net.actor.dist(s), pi_s2
 
-    s, a, s2 = batch[0], batch[1], batch[3]
-    pi_s, pi_s2 = dists()
-    if args.update_order == "joint":  # one parameter snapshot, one backward, one step each
+def update_variant(net, opts, batch, args, target_entropy) -> dict:
+    """The two other orders of --update-order, each changing one thing against `update`:
+      paper  Z steps after the actor (Algorithm 1), so Z's loss sees the stepped policy;
+      joint  every loss on one parameter snapshot and one optimiser step each (rlkit's order)."""
+    s, a = batch[0], batch[1]
+    pi_s = net.actor.dist(s)
+    with torch.no_grad():
+        pi_s2 = net.actor.dist(batch[3])
+    if args.update_order == "joint":
         alpha = net.log_alpha.detach().exp()
         a_loss = alpha_loss_fn(net, pi_s, target_entropy)
         q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
         z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
         pi_loss, ml, lam = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)
-        step_(a_loss + q_loss + z_loss + pi_loss, *opts)
-    else:
+        step(opts, a_loss + q_loss + z_loss + pi_loss, *opts)
+    else:  # paper
         a_loss = alpha_loss_fn(net, pi_s, target_entropy)
-        step_(a_loss, "temperature")
+        step(opts, a_loss, "temperature")
         alpha = net.log_alpha.detach().exp()
         q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
-        if args.update_order == "authors":  # neither loss reads the other's parameters, so one
-            z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
-            step_(q_loss + z_loss, "critic", "z")  # backward is exactly the Q step, then the Z step
-        else:
-            step_(q_loss, "critic")
+        step(opts, q_loss, "critic")
         pi_loss, ml, lam = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)
-        step_(pi_loss, "actor")
-        if args.update_order == "paper":  # Z sees the stepped actor
-            with torch.no_grad():
-                pi_s, pi_s2 = dists()
-            z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
-            step_(z_loss, "z")
-    with torch.no_grad():  # Polyak on the Q targets
+        step(opts, pi_loss, "actor")
+        with torch.no_grad():  # Z sees the stepped actor
+            pi_s, pi_s2 = net.actor.dist(s), net.actor.dist(batch[3])
+        z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
+        step(opts, z_loss, "z")
+    with torch.no_grad():
         for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
             t.lerp_(p, args.tau)
     return dict(alpha_loss=a_loss, qf_loss=q_loss, q=q, z_loss=z_loss, z_res=z_res, actor_loss=pi_loss, ml=ml,
@@ -297,7 +320,8 @@ def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
-    run = C.Run.of(args, "sac_ml", args.env, ds.level, args.dataset, ckpts=("offline.pt",), total_steps=args.total_steps)
+    run = C.Run.of(args, "sac_ml", args.env, ds.level, args.dataset, ckpts=("offline.pt",), total_steps=args.total_steps,
+                   data=ds.identity(), env_id=ds.env_id)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
 
     actor = Actor(obs_dim, act_dim, log_std_min=args.log_std_min).to(device)
@@ -332,9 +356,9 @@ def main():
 
     if start == 0 and args.eval_every:
         do_eval(0)
-    timer = C.Timer()
+    timer = C.Timer(device)
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf, zf))
-    for it in run.steps(start, args.total_steps, save, args.ckpt_every):
+    for it in run.steps(start, args.total_steps, save):
         with timer:
             out = update(net, opts, rb.sample(args.batch_size), args, target_entropy)
         done = it + 1
@@ -347,6 +371,8 @@ def main():
         if C.due(done, args.eval_every, args.total_steps):
             run.log_diagnostics("offline", done, diagnostics(out))
             do_eval(done)
+        if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
+            save(done)
     guard.check(args.total_steps)
     save(args.total_steps)
     run.finish(script="sac_ml.py", method="SAC+ML", env=meta["env"], level=meta["level"], env_id=ds.env_id,

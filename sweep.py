@@ -84,6 +84,8 @@ class Args:
     """further sbatch options as key=value, e.g. constraint=a100 mail-type=END"""
     slurm_array_parallelism: int = 16
     """SLURM array jobs running at once"""
+    slurm_max_requeues: int = 20
+    """times a job that reaches --slurm-time is requeued to continue (submitit's max_num_timeout)"""
     track: bool = False
     """pass --track to every training phase, with the sweep's root folder name as W&B group"""
     device: str = "cpu"
@@ -94,6 +96,10 @@ class Args:
     """pass --bf16 to baselines/cql.py (its fastest option; see benchmarks/RESULTS.md)"""
     bf16: bool = False
     """pass --bf16 to every phase that has it: sac_ml.py, baselines/cql.py, aca_online.py"""
+    force_bf16: bool = False
+    """pass --bf16 even where bf16 is not native (an AVX2-only CPU: about 12x slower than fp32)"""
+    resume_changed: bool = False
+    """continue finished steps that were made with other flags (a longer --online-steps, ...) with this sweep's flags"""
     dry_run: bool = False
     """print the commands and exit"""
     extra: tuple[str, ...] = field(default_factory=tuple)
@@ -109,6 +115,7 @@ def build_jobs(args: Args) -> list:
         for level in args.levels:
             C.check_env_level(env, level)
     py = [sys.executable]
+    force = ["--force-bf16"] if args.force_bf16 else []
     common = ["--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
               "--device", args.device, "--threads", str(args.threads), *args.extra]
     if args.track:
@@ -125,7 +132,11 @@ def build_jobs(args: Args) -> list:
             for level in args.levels:
                 data = ["--env", env, "--level", level]
                 if args.dataset_template:
-                    data += ["--dataset", args.dataset_template.format(env=env, level=level)]
+                    try:
+                        data += ["--dataset", args.dataset_template.format(env=env, level=level)]
+                    except (KeyError, IndexError, ValueError) as e:
+                        raise C.UserError(f"--dataset-template {args.dataset_template!r}: {type(e).__name__} {e}; "
+                                          "it may name only {env} and {level}") from None
                 base = root / f"{env}-{level}"
                 s = ["--seed", str(seed)]
                 groups = {}
@@ -143,7 +154,7 @@ def build_jobs(args: Args) -> list:
                         jobs.append((f"{env}-{level}-awac-{seed}", steps))
                         continue
                     script = "sac_ml.py" if off == "sac_ml" else "baselines/cql.py"
-                    fast = ["--bf16"] if args.bf16 or (off == "cql" and args.cql_bf16) else []
+                    fast = ["--bf16"] + force if args.bf16 or (off == "cql" and args.cql_bf16) else []
                     steps.append((py + [script, *data, *s, "--total-steps", str(args.offline_steps),
                                         "--run-dir", str(od), *common, *fast], od / "summary.json", od, "offline.pt"))
                     ckpt = od / "offline.pt"
@@ -160,7 +171,7 @@ def build_jobs(args: Args) -> list:
                         if tag.startswith("aca"):
                             abl = {"aca": "none", "aca_bc_only": "bc-only", "aca_r_init_by_q": "r-init-by-q"}[tag]
                             cmd = py + ["aca_online.py", "--ckpt", str(od / "aligned.pt"), "--ablation", abl,
-                                        *(["--bf16"] if args.bf16 else [])]
+                                        *(["--bf16"] + force if args.bf16 else [])]
                         elif tag == "sac":
                             cmd = py + ["baselines/sac.py", "--ckpt", str(ckpt)]
                         else:
@@ -174,16 +185,78 @@ RUNNING: set = set()  # the training processes this sweep started, stopped with 
 STOPPING: list = []  # set once a signal came: no new step starts
 
 
+def signal_children(signum: int) -> None:
+    """Send `signum` to every training process of this sweep and wait until each has ended (each
+    writes a checkpoint and exits). It waits without reaping (waitid's WNOWAIT): the thread that
+    started a process may be inside its wait() and reaps it there."""
+    for p in list(RUNNING):
+        p.send_signal(signum)
+    for p in list(RUNNING):
+        try:
+            os.waitid(os.P_PID, p.pid, os.WEXITED | os.WNOWAIT)
+        except ChildProcessError:  # already reaped
+            pass
+
+
 def stop_children(signum, frame) -> None:
-    """SIGINT / SIGTERM to the sweep reach its training processes too (each writes a checkpoint
-    and exits), so that a re-run of the sweep never starts a second writer beside one."""
+    """SIGINT / SIGTERM / SIGHUP to the sweep reach its training processes too (each writes a
+    checkpoint and exits; a hang-up reaches them as SIGTERM), so that a re-run of the sweep never
+    starts a second writer beside one."""
     STOPPING.append(signum)
-    for p in list(RUNNING):
-        if p.poll() is None:
-            p.send_signal(signum)
-    for p in list(RUNNING):
-        p.wait()
+    signal_children(signal.SIGTERM if signum == signal.SIGHUP else signum)
     raise SystemExit(128 + signum)
+
+
+# What a finished step's record may differ in from the sweep's command and still count as done:
+# the flags that change no result (threads, device, logging), and paths compared by content.
+NOT_COMPARED = (set(C.SAFE_ON_RESUME) - {"total_steps"}) | set(C.BY_CONTENT) | {"resume"}
+
+
+def recorded_flags(marker: Path) -> Optional[dict]:
+    """The flags a finished step was made with: its run record (run.json, or align.json beside
+    an aligned.pt), else its summary.json's `args`; None where neither says."""
+    marker = Path(marker)
+    for f in ((marker.parent / "align.json",) if marker.name == "aligned.pt" else
+              (marker.parent / "run.json", marker.parent / "summary.json")):
+        try:
+            rec = json.loads(f.read_text())
+        except (OSError, ValueError):
+            continue
+        flags = rec.get("flags") if f.name != "summary.json" else rec.get("args")
+        if isinstance(flags, dict):
+            return flags
+    return None
+
+
+def changed_flags(cmd: list, marker) -> list:
+    """'--flag recorded -> asked' for each flag of a step's command that its finished run was made
+    with another value of (a longer --online-steps, another --eval-every, ...); [] when none, or
+    when the run has no record to compare with."""
+    rec = recorded_flags(marker)
+    if rec is None:
+        return []
+    out, i = [], 2  # python, script, then flags
+    while i < len(cmd):
+        tok = cmd[i]
+        if not tok.startswith("--"):
+            i += 1
+            continue
+        name = tok[2:].replace("-", "_")
+        has_value = i + 1 < len(cmd) and not cmd[i + 1].startswith("--")
+        asked = cmd[i + 1] if has_value else True
+        i += 2 if has_value else 1
+        if name in NOT_COMPARED or name not in rec:
+            continue
+        was = rec[name]
+        same = str(was) == str(asked) or (was is True and asked is True)
+        if not same:
+            try:
+                same = float(was) == float(asked)
+            except (TypeError, ValueError):
+                pass
+        if not same:
+            out.append(f"--{name.replace('_', '-')} {was} -> {asked}")
+    return out
 
 
 def run_job(name: str, steps: list, log_dir: str) -> str:
@@ -192,14 +265,17 @@ def run_job(name: str, steps: list, log_dir: str) -> str:
     log.parent.mkdir(parents=True, exist_ok=True)
     repo = Path(__file__).resolve().parent
     for cmd, marker, run_dir, ckpt_name in steps:
-        if Path(marker).exists():
+        if marker is not None and Path(marker).exists():  # None: made with other flags, continued (--resume-changed)
             continue
         if STOPPING:
             raise RuntimeError(f"job {name}: not started (the sweep was stopped)")
         cmd = list(cmd)
         # an interrupted step continues from its last checkpoint (or, with none yet, starts over:
-        # the scripts' --resume does either); align.py continues an interrupted Z fit the same way
-        if run_dir is None or Path(run_dir).exists():
+        # the scripts' --resume does either); align.py continues an interrupted Z fit the same way,
+        # and an alignment made with other flags (--resume-changed) is made again
+        if marker is None and run_dir is None:
+            cmd.append("--overwrite")
+        elif run_dir is None or Path(run_dir).exists():
             cmd.append("--resume")
         with log.open("a") as fh:
             fh.write(f"$ {shlex.join(cmd)}\n")
@@ -299,9 +375,15 @@ def submit(args: Args, todo: list, log_dir: str) -> list:
     except ImportError:
         raise C.UserError("--executor slurm needs submitit: pip install submitit") from None
 
-    class Job(submitit.helpers.Checkpointable):  # checkpoint(): the same job again (it resumes)
+    class Job(submitit.helpers.Checkpointable):
         def __call__(self, name, steps, log_dir):
             return run_job(name, steps, log_dir)
+
+        def checkpoint(self, name, steps, log_dir):
+            """SLURM's SIGUSR2 before the time limit (or a preemption): the running training step
+            checkpoints and exits first, then the same job is requeued and resumes it."""
+            signal_children(signal.SIGUSR2)
+            return super().checkpoint(name, steps, log_dir)
 
     folder = Path(args.root) / "submitit"
     queued_file = folder / "queued.json"
@@ -310,7 +392,7 @@ def submit(args: Args, todo: list, log_dir: str) -> list:
     if slurm:
         if shutil.which("sbatch") is None:
             raise C.UserError("--executor slurm: no SLURM cluster found here (sbatch missing); use --executor local")
-        ex = submitit.SlurmExecutor(folder=folder)
+        ex = submitit.SlurmExecutor(folder=folder, max_num_timeout=args.slurm_max_requeues)
         waiting = {n: i for n, i in queued.items() if still_queued(submitit.SlurmJob(folder, i).state)}
     else:
         ex = submitit.LocalExecutor(folder=folder)
@@ -358,7 +440,16 @@ def main():
     if args.dataset_template and not args.dataset_template.startswith(("builtin:", "d4rl:", "minari:")):
         args.dataset_template = str(Path(args.dataset_template).resolve())
     jobs = build_jobs(args)
-    todo = [(n, st) for n, st in jobs if not all(Path(m).exists() for _, m, _, _ in st)]
+    stale = [(n, cmd, m, d) for n, st in jobs for cmd, m, _, _ in st if Path(m).exists()
+             for d in [changed_flags(cmd, m)] if d]
+    for n, cmd, m, d in stale:
+        print(f"{n}: {Path(m).parent} was made with other flags ({'; '.join(d)})", flush=True)
+    if stale and not args.resume_changed:
+        raise C.UserError(f"{len(stale)} finished step(s) under {args.root} were made with other flags than this sweep's "
+                          "(listed above); pass --resume-changed to continue them with these flags, or use a new --root")
+    redo = {str(m) for _, _, m, _ in stale}
+    jobs = [(n, [(cmd, None if str(m) in redo else m, d, c) for cmd, m, d, c in st]) for n, st in jobs]
+    todo = [(n, st) for n, st in jobs if not all(m is not None and Path(m).exists() for _, m, _, _ in st)]
     # longest first: a CQL job (its offline phase is several times slower) started last would leave
     # the other workers idle at the end of the grid
     todo.sort(key=lambda job: "-cql-" not in job[0])
@@ -370,7 +461,7 @@ def main():
                   + (f"; over --slurm-time, submitted as {len(steps)} phase jobs" if split_by_phase(steps, args)
                      else ""))
             for cmd, marker, _, _ in steps:
-                print(("# done: " if Path(marker).exists() else "") + shlex.join(cmd))
+                print(("# done: " if marker is not None and Path(marker).exists() else "") + shlex.join(cmd))
         print(f"# {len(todo)} jobs, about {sum(hours):.1f} CPU-core hours in all; the longest {max(hours, default=0):.1f} h"
               + (f" (over --slurm-time {args.slurm_time} min: submitted one phase per job, and a phase over the limit is "
                  "requeued and continues)" if max(hours, default=0) * 60 > args.slurm_time else ""))
@@ -379,7 +470,7 @@ def main():
     t0 = time.time()
     failed = []
     if args.executor == "local":
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
             signal.signal(sig, stop_children)
         with ThreadPoolExecutor(max_workers=max(1, args.workers)) as pool:
             futs = {pool.submit(run_job, n, st, log_dir): n for n, st in todo}

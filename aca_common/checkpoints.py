@@ -9,7 +9,7 @@ from typing import Optional
 
 import torch
 
-from .cli import UserError
+from .cli import UserError, one_line
 
 CKPT_FORMAT = "aca-checkpoint"
 CKPT_VERSION = 2  # 2: role names (log_temperature, log_lagrange; optimisers keyed by role); 1 is read and upgraded
@@ -24,11 +24,19 @@ PHASE_SCRIPTS = {  # what produced a phase, for error messages
 def save_checkpoint(path: Path, phase: str, algo: str, meta: dict, **payload) -> None:
     """torch.save to a temporary file beside `path`, then rename: never a half-written file."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     blob = dict(format=CKPT_FORMAT, version=CKPT_VERSION, phase=phase, algo=algo, meta=meta, **payload)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    torch.save(blob, tmp)
-    os.replace(tmp, path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        torch.save(blob, tmp)
+        os.replace(tmp, path)
+    except (OSError, RuntimeError) as e:  # a full disk, a vanished directory: torch raises either
+        try:
+            tmp.unlink(missing_ok=True)
+        except OSError:  # no directory to remove it from
+            pass
+        raise UserError(f"cannot write checkpoint {path} ({type(e).__name__}: {one_line(e)[:200]}); free disk space "
+                        f"or fix the directory, then --resume from the last checkpoint written") from None
 
 
 def load_checkpoint(path, phases=None, algos=None, instead: str = "") -> dict:
@@ -61,6 +69,12 @@ def load_checkpoint(path, phases=None, algos=None, instead: str = "") -> dict:
     for key in ("meta", "actor_config", "actor"):
         if key not in blob:
             raise UserError(f"checkpoint {path} lacks {key!r}; re-run the phase that wrote it")
+    if not isinstance(blob["actor"], dict) or not isinstance(blob["actor_config"], dict):
+        raise UserError(f"checkpoint {path}: its actor is not a network's state; re-run the phase that wrote it")
+    bad = [k for k, v in blob["actor"].items() if torch.is_tensor(v) and v.is_floating_point() and not torch.isfinite(v).all()]
+    if bad:
+        raise UserError(f"checkpoint {path}: the policy's {bad[0]} holds non-finite values (a diverged run); use an "
+                        "earlier checkpoint of that run")
     return blob
 
 

@@ -52,9 +52,10 @@ AT_LEAST_1 = {"batch_size", "buffer_size", "eval_episodes", "threads", "total_st
               "n_action_samples", "offline_steps", "online_steps", "diag_samples", "ref_episodes", "snapshot_every",
               "n_prior", "offline_cap", "online_cap", "z_steps", "check_every", "first_evals", "slurm_time", "measure_episodes",
               "slurm_cpus"}
-AT_LEAST_0 = {"eval_every", "ckpt_every", "refine_steps", "random_steps", "top_n", "slurm_gpus", "omega", "k0",
-              "k_min", "conservative_weight", "alpha_threshold", "loop_steps"}
-POSITIVE = {"init_alpha", "init_temperature", "k_decay_k", "beta", "actor_grad_clip", "temperature", "lam"}
+AT_LEAST_0 = {"eval_every", "slurm_max_requeues", "ckpt_every", "refine_steps", "random_steps", "top_n", "slurm_gpus", "omega", "k0",
+              "k_min", "conservative_weight", "lagrange_threshold", "loop_steps"}
+LOG_STD_MAX = 2.0  # every script's Actor clamps log_std to [--log-std-min, 2]
+POSITIVE = {"init_alpha", "init_lagrange", "init_temperature", "k_decay_k", "beta", "actor_grad_clip", "temperature", "lam"}
 UNIT = {"gamma": (0.0, 1.0), "rho": (0.0, 1.0)}  # closed intervals
 
 
@@ -77,6 +78,10 @@ def check_flags(args) -> None:
             bad = "in (0, 1]"
         elif name == "f" and not 0 < v < 1:
             bad = "in (0, 1)"
+        elif name == "seed" and not 0 <= v < 2 ** 32:
+            bad = "in [0, 2^32)"
+        elif name == "log_std_min" and not v < LOG_STD_MAX:
+            bad = f"below the policy's log_std maximum {LOG_STD_MAX}"
         elif v != v or v in (float("inf"), float("-inf")):
             bad = "finite"
         if bad:
@@ -89,11 +94,65 @@ def cli(args_cls, description: Optional[str] = None):
 
     args = tyro.cli(args_cls, description=description)
     check_flags(args)
+    check_bf16(args)
     if getattr(args, "capture_video", False):  # headless rendering, chosen before MuJoCo loads
         import os
 
         os.environ.setdefault("MUJOCO_GL", "egl")
     return args
+
+
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo), or the platform's processor string."""
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.lower().startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    import platform
+
+    return platform.processor() or "unknown"
+
+
+def _cpu_flags() -> set:
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.lower().startswith("flags"):
+                return set(line.split(":", 1)[1].split())
+    except OSError:
+        pass
+    return set()
+
+
+def native_bf16(device: str) -> bool:
+    """Whether bf16 matmuls run natively where `device` is: a CUDA GPU that supports bf16; a CPU
+    with AVX-512 (torch's capability AVX512) or the avx512_bf16 / amx_bf16 instructions. Elsewhere
+    (an AVX2-only CPU) torch emulates bf16, about 12x slower than fp32 (benchmarks/RESULTS.md)."""
+    dev = torch.device(device)
+    if dev.type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if dev.type != "cpu":
+        return True  # other accelerators: their own business
+    return torch.backends.cpu.get_cpu_capability().startswith("AVX512") or bool(
+        {"avx512_bf16", "amx_bf16"} & _cpu_flags())
+
+
+def check_bf16(args) -> None:
+    """--bf16 (or --cql-bf16) only where bf16 is native, unless --force-bf16: one line, exit 2."""
+    asked = [f for f in ("bf16", "cql_bf16") if getattr(args, f, False)]
+    if not asked or getattr(args, "force_bf16", False) or getattr(args, "executor", "local") != "local":
+        return  # (a sweep submitted to a cluster: each job checks where it runs)
+    device = getattr(args, "device", "cpu")
+    try:
+        ok = native_bf16(device)
+    except RuntimeError:
+        return  # a bad --device: setup_torch says so in its own line
+    if not ok:
+        where = ("this GPU" if torch.device(device).type == "cuda" else
+                 f"this CPU ({cpu_model()}, torch CPU capability {torch.backends.cpu.get_cpu_capability()})")
+        raise UserError(f"--{asked[0].replace('_', '-')}: {where} has no native bf16, where it runs about 12x slower "
+                        "than fp32; drop it (or pass --force-bf16 to run it anyway)")
 
 
 def one_line(message: object) -> str:
@@ -118,6 +177,12 @@ def run_main(main: Callable[[], None]) -> None:
         print("error: interrupted before a checkpoint could be written; --resume starts again from the last one",
               file=sys.stderr)
         sys.exit(130)
+    except RuntimeError as e:
+        if "state_dict" not in str(e):
+            raise
+        print(f"error: a checkpoint's network does not match this script's ({one_line(e)[:300]}); use a checkpoint "
+              "this project's scripts wrote, unchanged", file=sys.stderr)
+        sys.exit(2)
     except OSError as e:  # a read-only directory, a path under a file, a full disk: say which, no traceback
         print(f"error: {one_line(e.strerror or e)}: {e.filename or ''}; check the path and its permissions",
               file=sys.stderr)
@@ -131,9 +196,17 @@ def setup_torch(seed: int, threads: int, device: str) -> torch.device:
     torch.set_num_threads(threads)
     np.random.seed(seed)
     torch.manual_seed(seed)
-    dev = torch.device(device)
+    try:
+        dev = torch.device(device)
+    except RuntimeError:
+        raise UserError(f"--device {device!r} is not a torch device; use cpu, cuda or cuda:N") from None
+    if dev.type not in ("cpu", "cuda"):
+        raise UserError(f"--device {device}: training runs on cpu or cuda; use --device cpu or --device cuda")
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise UserError(f"--device {device} asked for, but CUDA is not available here; use --device cpu")
+    if dev.type == "cuda" and dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise UserError(f"--device {device}: this machine has {torch.cuda.device_count()} GPU(s); use cuda:0 .. "
+                        f"cuda:{torch.cuda.device_count() - 1}")
     return dev
 
 

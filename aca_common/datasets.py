@@ -88,6 +88,10 @@ class Dataset:
             return None
         return normalized_score(ret, self.own_ref_min, self.own_ref_max)
 
+    def identity(self) -> dict:
+        """What names these data in a run's record: the source, the file's name and the size."""
+        return dict(source=self.source, file=Path(self.path).name if self.path else None, transitions=len(self))
+
     def describe(self) -> dict:
         return dict(source=self.source, path=self.path, env_id=self.env_id, transitions=len(self),
                     ref_min=self.ref_min, ref_max=self.ref_max,
@@ -170,6 +174,8 @@ def read_d4rl_hdf5(path, env_name: Optional[str] = None, level: str = "", source
     info = ENVS[env_name]
     obs = arr["observations"].astype(np.float32)
     n = len(obs)
+    if n == 0:
+        raise UserError(f"dataset {path} holds no transitions")
     for k in ("actions", "rewards", "terminals", "timeouts"):
         if len(arr[k]) != n:
             raise UserError(f"dataset {path}: {k!r} has {len(arr[k])} rows but observations has {n}")
@@ -305,6 +311,8 @@ def resolve_dataset(env: str = "hopper", level: Optional[str] = None, dataset: O
         name = dataset[5:].removesuffix("-v2")
         env_, _, level_ = name.partition("-")
         check_env_level(env_, level_)
+        if level and level != level_:
+            raise UserError(f"{dataset} is {level_} data, but --level {level}; drop --level")
         p = d4rl_dir() / d4rl_filename(env_, level_)
         if not p.is_file():
             raise UserError(f"{dataset}: no file {p}; put D4RL's file there or set $D4RL_DATASET_DIR")
@@ -313,6 +321,9 @@ def resolve_dataset(env: str = "hopper", level: Optional[str] = None, dataset: O
         ds = agree_level(read_minari(dataset[7:], download=download), level, dataset)
     elif dataset.startswith("builtin:"):
         env_, _, level_ = dataset[8:].partition("-")
+        check_env_level(env_, level_)
+        if level and level != level_:  # before building anything
+            raise UserError(f"{dataset} is {level_} data, but --level {level}; drop --level")
         ds = load_builtin(env_, level_)
     elif dataset.endswith((".hdf5", ".h5")) or Path(dataset).exists():
         ds = read_d4rl_hdf5(dataset, None, source=f"file:{dataset}", fallback_env=env)

@@ -3,10 +3,11 @@ evaluation."""
 
 from __future__ import annotations
 
+import copy
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import NamedTuple, Optional
 
 import numpy as np
 import torch
@@ -28,6 +29,26 @@ ENVS = {
     "walker2d": EnvInfo("Walker2d-v4", 17, 6, 1.629008, 4592.3),
 }
 LEVELS = ("random", "medium", "medium-replay", "medium-expert", "expert")
+
+
+class LevelSettings(NamedTuple):
+    """ACA's settings for a dataset level (Table 8, the authors' configs), which align.py (beta) and
+    aca_online.py (all of them) read; each has a flag that overrides it."""
+
+    beta: float  # CLIP_beta's scale (Eq. 21): the soft floor under log pi0
+    k0: float  # k at the first online update (Eq. 28)
+    K: float  # k's decay (A.2.2): k falls by k0 / (K * 1000) per update
+    k_min: float  # k's floor
+    top_n: int  # the dataset episodes of highest return prefilled into the online buffer
+
+
+ACA_LEVEL_SETTINGS = {
+    "random": LevelSettings(beta=7.0, k0=1.0, K=10.0, k_min=0.0, top_n=0),
+    "medium": LevelSettings(beta=7.0, k0=1.0, K=40.0, k_min=0.5, top_n=0),
+    "medium-replay": LevelSettings(beta=7.0, k0=1.0, K=40.0, k_min=0.5, top_n=50),
+    "medium-expert": LevelSettings(beta=15.0, k0=1.0, K=100.0, k_min=1.0, top_n=50),
+    "expert": LevelSettings(beta=15.0, k0=1.0, K=100.0, k_min=1.0, top_n=50),
+}
 
 
 def check_env_level(env: str, level: Optional[str]) -> EnvInfo:
@@ -73,7 +94,8 @@ def evaluate(actor, env_id: str, episodes: int = 10, seed: int = 0, device="cpu"
              random_actions: bool = False, deterministic: bool = True):
     """Returns (returns, lengths) of `episodes` episodes run side by side with the deterministic
     action tanh(mu) (or `deterministic=False` to sample). The environments are made once per
-    process and reused (each episode starts from reset(seed=seed + i), so reuse changes nothing)."""
+    process and reused (each episode starts from reset(seed=seed + i), so reuse changes nothing).
+    A policy on a GPU is evaluated through a CPU copy of it (the batch is at most `episodes` rows)."""
     gym = gym_module()
     pool = _EVAL_ENVS.setdefault(env_id, [])
     pool.extend(gym.make(env_id) for _ in range(episodes - len(pool)))
@@ -83,6 +105,8 @@ def evaluate(actor, env_id: str, episodes: int = 10, seed: int = 0, device="cpu"
     rets = np.zeros(episodes)
     lens = np.zeros(episodes, dtype=int)
     rng = np.random.default_rng(seed)
+    if actor is not None and torch.device(device).type != "cpu":  # a CPU copy: no GPU round trip per env step
+        actor, device = copy.deepcopy(actor).cpu(), "cpu"
     was_training = actor.training if actor is not None else False
     if actor is not None:
         actor.eval()
@@ -103,6 +127,31 @@ def evaluate(actor, env_id: str, episodes: int = 10, seed: int = 0, device="cpu"
     if actor is not None and was_training:
         actor.train()
     return rets, lens
+
+
+def check_video(env_id: str) -> None:
+    """--capture-video before any training: MuJoCo renders here and imageio writes an mp4, or one
+    line saying what is missing."""
+    try:
+        import imageio.v3 as iio
+    except ImportError:
+        raise UserError("--capture-video needs imageio with ffmpeg: pip install 'imageio[ffmpeg]'") from None
+    import tempfile
+
+    try:
+        env = gym_module().make(env_id, render_mode="rgb_array")
+        env.reset(seed=0)
+        frame = env.render()
+        env.close()
+    except Exception as e:  # no GL context: a headless machine without EGL / OSMesa
+        raise UserError(f"--capture-video: MuJoCo cannot render here ({type(e).__name__}: {e}); set MUJOCO_GL=egl "
+                        "or osmesa, or drop --capture-video") from None
+    with tempfile.TemporaryDirectory() as d:
+        try:
+            iio.imwrite(Path(d) / "check.mp4", np.stack([frame, frame]), fps=30)
+        except Exception as e:  # no ffmpeg plugin (ImportError, OSError, ...), or one that fails
+            raise UserError(f"--capture-video: imageio cannot write an mp4 here ({type(e).__name__}: {e}); "
+                            "pip install 'imageio[ffmpeg]', or drop --capture-video") from None
 
 
 def record_video(actor, env_id: str, path, seed: int = 0, device="cpu", max_steps: int = 1000) -> Path:

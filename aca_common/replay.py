@@ -7,6 +7,7 @@ from typing import Optional
 import numpy as np
 import torch
 
+from .cli import UserError
 from .datasets import Dataset
 
 
@@ -31,6 +32,12 @@ class ReplayBuffer:
         self.obs, self.act, self.rew, self.next_obs, self.done = z(obs_dim), z(act_dim), z(), z(obs_dim), z()
         self.ptr = 0
         self.size = 0
+        # `add`'s staging rows (obs, act, rew, next_obs, done side by side), pinned where the buffer
+        # is on a GPU, two of them so that a row is never rewritten while its copy may still run
+        cuda = self.device.type == "cuda"
+        self._split = (obs_dim, act_dim, 1, obs_dim, 1)
+        self._stage = [torch.zeros(sum(self._split), pin_memory=cuda) for _ in range(2)]
+        self._turn = 0
 
     def add_batch(self, obs, act, rew, next_obs, done) -> None:
         n = len(rew)
@@ -44,8 +51,20 @@ class ReplayBuffer:
         self.size = min(self.size + n, self.capacity)
 
     def add(self, obs, act, rew, next_obs, done) -> None:
-        self.add_batch(np.asarray(obs)[None], np.asarray(act)[None], np.asarray([rew]), np.asarray(next_obs)[None],
-                       np.asarray([float(done)]))
+        """One transition: written into a staging row on the host, copied to the device in one
+        copy (asynchronous from pinned memory), and put in place at a Python-int index: no host
+        sync, one host-to-device copy."""
+        row = self._stage[self._turn]
+        self._turn ^= 1
+        o, a, _, _, _ = self._split
+        buf = row.numpy()
+        buf[:o], buf[o:o + a], buf[o + a], buf[o + a + 1:-1], buf[-1] = obs, act, rew, next_obs, float(done)
+        dev = row.to(self.device, non_blocking=True)
+        i = self.ptr
+        self.obs[i], self.act[i], self.rew[i] = dev[:o], dev[o:o + a], dev[o + a]
+        self.next_obs[i], self.done[i] = dev[o + a + 1:-1], dev[-1]
+        self.ptr = (i + 1) % self.capacity
+        self.size = min(self.size + 1, self.capacity)
 
     def add_dataset(self, ds: Dataset, rows=None) -> None:
         rows = slice(None) if rows is None else rows
@@ -72,6 +91,9 @@ class ReplayBuffer:
 
     def load_state_dict(self, s: dict) -> None:
         n = s["size"]
+        if n > self.capacity:
+            raise UserError(f"the checkpoint's replay buffer holds {n} transitions, more than --buffer-size "
+                            f"{self.capacity}; resume with --buffer-size {n} or more")
         for k in TRANSITION_FIELDS:
             getattr(self, k)[:n] = s[k].to(self.device)
         self.ptr, self.size = s["ptr"], n

@@ -5,8 +5,10 @@ from __future__ import annotations
 
 import csv
 import fcntl
+import hashlib
 import json
 import os
+import shutil
 import signal
 import sys
 import time
@@ -20,10 +22,32 @@ import torch
 
 from .checkpoints import check_ckpt_dims, load_checkpoint, save_checkpoint
 from .cli import AlreadyDone, NonFiniteError, UserError
-from .envs import evaluate, normalized_score, record_video
+from .envs import check_video, evaluate, normalized_score, record_video
 
 EVAL_FIELDS = ("phase", "step", "return_mean", "return_std", "normalized_score")
 RUN_MARKERS = ("summary.json", "evals.csv", "offline.pt", "aligned.pt", "online.pt")
+RUN_RECORD = "run.json"  # which script, input checkpoints, dataset and flags made the run in a directory
+# Flags a --resume may change: none of them changes what the run computes.
+SAFE_ON_RESUME = ("resume", "overwrite", "total_steps", "eval_episodes", "eval_every", "threads", "device", "capture_video",
+                  "track", "wandb_project_name", "wandb_entity", "wandb_group", "check_every", "ckpt_every",
+                  "snapshot_dir")
+MIN_FREE_BYTES = 256 * 2**20  # a 1M-transition replay buffer's checkpoint is about 170 MB
+# Flags compared by what they name, not by their text: the run dir and the paths of its inputs
+# (a run copied to another machine resumes from the same checkpoint and data at other paths).
+BY_CONTENT = ("run_dir", "ckpt", "dataset")
+
+
+def file_sha256(path) -> str:
+    """The content hash that names an input checkpoint in a run's record."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _jsonable(v):
+    return json.loads(json.dumps(v, default=str))
 
 
 def default_run_dir(env: str, level: str, script: str, seed: int, dataset: Optional[str] = None) -> Path:
@@ -39,56 +63,162 @@ class Run:
     outputs, nothing else) is set."""
 
     def __init__(self, run_dir, args, script: str, resume: bool = False, overwrite: bool = False,
-                 track: bool = False, extra_markers=(), ckpts=(), inputs=(), total_steps: Optional[int] = None):
+                 track: bool = False, extra_markers=(), ckpts=(), inputs=(), total_steps: Optional[int] = None,
+                 data: Optional[dict] = None, record: str = RUN_RECORD, markers: Optional[tuple] = None,
+                 own: Optional[tuple] = None, beside_input: bool = False, tb_dir: Optional[str] = None,
+                 env_id: Optional[str] = None):
         """`ckpts`: the checkpoint file names this script writes and resumes from; with `resume` and
         none of them written yet (a run stopped before its first checkpoint) the run starts again
         from step 0 and says so (`resuming` tells the script which happened). `inputs`: checkpoint
         paths the script reads, whose directory it refuses to overwrite. `total_steps`: a resume
-        that asks for fewer steps than its checkpoint has done is refused."""
+        that asks for fewer steps than its checkpoint has done is refused. `data`: the dataset the
+        run trains on (its source and file name), part of the run's identity.
+
+        A script that writes beside its input's run (align.py, into the offline run's directory)
+        names its own `record` file, the `markers` that say its run is there, the files it `own`s
+        (what --overwrite replaces), `beside_input` (its input lives there by design) and `tb_dir`
+        (a subdirectory for its tensorboard events). `env_id`: with --capture-video, the env whose
+        rendering and video writing are checked before any training.
+
+        The directory's record (run.json) names the script, its input checkpoints (path and content
+        hash), the dataset and every flag; `--resume` continues only the run it names, with flags
+        changed only among SAFE_ON_RESUME, and nothing is deleted that is not this script's own."""
         self.dir = Path(run_dir)
         self.script, self.ckpts, self.total_steps = script, tuple(ckpts), total_steps
         self.stop_signal, self._sps0 = None, (0, time.time())
         self.bar, self.t_loop = None, time.time()
+        self._writer, self._purge_step = None, None
+        self.record_name, self.tb_dir = record, self.dir / tb_dir if tb_dir else self.dir
+        markers = RUN_MARKERS + tuple(extra_markers) if markers is None else tuple(markers)
+        own = ("evals.csv", "diagnostics.csv", "summary.json", *self.ckpts) if own is None else tuple(own)
         if resume and overwrite:
             raise UserError("--resume and --overwrite contradict each other (continue the run, or replace it); drop one")
         if resume and not self.dir.is_dir():
             raise UserError(f"--resume: run dir {self.dir} does not exist: no run to resume; drop --resume, or check --run-dir")
+        cfg = asdict(args) if is_dataclass(args) else dict(args)
+        self.args = cfg
+        self.record = dict(script=script, checkpoints=list(self.ckpts),
+                           inputs=[dict(path=str(p), sha256=file_sha256(p)) for p in inputs if Path(p).is_file()],
+                           data=_jsonable(data), flags=_jsonable(cfg))
+        where = next(p for p in (self.dir, *self.dir.resolve().parents) if p.exists())
+        free = shutil.disk_usage(where).free
+        if free < MIN_FREE_BYTES:
+            raise UserError(f"{where} has {free / 2**20:.0f} MiB free, less than a checkpoint with a full replay buffer "
+                            f"needs ({MIN_FREE_BYTES / 2**20:.0f} MiB); free disk space or choose another --run-dir")
+        if cfg.get("capture_video") and env_id:  # before any training, not at the last evaluation
+            check_video(env_id)
         self._lock()
-        held = [m for m in RUN_MARKERS + tuple(extra_markers) if (self.dir / m).exists()]
+        old = self._read_record()
+        held = [m for m in markers if (self.dir / m).exists()]
+        foreign = (f"run dir {self.dir} holds a run of {old.get('script')}, not of {script}; "
+                   f"{'--resume' if resume else '--overwrite'} acts only on this script's own run: use another "
+                   "--run-dir") if old is not None and old.get("script") != script else None
+        if foreign and resume:
+            raise UserError(foreign)
         if held and not resume:
             if not overwrite:
                 raise UserError(f"run dir {self.dir} already holds a run ({', '.join(held)}); pass --resume to "
                                 "continue it, --overwrite to replace it, or another --run-dir")
             mine = [p for p in inputs if Path(p).resolve().parent == self.dir.resolve()]
-            if mine:
+            if mine and not beside_input:
                 raise UserError(f"--overwrite: {self.dir} holds this run's input {mine[0]}; write this run "
                                 "elsewhere with --run-dir")
-            own = [f for f in ("evals.csv", "diagnostics.csv", "summary.json", *self.ckpts) if (self.dir / f).exists()]
-            print(f"--overwrite: replacing {', '.join(own) or 'nothing'} in {self.dir} (other files are kept)",
-                  flush=True)
-            for f in own:
-                (self.dir / f).unlink()
+            if foreign:
+                raise UserError(foreign)
+            own = [f for f in own if (self.dir / f).exists()]
+            events = sorted(self.tb_dir.glob("events.out.tfevents.*"))
+            print(f"--overwrite: replacing {', '.join(own) or 'nothing'}"
+                  + (f" and {len(events)} tensorboard events file(s)" if events else "")
+                  + f" in {self.dir} (other files are kept)", flush=True)
+            for f in [self.dir / f for f in own] + events:
+                f.unlink()
         self.resuming = bool(resume and any((self.dir / c).is_file() for c in self.ckpts))
+        if resume:
+            self._check_resume(old, held)
         if resume and not self.resuming:
             print(f"--resume: {self.dir} has no checkpoint yet (the run stopped before its first one); "
                   "starting again from step 0", flush=True)
             for f in ("evals.csv", "diagnostics.csv"):
-                (self.dir / f).unlink(missing_ok=True)
-        resume = self.resuming
-        cfg = asdict(args) if is_dataclass(args) else dict(args)
-        self.args = cfg
+                if f in own:
+                    (self.dir / f).unlink(missing_ok=True)
+        if not self.resuming:  # a new run's record (a resumed one's is rewritten once it continues)
+            self.write_record()
         if track:  # before the SummaryWriter: wandb's sync_tensorboard patches it when it is made
             self._wandb(cfg)
-        from torch.utils.tensorboard import SummaryWriter
-
-        self.writer = SummaryWriter(str(self.dir))
-        if not resume:
-            self.writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
-                                 "\n".join(f"|{k}|{v}|" for k, v in cfg.items()))
-        self.evals = self._read_evals() if resume else []
-        self.diags = self._read_diagnostics() if resume else []
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        self.evals = self._read_evals() if self.resuming else []
+        self.diags = self._read_diagnostics() if self.resuming else []
+        self._hparams = not self.resuming
+        for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2):  # SIGUSR2: SLURM's warning before its limit
             signal.signal(sig, self._on_signal)
+
+    def _read_record(self) -> Optional[dict]:
+        f = self.dir / self.record_name
+        if not f.is_file():
+            return None
+        try:
+            rec = json.loads(f.read_text())
+        except (OSError, ValueError):
+            rec = None
+        if not isinstance(rec, dict) or "script" not in rec:
+            raise UserError(f"{f} is not a run record (truncated or edited); restore it, or start the run "
+                            "afresh with --overwrite or another --run-dir")
+        return rec
+
+    def write_record(self) -> None:
+        """Write the run's record (run.json): a new run's, or a resumed one's with the safe flags as
+        they are now (`restore` calls it once the run continues)."""
+        tmp = self.dir / f".{self.record_name}.tmp"
+        tmp.write_text(json.dumps(self.record, indent=2))
+        os.replace(tmp, self.dir / self.record_name)
+
+    def _check_resume(self, old: Optional[dict], held: list) -> None:
+        """--resume continues only the run the directory's record names: the same script, the same
+        input checkpoints (by content), the same dataset and the same flags but SAFE_ON_RESUME.
+        A directory without a record (made before records existed) may be resumed only where every
+        run file in it is this script's own."""
+        how = "start a new run with another --run-dir (or --overwrite this one)"
+        if old is None:
+            foreign = [m for m in held if m.endswith(".pt") and m not in self.ckpts]
+            if foreign or (held and not self.resuming):
+                what = ", ".join(foreign) or ", ".join(held)
+                raise UserError(f"--resume: {self.dir} holds {what}, which {self.script} did not write (the "
+                                f"directory has no {self.record_name}); {how}")
+            return
+        if not self.resuming:  # stopped before its first checkpoint: nothing is continued, it starts over
+            return
+        old_in = {i.get("sha256") for i in old.get("inputs") or []}
+        new_in = {i["sha256"] for i in self.record["inputs"]}
+        if old_in != new_in:
+            was = ", ".join(i.get("path", "?") for i in old.get("inputs") or []) or "none"
+            now = ", ".join(i["path"] for i in self.record["inputs"]) or "none"
+            raise UserError(f"--resume: {self.dir} was started from {was}, and this run asks for {now} (other "
+                            f"content); resume with the run's own --ckpt, or {how}")
+        old_data, new_data = old.get("data"), self.record["data"]
+        if old_data and new_data and old_data != new_data:
+            raise UserError(f"--resume: {self.dir} was trained on {old_data.get('source')} "
+                            f"({old_data.get('file')}), and this run reads {new_data.get('source')} "
+                            f"({new_data.get('file')}); resume on the run's own dataset, or {how}")
+        old_f, new_f = old.get("flags") or {}, self.record["flags"]
+        changed = [f"--{k.replace('_', '-')} {old_f.get(k)!r} -> {new_f.get(k)!r}"
+                   for k in sorted(set(old_f) | set(new_f))
+                   if k not in SAFE_ON_RESUME + BY_CONTENT and k in old_f and k in new_f and old_f[k] != new_f[k]]
+        if changed:
+            raise UserError(f"--resume: flags differ from the run's ({'; '.join(changed)}); resume with the run's "
+                            f"own values (only {', '.join('--' + k.replace('_', '-') for k in SAFE_ON_RESUME[2:])} "
+                            f"may change), or {how}")
+
+    @property
+    def writer(self):
+        """The tensorboard writer, made at the first point logged; after a resume it purges the
+        points past the checkpoint (written before the stop, and written again now)."""
+        if self._writer is None:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self._writer = SummaryWriter(str(self.tb_dir), purge_step=self._purge_step)
+            if self._hparams:
+                self._writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" +
+                                      "\n".join(f"|{k}|{v}|" for k, v in self.args.items()))
+        return self._writer
 
     @classmethod
     def of(cls, args, script: str, env: str, level: str, dataset: Optional[str] = None, **kw) -> "Run":
@@ -135,29 +265,27 @@ class Run:
             raise KeyboardInterrupt
         self.stop_signal = signum
 
-    def steps(self, start: int, total: int, save: Callable[[int], None], ckpt_every: int, desc: Optional[str] = None):
+    def steps(self, start: int, total: int, save: Callable[[int], None], desc: Optional[str] = None):
         """The steps start .. total - 1 of a training loop, yielded one at a time. After the loop's
-        body has run for a step: a resumable checkpoint `save(done)` every `ckpt_every` steps (0 =
-        none; never after the last step, which the script saves itself), on SIGINT / SIGTERM a
-        checkpoint and exit, and the progress bar (which shows the last evaluation's score)."""
+        body has run for a step: on SIGINT / SIGTERM / SIGUSR2 a checkpoint `save(done)` and exit
+        (`interrupted`), and the progress bar (which shows the last evaluation's score). The
+        periodic checkpoints are the loop's own lines."""
         self.t_loop = time.time()
         self.bar = progress(total, start, desc=desc or self.script)
         try:
             for step in range(start, total):
                 yield step
-                done = step + 1
-                if ckpt_every and done % ckpt_every == 0 and done != total:
-                    save(done)
                 if self.stop_signal:
-                    self.interrupted(done, save)
+                    self.interrupted(step + 1, save)
                 self.bar.update(1)
         finally:
             self.bar.close()
             self.bar = None
 
     def interrupted(self, step: int, save: Callable[[int], None]) -> None:
-        """Called by a training loop when `stop_signal` is set (SIGINT, or SIGTERM as SLURM sends
-        before a kill): write a checkpoint at this step, say so in one line, exit 128 + signal."""
+        """Called by a training loop when `stop_signal` is set (SIGINT; SIGTERM, or SIGUSR2 as SLURM
+        sends before a kill or a requeue): write a checkpoint at this step, say so in one line, exit
+        128 + signal."""
         save(step)
         name = signal.Signals(self.stop_signal).name
         print(f"{name}: stopped at step {step}; checkpoint written to {self.dir}; continue with --resume", flush=True)
@@ -168,17 +296,24 @@ class Run:
         f = self.dir / "evals.csv"
         if not f.is_file():
             return []
-        with f.open() as fh:
-            return [dict(phase=r["phase"], step=int(r["step"]), return_mean=float(r["return_mean"]),
-                         return_std=float(r["return_std"]), normalized_score=float(r["normalized_score"]))
-                    for r in csv.DictReader(fh)]
+        try:
+            with f.open() as fh:
+                return [dict(phase=r["phase"], step=int(r["step"]), return_mean=float(r["return_mean"]),
+                             return_std=float(r["return_std"]), normalized_score=float(r["normalized_score"]))
+                        for r in csv.DictReader(fh)]
+        except (KeyError, TypeError, ValueError, csv.Error):
+            raise UserError(f"--resume: {f} is not this project's evals.csv (a column or value is missing or "
+                            "malformed); restore it, or start afresh with --overwrite") from None
 
     def _read_diagnostics(self) -> list:
         f = self.dir / "diagnostics.csv"
         if not f.is_file():
             return []
-        with f.open() as fh:
-            return [dict(r, step=int(r["step"])) for r in csv.DictReader(fh)]
+        try:
+            with f.open() as fh:
+                return [dict(r, step=int(r["step"])) for r in csv.DictReader(fh)]
+        except (KeyError, TypeError, ValueError, csv.Error):
+            raise UserError(f"--resume: {f} is malformed; restore it, or start afresh with --overwrite") from None
 
     def truncate_evals(self, phase: str, upto_step: int) -> None:
         """On resume: drop evaluations and diagnostics past the checkpoint (they will be redone)."""
@@ -219,28 +354,34 @@ class Run:
         """A resumable checkpoint: every module's state_dict (a tensor: its value), the optimisers'
         states by role, the RNG states, the evaluations so far, and `extra` (step counters etc.)."""
         rng = dict(torch=torch.get_rng_state())
-        if torch.cuda.is_available():
+        if torch.cuda.is_initialized():  # only a run that uses CUDA has a CUDA RNG state to keep
             rng["cuda"] = torch.cuda.get_rng_state_all()
         states = {k: m.detach().cpu() if torch.is_tensor(m) else m.state_dict() for k, m in modules.items()}
         save_checkpoint(path, phase, algo, meta, **states, optimizers={k: o.state_dict() for k, o in opts.items()},
                         rng=rng, evals=self.evals, **extra)
 
-    def restore(self, path, phase: str, algo: str, modules: dict, opts: dict, dims=None) -> Optional[dict]:
+    def restore(self, path, phase: str, algo: str, modules: dict, opts: dict, dims=None,
+                carry: bool = False) -> Optional[dict]:
         """With --resume and a checkpoint to resume from: load `path`, put every module, tensor,
         optimiser and RNG state back, drop the evaluations and diagnostics past its step, and say
         so in one line. Returns the checkpoint (its counters), or None when there is none to resume.
-        `dims` = (obs_dim, act_dim, what) checks the checkpoint against the env or dataset."""
-        if not self.resuming:
+        `dims` = (obs_dim, act_dim, what) checks the checkpoint against the env or dataset.
+        `carry`: a new run continues another run's checkpoint `path` (its evaluations too)."""
+        if not (self.resuming or carry):
             return None
         st = load_checkpoint(path, phases=(phase,), algos=(algo,))
+        if carry:
+            self.evals = list(st.get("evals") or [])
         if dims is not None:
             check_ckpt_dims(st, path, *dims)
         if self.total_steps is not None and st["step"] > self.total_steps:
             raise UserError(f"--resume: {path} is at step {st['step']}, past --total-steps {self.total_steps}; "
                             f"pass --total-steps {st['step']} or more")
-        if (self.dir / "summary.json").is_file() and st["step"] == self.total_steps:
+        if not carry and (self.dir / "summary.json").is_file() and st["step"] == self.total_steps:
             raise AlreadyDone(f"{self.dir} holds a finished run of {st['step']} steps (summary.json); nothing to "
                               "resume, nothing changed (a larger --total-steps continues it)")
+        if not carry:
+            self.write_record()
         for k, m in modules.items():
             if torch.is_tensor(m):
                 m.data.copy_(st[k])
@@ -249,11 +390,14 @@ class Run:
         for k, o in opts.items():
             o.load_state_dict(st["optimizers"][k])
         torch.set_rng_state(st["rng"]["torch"])
-        if "cuda" in st["rng"] and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(st["rng"]["cuda"])
+        if "cuda" in st["rng"] and torch.cuda.is_available():  # as many GPUs as both machines have
+            for i, state in enumerate(st["rng"]["cuda"][:torch.cuda.device_count()]):
+                torch.cuda.set_rng_state(state, i)
         self.truncate_evals(phase, st["step"])
+        if self._writer is None:  # tensorboard points past the checkpoint are written again: purge them
+            self._purge_step = st["step"] + 1
         self._sps0 = (st["step"], time.time())
-        print(f"resumed {path} at step {st['step']}", flush=True)
+        print(f"{'continued' if carry else 'resumed'} {path} at step {st['step']}", flush=True)
         return st
 
     def log(self, name: str, value: float, step: int) -> None:
@@ -265,25 +409,28 @@ class Run:
             self.log(name, v, step)
 
     def evaluate(self, actor, env_id: str, phase: str, step: int, refs, own_refs=None, last_step=None,
-                 device="cpu") -> dict:
+                 device="cpu", tb_step: Optional[int] = None) -> dict:
         """One evaluation: --eval-episodes deterministic episodes of `actor` (the same seeds at every
         evaluation of the run, from --seed), normalised by `refs` = (ref_min, ref_max), written by
-        `log_eval`; with --capture-video one episode filmed at step 0 and at `last_step`."""
+        `log_eval` (at `tb_step` in tensorboard where a run's phases share one axis, else `step`);
+        with --capture-video one episode filmed at step 0 and at `last_step`."""
         rets, _ = evaluate(actor, env_id, self.args["eval_episodes"], seed=self.args["seed"] * 1000 + 7, device=device)
         self.capture(actor, env_id, phase, step, last_step, device)
-        return self.log_eval(phase, step, rets, normalized_score(rets.mean(), *refs), own_refs)
+        return self.log_eval(phase, step, rets, normalized_score(rets.mean(), *refs), own_refs, tb_step)
 
-    def log_eval(self, phase: str, step: int, returns: np.ndarray, score: float, own_refs=None) -> dict:
+    def log_eval(self, phase: str, step: int, returns: np.ndarray, score: float, own_refs=None,
+                 tb_step: Optional[int] = None) -> dict:
         """Append an evaluation to evals.csv and tensorboard; `own_refs` = (min, max) of the
         dataset's own reference returns, logged as eval/own_normalized_score."""
+        at = step if tb_step is None else tb_step
         row = dict(phase=phase, step=int(step), return_mean=float(np.mean(returns)),
                    return_std=float(np.std(returns)), normalized_score=float(score))
         if own_refs is not None and None not in own_refs:
-            self.log("eval/own_normalized_score", normalized_score(row["return_mean"], *own_refs), step)
+            self.log("eval/own_normalized_score", normalized_score(row["return_mean"], *own_refs), at)
         self.evals.append(row)
         self._write_evals()
-        self.log("eval/return_mean", row["return_mean"], step)
-        self.log("eval/normalized_score", row["normalized_score"], step)
+        self.log("eval/return_mean", row["return_mean"], at)
+        self.log("eval/normalized_score", row["normalized_score"], at)
         if self.bar is not None:
             self.bar.set_postfix(score=f"{row['normalized_score']:.1f}")
         return row
@@ -325,7 +472,8 @@ class Run:
         return final
 
     def close(self) -> None:
-        self.writer.close()
+        if self._writer is not None:
+            self._writer.close()
         fcntl.flock(self._lock_fh, fcntl.LOCK_UN)  # the OS would at exit; a caller may open the dir again
         self._lock_fh.close()
 
@@ -340,9 +488,13 @@ class FiniteGuard:
         self.every, self.ckpt_path, self.modules = max(1, int(every)), Path(ckpt_path), list(modules)
         self.ok, self.names, self.last_checked = None, None, 0
 
-    def update(self, step: int, out: dict) -> None:
+    def update(self, step: int, out: dict, flags: Optional[dict] = None) -> None:
+        """Accumulate whether every `*_loss` of an update's dict is finite, and each of `flags`
+        (name -> a device bool that is True while that value is finite), without a host read."""
         losses = {k: v for k, v in out.items() if k.endswith("_loss")}
-        ok = torch.stack([torch.isfinite(v.detach()).all() for v in losses.values()])
+        ok = torch.stack([torch.isfinite(v.detach()).all() for v in losses.values()] +
+                         [f.reshape(()) for f in (flags or {}).values()])
+        losses.update(flags or {})
         if self.ok is None:
             self.ok, self.names = ok, list(losses)
         else:
@@ -415,11 +567,24 @@ class Episodes:
         self.env, self.run, self.log_offset = env, run, log_offset
         self.obs, _ = env.reset(seed=seed)
         self.ret, self.len = 0.0, 0
+        self._stage = None
+
+    def obs_tensor(self, device) -> torch.Tensor:
+        """`obs` as a (1, obs_dim) float32 tensor on `device` (the policy's input); on a GPU through
+        pinned staging rows, copied asynchronously (no host sync)."""
+        device = torch.device(device)
+        if device.type != "cuda":
+            return torch.as_tensor(self.obs, dtype=torch.float32)[None]
+        if self._stage is None:
+            self._stage, self._turn = [torch.zeros(1, len(self.obs), pin_memory=True) for _ in range(2)], 0
+        row = self._stage[self._turn]
+        self._turn ^= 1
+        row.numpy()[0] = self.obs
+        return row.to(device, non_blocking=True)
 
     def step(self, action, step: int):
-        """Take `action` at env step `step`; returns (obs, action, reward, next_obs, terminated) for
-        the buffer: a time-limit truncation is not terminal (we bootstrap through it)."""
-        obs = self.obs
+        """Take `action` at env step `step`; returns (next_obs, reward, terminated, truncated). A
+        finished episode (either flag) is logged and the env reset, so `obs` is the next one to act on."""
         next_obs, reward, term, trunc, _ = self.env.step(action)
         self.ret, self.len, self.obs = self.ret + reward, self.len + 1, next_obs
         if term or trunc:
@@ -427,7 +592,7 @@ class Episodes:
                               self.log_offset + step)
             self.obs, _ = self.env.reset()
             self.ret, self.len = 0.0, 0
-        return obs, action, reward, next_obs, term
+        return next_obs, reward, term, trunc
 
 
 def due(done: int, every: int, total: int) -> bool:
@@ -437,19 +602,41 @@ def due(done: int, every: int, total: int) -> bool:
 
 
 class Timer:
-    """Accumulates wall seconds of the update loop alone (start-up and evaluation excluded)."""
+    """Seconds spent in the timed blocks (the updates; start-up and evaluation excluded). On the
+    CPU the wall time of each block. On CUDA, where the host only enqueues work, the GPU time
+    between events recorded at each block's start and end, read in batches (one synchronisation
+    per 1000 blocks, and at `rate()`)."""
 
-    def __init__(self):
-        self.seconds, self.count, self._t = 0.0, 0, None
+    def __init__(self, device="cpu"):
+        self.cuda = torch.device(device).type == "cuda"
+        self.seconds, self.count, self._t, self._events = 0.0, 0, None, []
 
     def __enter__(self):
-        self._t = time.perf_counter()
+        if self.cuda:
+            self._t = torch.cuda.Event(enable_timing=True)
+            self._t.record()
+        else:
+            self._t = time.perf_counter()
         return self
 
     def __exit__(self, *exc):
-        self.seconds += time.perf_counter() - self._t
+        if self.cuda:
+            end = torch.cuda.Event(enable_timing=True)
+            end.record()
+            self._events.append((self._t, end))
+            if len(self._events) >= 1000:
+                self._drain()
+        else:
+            self.seconds += time.perf_counter() - self._t
         self.count += 1
+
+    def _drain(self) -> None:
+        if self._events:
+            self._events[-1][1].synchronize()
+            self.seconds += sum(a.elapsed_time(b) for a, b in self._events) / 1000.0  # ms -> s
+            self._events = []
 
     def rate(self) -> float:
         """Timed blocks (updates) per second."""
+        self._drain()
         return self.count / self.seconds if self.seconds > 0 else float("nan")

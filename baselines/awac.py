@@ -92,7 +92,8 @@ class AWACPolicy(nn.Module):
 
     def log_prob(self, obs, actions):
         mean, log_std = self(obs)
-        return torch.distributions.Normal(mean, log_std.exp()).log_prob(actions).sum(-1)
+        dist = torch.distributions.Normal(mean, log_std.exp(), validate_args=False)  # validation reads the host
+        return dist.log_prob(actions).sum(-1)
 
     def sample(self, obs):
         mean, log_std = self(obs)
@@ -166,7 +167,8 @@ def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
-    run = C.Run.of(args, "awac", args.env, ds.level, args.dataset, ckpts=("offline.pt", "online.pt"))
+    run = C.Run.of(args, "awac", args.env, ds.level, args.dataset, ckpts=("offline.pt", "online.pt"),
+                   data=ds.identity(), env_id=ds.env_id)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
     env = C.make_env(ds.env_id)
 
@@ -197,9 +199,10 @@ def main():
     if st and not on:
         run.evals = [e for e in run.evals if e["phase"] == "offline"]
 
-    def do_eval(phase, step):
+    def do_eval(phase, step):  # tensorboard: one axis, the online steps after the offline ones (as the losses)
         run.evaluate(actor, ds.env_id, phase, step, (ds.ref_min, ds.ref_max), (ds.own_ref_min, ds.own_ref_max),
-                     args.offline_steps if phase == "offline" else args.total_steps, device)
+                     args.offline_steps if phase == "offline" else args.total_steps, device,
+                     tb_step=step if phase == "offline" else args.offline_steps + step)
 
     def save_offline(step):
         save(step, "offline")
@@ -207,13 +210,13 @@ def main():
     def save_online(step):
         save(step, "online")
 
-    t0, timer = time.time(), C.Timer()
+    t0, timer = time.time(), C.Timer(device)
     guard = C.FiniteGuard(args.check_every, off_path, (actor, qf))
     # ---- offline ---------------------------------------------------------------------------
     if off_start < args.offline_steps:
         if off_start == 0 and args.eval_every:
             do_eval("offline", 0)
-        for it in run.steps(off_start, args.offline_steps, save_offline, args.ckpt_every, desc="awac offline"):
+        for it in run.steps(off_start, args.offline_steps, save_offline, desc="awac offline"):
             with timer:
                 out = update(net, opts, rb.sample(args.batch_size), args)
             done = it + 1
@@ -223,6 +226,8 @@ def main():
                               "losses/qf_values": out["q"].mean().item(), "charts/SPS": run.sps(done)}, done)
             if C.due(done, args.eval_every, args.offline_steps):
                 do_eval("offline", done)
+            if args.ckpt_every and done % args.ckpt_every == 0 and done < args.offline_steps:  # resumable (the last: below)
+                save_offline(done)
         guard.check(args.offline_steps)
         save_offline(args.offline_steps)
     guard.ckpt_path = on_path
@@ -231,10 +236,13 @@ def main():
     if on_start == 0:
         do_eval("online", 0)
     episodes = C.Episodes(env, run, seed=args.seed + on_start, log_offset=args.offline_steps)
-    timer_on = C.Timer()
-    for step in run.steps(on_start, args.total_steps, save_online, args.ckpt_every, desc="awac online"):
-        obs = torch.as_tensor(episodes.obs, dtype=torch.float32, device=device)[None]
-        rb.add(*episodes.step(actor.act(obs, deterministic=False)[0].cpu().numpy(), step))
+    timer_on = C.Timer(device)
+    for step in run.steps(on_start, args.total_steps, save_online, desc="awac online"):
+        obs = episodes.obs
+        action = actor.act(episodes.obs_tensor(device), deterministic=False)[0].cpu().numpy()  # the step's one sync
+        next_obs, reward, terminated, truncated = episodes.step(action, step)
+        # a time-limit truncation is not a terminal: the target bootstraps through it (only `terminated` ends it)
+        rb.add(obs, action, reward, next_obs, terminated)
         with timer_on:
             out = update(net, opts, rb.sample(args.batch_size), args)
         done = step + 1
@@ -244,6 +252,8 @@ def main():
                           "charts/SPS": run.sps(args.offline_steps + done)}, args.offline_steps + done)
         if C.due(done, args.eval_every, args.total_steps):
             do_eval("online", done)
+        if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
+            save_online(done)
     guard.check(args.offline_steps + args.total_steps)
     save_online(args.total_steps)
     run.finish(script="baselines/awac.py", method="AWAC", env=meta["env"], level=meta["level"], env_id=ds.env_id,

@@ -238,12 +238,15 @@ class Prioritised:
     """Balanced replay's RL buffer on top of a ReplayBuffer: the dataset rows at priority 1, then
     every online sample, which enters at the running max priority; minibatch indices are drawn
     with replacement in proportion to priority; after an update the drawn rows get new priorities,
-    and the running max (preset before going online) never decreases."""
+    and the running max (preset before going online) never decreases. All of it stays on the
+    device (no host read); `finite` says whether every priority written so far was finite."""
 
     def __init__(self, rb, n_offline: int, max_prio: float):
-        self.rb, self.max_prio = rb, float(max_prio)
-        self.prio = torch.zeros(rb.capacity, device=rb.obs.device)
+        dev = rb.obs.device
+        self.rb, self.max_prio = rb, torch.tensor(float(max_prio), device=dev)
+        self.prio = torch.zeros(rb.capacity, device=dev)
         self.prio[:n_offline] = 1.0
+        self.finite = torch.tensor(True, device=dev)
 
     def add(self, obs, act, rew, next_obs, done) -> int:
         i = self.rb.ptr
@@ -254,15 +257,14 @@ class Prioritised:
     def draw(self, n: int) -> torch.Tensor:
         return torch.multinomial(self.prio[:self.rb.size], n, replacement=True)
 
-    def set(self, idx, new_p) -> bool:
-        """Write the drawn rows' priorities; False, writing nothing, if one is non-finite
-        (multinomial would raise on the next draw)."""
-        top = float(new_p.max())  # NaN if any is NaN (torch's max propagates it)
-        finite = math.isfinite(top)
-        if finite:
-            self.prio[idx] = new_p
-            self.max_prio = max(self.max_prio, top)
-        return finite
+    def set(self, idx, new_p) -> None:
+        """Write the drawn rows' finite new priorities and raise the running max; a non-finite one
+        leaves its row as it was (multinomial would raise on the next draw) and clears `finite`,
+        which the run's non-finite guard reads with the losses."""
+        ok = torch.isfinite(new_p)
+        self.prio[idx] = torch.where(ok, new_p, self.prio[idx])
+        self.max_prio = torch.maximum(self.max_prio, torch.where(ok, new_p, self.max_prio).max())
+        self.finite = self.finite & ok.all()
 
 
 def update(net, opts, batch, off_fifo, on_fifo, args, target_entropy: float) -> dict:
@@ -320,7 +322,8 @@ def main():
     env = C.make_env(ds.env_id)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
     script = f"br_from_{blob['algo']}"
-    run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps)
+    run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps,
+                   data=ds.identity(), env_id=ds.env_id)
 
     actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
     qf = Twin(obs_dim + act_dim).to(device)
@@ -356,7 +359,7 @@ def main():
         rb.add_rows(st["online"])
         on_fifo.add(rb.obs[len(ds):rb.size], rb.act[len(ds):rb.size])
         pb.prio[:rb.size] = st["priorities"].to(device)
-        pb.max_prio = st["max_prio"]
+        pb.max_prio.fill_(st["max_prio"])
     meta.update(env=env_name, level=level, dataset=ds.source, seed=args.seed,
                 script="baselines/balanced_replay.py", offline_ckpt=str(args.ckpt),
                 offline_run_dir=str(Path(args.ckpt).resolve().parent))
@@ -364,7 +367,7 @@ def main():
 
     def save(step):
         run.save(ckpt_path, "online", script, meta, modules, opts, actor_config=actor.config, online=rb.rows(len(ds)),
-                 priorities=pb.prio[:rb.size].clone().cpu(), max_prio=pb.max_prio, step=step, updates=n_updates,
+                 priorities=pb.prio[:rb.size].clone().cpu(), max_prio=float(pb.max_prio), step=step, updates=n_updates,
                  offline_evals=offline_evals)
 
     def do_eval(step):
@@ -374,27 +377,32 @@ def main():
     if step0 == 0:
         do_eval(0)
     episodes = C.Episodes(env, run, seed=args.seed + step0)
-    timer = C.Timer()
+    timer = C.Timer(device)
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf, wnet))
-    for step in run.steps(step0, args.total_steps, save, args.ckpt_every):
-        obs = torch.as_tensor(episodes.obs, dtype=torch.float32, device=device)[None]
-        i_new = pb.add(*episodes.step(actor.act(obs, deterministic=False)[0].cpu().numpy(), step))
+    for step in run.steps(step0, args.total_steps, save):
+        obs = episodes.obs
+        action = actor.act(episodes.obs_tensor(device), deterministic=False)[0].cpu().numpy()  # the step's one sync
+        next_obs, reward, terminated, truncated = episodes.step(action, step)
+        # a time-limit truncation is not a terminal: the target bootstraps through it (only `terminated` ends it)
+        i_new = pb.add(obs, action, reward, next_obs, terminated)
         on_fifo.add(rb.obs[i_new:i_new + 1], rb.act[i_new:i_new + 1])
         with timer:
             idx = pb.draw(args.batch_size)
             out = update(net, opts, rb.at(idx), off_fifo, on_fifo, args, target_entropy)
-            if not pb.set(idx, out["priorities"]):
-                guard.stop("balanced-replay priority", f"step {step + 1}", "check the density-ratio net")
+            pb.set(idx, out["priorities"])
             n_updates += 1
-        guard.update(n_updates, out)
+        guard.update(n_updates, out, {"balanced-replay priority": pb.finite})
         if n_updates % 1000 == 0 or n_updates <= 10:
             run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
                           "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
-                          "losses/density_loss": out["density_loss"].item(), "charts/max_priority": pb.max_prio,
+                          "losses/density_loss": out["density_loss"].item(), "charts/max_priority": pb.max_prio.item(),
                           "charts/online_fraction": float((idx >= len(ds)).float().mean()),
                           "charts/SPS": run.sps(step + 1)}, step + 1)
-        if C.due(step + 1, args.eval_every, args.total_steps):
-            do_eval(step + 1)
+        done = step + 1
+        if C.due(done, args.eval_every, args.total_steps):
+            do_eval(done)
+        if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
+            save(done)
     guard.check(n_updates)
     save(args.total_steps)
     method = {"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]] + (" [carried Adam]" if args.carry_optimizers else "")

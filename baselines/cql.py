@@ -9,8 +9,9 @@ CQL->BR and ACA-from-CQL (section 6.3).
           minus Q_i(s, a_data); averaged over i and the batch (d3rlpy), while the TD loss is
           summed over i; times the conservative
           weight 10, times a learned Lagrange multiplier on (penalty - threshold 10):
-          alpha' = exp(log alpha') clamped to [0, 1e6], initial 1, lr 1e-4, maximising
-          alpha' (penalty - threshold).
+          lagrange = exp(log_lagrange) clamped to [0, 1e6], initial 1, lr 1e-4, maximising
+          lagrange (penalty - threshold) (d3rlpy's and CQL's "alpha'"; alpha is always the
+          SAC temperature here: --lagrange-lr, --init-lagrange, --lagrange-threshold).
 All 30 sampled actions go through both Q nets as one batched ensemble forward.
 
     python baselines/cql.py --env hopper --level medium
@@ -74,11 +75,11 @@ class Args(C.RunFlags):
     """weight of the CQL penalty (Table 7)"""
     n_action_samples: int = 10
     """sampled actions per set (uniform, pi(s), pi(s'))"""
-    alpha_threshold: float = 10.0
+    lagrange_threshold: float = 10.0
     """Lagrange threshold on the penalty"""
-    alpha_lr: float = 1e-4
+    lagrange_lr: float = 1e-4
     """Lagrange multiplier learning rate (0 = fixed at its initial value)"""
-    init_alpha: float = 1.0
+    init_lagrange: float = 1.0
     """initial Lagrange multiplier"""
     ckpt_every: int = 50_000
     """iterations between resumable checkpoints (0 = only at the end)"""
@@ -88,6 +89,8 @@ class Args(C.RunFlags):
     """run directory (default runs/<env>-<level>__cql__<seed>)"""
     bf16: bool = False
     """score the penalty's sampled actions with bf16 hidden layers (fast on AMX CPUs and GPUs; see benchmarks/RESULTS.md)"""
+    force_bf16: bool = False
+    """run --bf16 even where bf16 is not native (an AVX2-only CPU, where it is about 12x slower than fp32)"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -229,30 +232,30 @@ def update(net, opts, batch, args) -> dict:
 
     s, a, r, s2, d = batch
     qf = net.qf
-    act_dim = a.shape[-1]
+    target_entropy = -float(a.shape[-1])  # -|A|, as every SAC temperature here
     pi_s = net.actor.dist(s)  # one forward per state batch, shared by every loss (the actor steps last)
     with torch.no_grad():
         pi_s2 = net.actor.dist(s2)
-    # SAC temperature (11), target entropy -|A|
+    # SAC temperature (11): -log_temp * (log pi(a~|s) + target_entropy)
     with torch.no_grad():
         _, logp_t = pi_s.sample()
-    temp_loss = -(net.log_temp * (logp_t - act_dim)).mean()
+    temp_loss = -(net.log_temp * (logp_t + target_entropy)).mean()
     step_(temp_loss, "temperature")
     temp = net.log_temp.detach().exp()
     # critic: TD to the deterministic next action, no entropy term, plus the CQL penalty
     with torch.no_grad():
         a2 = torch.tanh(pi_s2.mu)
         y = r + args.gamma * (1.0 - d) * net.qf_target(torch.cat([s2, a2], -1)).min(0).values
-    penalty, q_data = cql_penalty(qf, pi_s, pi_s2, s, a, args.n_action_samples, act_dim, args.bf16)
+    penalty, q_data = cql_penalty(qf, pi_s, pi_s2, s, a, args.n_action_samples, a.shape[-1], args.bf16)
     td = (q_data - y).pow(2).mean(1).sum()
-    # Lagrange multiplier, before the critic step as in d3rlpy: maximise alpha' (w penalty - threshold).
+    # Lagrange multiplier, before the critic step as in d3rlpy: maximise lagrange (w penalty - threshold).
     # d3rlpy recomputes the penalty with fresh samples at the same Q; we reuse this one (detached).
-    if args.alpha_lr > 0:
-        alpha_loss = -(net.log_lagrange.exp().clamp(0.0, 1e6) *
-                       (args.conservative_weight * penalty.detach() - args.alpha_threshold))
-        step_(alpha_loss, "lagrange")
-    cql_alpha = net.log_lagrange.detach().exp().clamp(0.0, 1e6)
-    q_loss = td + cql_alpha * (args.conservative_weight * penalty - args.alpha_threshold)
+    if args.lagrange_lr > 0:
+        lagrange_loss = -(net.log_lagrange.exp().clamp(0.0, 1e6) *
+                          (args.conservative_weight * penalty.detach() - args.lagrange_threshold))
+        step_(lagrange_loss, "lagrange")
+    lagrange = net.log_lagrange.detach().exp().clamp(0.0, 1e6)
+    q_loss = td + lagrange * (args.conservative_weight * penalty - args.lagrange_threshold)
     step_(q_loss, "critic")
     # actor: SAC's, Q weights detached
     pa, logp = pi_s.sample()
@@ -262,25 +265,26 @@ def update(net, opts, batch, args) -> dict:
         for t, p in zip(net.qf_target.parameters(), qf.parameters()):
             t.lerp_(p, args.tau)
     return dict(temp_loss=temp_loss, qf_loss=q_loss, td=td, penalty=penalty, q=q_data, actor_loss=actor_loss,
-                temp=temp, cql_alpha=cql_alpha)
+                temp=temp, lagrange=lagrange)
 
 
 def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
-    run = C.Run.of(args, "cql", args.env, ds.level, args.dataset, ckpts=("offline.pt",), total_steps=args.total_steps)
+    run = C.Run.of(args, "cql", args.env, ds.level, args.dataset, ckpts=("offline.pt",), total_steps=args.total_steps,
+                   data=ds.identity(), env_id=ds.env_id)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
 
     actor = Actor(obs_dim, act_dim).to(device)
     qf = Twin(obs_dim + act_dim).to(device)
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     log_temp = torch.tensor([math.log(args.init_temperature)], device=device, requires_grad=True)
-    log_lagrange = torch.tensor([math.log(args.init_alpha)], device=device, requires_grad=True)  # multiplier
+    log_lagrange = torch.tensor([math.log(args.init_lagrange)], device=device, requires_grad=True)  # multiplier
     opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
                 critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
                 temperature=torch.optim.Adam([log_temp], lr=args.temp_lr, fused=True),
-                lagrange=torch.optim.Adam([log_lagrange], lr=max(args.alpha_lr, 1e-12), fused=True))
+                lagrange=torch.optim.Adam([log_lagrange], lr=max(args.lagrange_lr, 1e-12), fused=True))
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, log_temp=log_temp, log_lagrange=log_lagrange)
     rb = C.ReplayBuffer(obs_dim, act_dim, len(ds), device)
     rb.add_dataset(ds)
@@ -302,9 +306,9 @@ def main():
 
     if start == 0 and args.eval_every:
         do_eval(0)
-    timer = C.Timer()
+    timer = C.Timer(device)
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf))
-    for it in run.steps(start, args.total_steps, save, args.ckpt_every):
+    for it in run.steps(start, args.total_steps, save):
         with timer:
             out = update(net, opts, rb.sample(args.batch_size), args)
         done = it + 1
@@ -312,10 +316,12 @@ def main():
         if done % 1000 == 0 or done == args.total_steps:
             run.log_many({"losses/qf_loss": out["td"].item() / 2, "losses/cql_penalty": out["penalty"].item(),
                           "losses/qf_values": out["q"].mean().item(), "losses/actor_loss": out["actor_loss"].item(),
-                          "losses/alpha": out["temp"].item(), "losses/cql_alpha": out["cql_alpha"].item(),
+                          "losses/alpha": out["temp"].item(), "losses/lagrange": out["lagrange"].item(),
                           "charts/SPS": run.sps(done)}, done)
         if C.due(done, args.eval_every, args.total_steps):
             do_eval(done)
+        if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
+            save(done)
     guard.check(args.total_steps)
     save(args.total_steps)
     run.finish(script="baselines/cql.py", method="CQL", env=meta["env"], level=meta["level"], env_id=ds.env_id,

@@ -38,8 +38,8 @@ import torch.nn.functional as F  # noqa: E402
 class Args(C.RunFlags):
     """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
 
-    env: str = "hopper"
-    """environment: hopper, halfcheetah or walker2d"""
+    env: Optional[str] = None
+    """environment: hopper, halfcheetah or walker2d (from scratch: default hopper; with --ckpt: the checkpoint's, which --env must agree with)"""
     level: Optional[str] = None
     """dataset level (with --ckpt: the checkpoint's; without: only a label, default medium)"""
     dataset: Optional[str] = None
@@ -78,6 +78,8 @@ class Args(C.RunFlags):
     """keep policy snapshots + eval returns here (behaviour agents for make_dataset.py)"""
     snapshot_every: int = 10_000
     """steps between snapshots (with --snapshot-dir)"""
+    continue_from: Optional[str] = None
+    """a behaviour agent's agent_state.pt (its --snapshot-dir's): continue that agent in a new run dir, with an empty replay buffer"""
     ckpt_every: int = 10_000
     """steps between resumable checkpoints (0 = only at the end)"""
     check_every: int = 1000
@@ -184,7 +186,7 @@ class Twin(nn.Module):
 def update(net, opts, batch, args, target_entropy: float) -> dict:
     """One SAC update: temperature (11), critic (9)-(10), actor, Polyak; returns the losses."""
     s, a, r, s2, d = batch
-    # temperature (11): minimise -log_alpha * (log pi(a~|s) - H_bar), H_bar = -|A|
+    # temperature (11): minimise -log_alpha * (log pi(a~|s) - H_bar), H_bar = |A| (target_entropy = -H_bar)
     with torch.no_grad():
         _, logp_t = net.actor.dist(s).sample()
     alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()
@@ -244,18 +246,17 @@ def main():
         blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
                                  instead="SAC->SAC needs sac_ml.py's offline.pt, CQL->SAC baselines/cql.py's")
         meta = blob["meta"]
-        env_flag = None if args.env == Args.env else args.env  # --env's default serves SAC from scratch only
-        env_name, level = env_flag or meta["env"], args.level or meta["level"]
-        ds = C.checkpoint_dataset(blob, args.ckpt, env_flag, args.level, args.dataset)
+        env_name, level = args.env or meta["env"], args.level or meta["level"]
+        ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
         env_id, ref_min, ref_max = ds.env_id, ds.ref_min, ds.ref_max
         script = "sac_from_" + blob["algo"]
     else:
-        info = C.check_env_level(args.env, args.level or "medium")
-        env_name, level, ds = args.env, args.level or "medium", None
+        env_name, level, ds = args.env or "hopper", args.level or "medium", None
+        info = C.check_env_level(env_name, level)
         env_id, ref_min, ref_max = info.env_id, info.ref_min, info.ref_max
         script = "sac_scratch"
     run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,) if args.ckpt else (),
-                   total_steps=args.total_steps)
+                   total_steps=args.total_steps, env_id=env_id)
 
     env = C.make_env(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
@@ -287,12 +288,18 @@ def main():
     if ds is not None:
         rb.add_dataset(ds)  # SAC->SAC / CQL->SAC: prefill with ALL dataset transitions
 
-    snaps = None if args.snapshot_dir is None else C.PolicySnapshots(args.snapshot_dir, args.resume, env_name, env_id,
-                                                                     args.seed, args.eval_episodes, args.random_steps)
+    if args.continue_from is not None and (args.ckpt is not None or args.snapshot_dir is None):
+        raise C.UserError("--continue-from continues a behaviour agent: it needs --snapshot-dir and no --ckpt")
+    snaps = None if args.snapshot_dir is None else C.PolicySnapshots(
+        args.snapshot_dir, args.resume or args.continue_from is not None, env_name, env_id, args.seed,
+        args.eval_episodes, args.random_steps)
 
     ckpt_path = run.dir / "online.pt"
     modules = dict(actor=actor, qf=qf, qf_target=qf_target, log_temperature=log_alpha, buffer=rb)
     st = run.restore(ckpt_path, "online", script, modules, opts, (obs_dim, act_dim, env_id))
+    portable = {k: m for k, m in modules.items() if k != "buffer"}  # what another machine needs to continue
+    if st is None and args.continue_from is not None:  # an agent's state without its replay buffer
+        st = run.restore(args.continue_from, "online", script, portable, opts, (obs_dim, act_dim, env_id), carry=True)
     start_step, global_update = (st["step"], st["updates"]) if st else (0, 0)
     diag_states = C.diagnostic_states(ds, device) if ds is not None else None
     diag_gen = torch.Generator(device=device)
@@ -304,6 +311,9 @@ def main():
     def save(step):
         run.save(ckpt_path, "online", script, meta, modules, opts, actor_config=actor.config, step=step,
                  updates=global_update)
+        if snaps is not None:  # beside the snapshots, to commit: --continue-from continues from it elsewhere
+            run.save(snaps.dir / "agent_state.pt", "online", script, meta, portable, opts, actor_config=actor.config,
+                     step=step, updates=global_update)
 
     def do_eval(step):
         return run.evaluate(actor, env_id, "online", step, (ref_min, ref_max),
@@ -315,15 +325,17 @@ def main():
             snaps.add(0, actor, row)
 
     episodes = C.Episodes(env, run, seed=args.seed + start_step)
-    timer = C.Timer()
+    timer = C.Timer(device)
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf))
-    for step in run.steps(start_step, args.total_steps, save, args.ckpt_every):
+    for step in run.steps(start_step, args.total_steps, save):
+        obs = episodes.obs
         if step < args.random_steps:
             action = np.random.uniform(-1, 1, act_dim).astype(np.float32)
         else:
-            obs = torch.as_tensor(episodes.obs, dtype=torch.float32, device=device)[None]
-            action = actor.act(obs, deterministic=False)[0].cpu().numpy()
-        rb.add(*episodes.step(action, step))
+            action = actor.act(episodes.obs_tensor(device), deterministic=False)[0].cpu().numpy()  # the step's one sync
+        next_obs, reward, terminated, truncated = episodes.step(action, step)
+        # a time-limit truncation is not a terminal: the target bootstraps through it (only `terminated` ends it)
+        rb.add(obs, action, reward, next_obs, terminated)
         if rb.size > args.batch_size:
             with timer:
                 batch = rb.sample(args.batch_size)
@@ -333,7 +345,7 @@ def main():
             if global_update % 1000 == 0 or global_update <= 10:
                 run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
                               "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
-                              "losses/alpha_loss": out["alpha_loss"].item(), "charts/SPS": run.sps(step + 1)}, step)
+                              "losses/alpha_loss": out["alpha_loss"].item(), "charts/SPS": run.sps(step + 1)}, step + 1)
 
         done = step + 1
         row = None
@@ -344,6 +356,8 @@ def main():
             row = do_eval(done)
         if snaps is not None and (done % args.snapshot_every == 0 or done == args.total_steps):
             snaps.add(done, actor, row or do_eval(done))
+        if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
+            save(done)
     guard.check(global_update)
     save(args.total_steps)
     offline_evals = blob.get("evals", []) if blob is not None else []

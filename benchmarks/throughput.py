@@ -324,21 +324,33 @@ CASES = {
 
 
 def batches(n, seed=0):
+    """n minibatches of B random transitions (drawn on the CPU, the same on every device), on the
+    default device."""
     g = torch.Generator().manual_seed(seed)
     N = 100_000
-    data = (torch.randn(N, OBS, generator=g), torch.rand(N, ACT, generator=g) * 1.9 - 0.95,
-            torch.randn(N, generator=g), torch.randn(N, OBS, generator=g), (torch.rand(N, generator=g) < 0.01).float())
+    cpu = dict(generator=g, device="cpu")
+    data = (torch.randn(N, OBS, **cpu), torch.rand(N, ACT, **cpu) * 1.9 - 0.95, torch.randn(N, **cpu),
+            torch.randn(N, OBS, **cpu), (torch.rand(N, **cpu) < 0.01).float())
     out = []
+    dev = torch.get_default_device()
     for _ in range(n):
-        idx = torch.randint(0, N, (B,), generator=g)
-        out.append(tuple(x[idx] for x in data))
+        idx = torch.randint(0, N, (B,), **cpu)
+        out.append(tuple(x[idx].to(dev) for x in data))
     return out
 
 
+def sync() -> None:
+    """Wait for the GPU's queued work (timing on CUDA measures the work, not its enqueueing)."""
+    if torch.get_default_device().type == "cuda":
+        torch.cuda.synchronize()
+
+
 def time_updates(fn, bs) -> float:
+    sync()
     t = time.perf_counter()
     for b in bs:
         fn(b)
+    sync()
     return time.perf_counter() - t
 
 
@@ -346,10 +358,12 @@ def matmul_peak() -> float:
     """GFLOP/s of fp32 matmuls of this workload's shapes (batch 256, width 256), best of 5."""
     x, w = torch.randn(2048, 256), torch.randn(256, 256)
     best = 0.0
+    sync()
     for _ in range(5):
         t = time.perf_counter()
         for _ in range(50):
             x @ w
+        sync()
         best = max(best, 50 * 2 * 2048 * 256 * 256 / (time.perf_counter() - t) / 1e9)
     return best
 
@@ -374,11 +388,16 @@ def matmul_share(fn, bs) -> float:
     ceiling high (an optimistic bound)."""
     from torch.profiler import ProfilerActivity, profile
 
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
+    cuda = torch.get_default_device().type == "cuda"
+    with profile(activities=[ProfilerActivity.CUDA if cuda else ProfilerActivity.CPU]) as prof:
+        sync()
         t = time.perf_counter()
         for b in bs:
             fn(b)
+        sync()
         wall = time.perf_counter() - t
+    if cuda:  # kernels' device time (their names are cuBLAS's, not aten's): every gemm
+        return sum(e.self_device_time_total for e in prof.key_averages() if "gemm" in e.key.lower()) / 1e6 / wall
     return sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in MATMUL_OPS) / 1e6 / wall
 
 
@@ -386,24 +405,29 @@ def online_loop_rate(steps: int, bf16: bool = False) -> float:
     """Environment steps/s of a whole online ACA loop: act, env step, buffer add, one update."""
     net, fast = fast_aca(0, bf16)
     env = C.make_env("Hopper-v4")
-    rb = C.ReplayBuffer(OBS, ACT, 100_000, "cpu")
+    rb = C.ReplayBuffer(OBS, ACT, 100_000, torch.get_default_device())
     for b in batches(2):
-        rb.add_batch(*(x.numpy() for x in b))
+        rb.add_batch(*(x.cpu().numpy() for x in b))
     obs, _ = env.reset(seed=0)
+    sync()
     t = time.perf_counter()
     for _ in range(steps):
-        act = net.actor.act(torch.as_tensor(obs, dtype=torch.float32)[None], deterministic=False)[0].numpy()
+        act = net.actor.act(torch.as_tensor(obs, dtype=torch.float32)[None], deterministic=False)[0].cpu().numpy()
         nobs, r, term, trunc, _ = env.step(act)
         rb.add(obs, act, r, nobs, term)
         obs = env.reset()[0] if term or trunc else nobs
         fast(rb.sample(B))
+    sync()
     return steps / (time.perf_counter() - t)
 
 
 def main():
     args = C.cli(Args, description=__doc__)
-    C.setup_torch(0, args.threads, args.device)
-    res = dict(machine=dict(torch=torch.__version__, threads=args.threads, cpu=_cpu_name()), updates=args.updates)
+    dev = C.setup_torch(0, args.threads, args.device)
+    torch.set_default_device(dev)  # every network, buffer and batch below is made there
+    res = dict(machine=dict(torch=torch.__version__, threads=args.threads, cpu=_cpu_name(),
+                            capability=torch.backends.cpu.get_cpu_capability(), device=str(dev),
+                            gpu=torch.cuda.get_device_name(dev) if dev.type == "cuda" else None), updates=args.updates)
     peak = matmul_peak()
     res["matmul_peak_gflops"] = peak
     for name in (CASES if args.which == "all" else [args.which]):
@@ -479,7 +503,7 @@ def protocol_estimate(res: dict, offline_case: str, online_key: str) -> float:
 
 def sample_cost(n: int = 300) -> float:
     """ms per minibatch draw from a replay buffer holding 1M transitions (what sac_ml.py draws from)."""
-    rb = C.ReplayBuffer(OBS, ACT, 1_000_000, "cpu")
+    rb = C.ReplayBuffer(OBS, ACT, 1_000_000, torch.get_default_device())
     g = np.random.default_rng(0)
     for _ in range(10):
         k = 100_000
@@ -488,9 +512,11 @@ def sample_cost(n: int = 300) -> float:
                      np.zeros(k, np.float32))
     for _ in range(20):
         rb.sample(B)
+    sync()
     t = time.perf_counter()
     for _ in range(n):
         rb.sample(B)
+    sync()
     return 1000 * (time.perf_counter() - t) / n
 
 

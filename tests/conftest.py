@@ -142,3 +142,19 @@ def tiny_data(tmp_path_factory, tiny_agent):
                    "--snapshots", tiny_agent)
     assert p.returncode == 0, p.stderr[-3000:]
     return out
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    """A tiny D4RL-layout hopper file (600 transitions), one per test module."""
+    return write_d4rl(tmp_path_factory.mktemp("d") / "hopper_medium-v2.hdf5", n=600)
+
+
+@pytest.fixture(scope="module")
+def offline(data, tmp_path_factory):
+    """A finished 20-update sac_ml run on `data` (an evaluation every 10), one per test module."""
+    d = tmp_path_factory.mktemp("off") / "run"
+    p = run_script("sac_ml.py", "--dataset", data, "--env", "hopper", "--total-steps", 20, "--eval-every", 10,
+                   "--eval-episodes", 1, "--run-dir", d)
+    assert p.returncode == 0, p.stderr[-2000:]
+    return d

@@ -1,6 +1,8 @@
 """The ACA pipeline's pieces against their formulas, and the three scripts chained."""
 
+import copy
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -85,7 +87,8 @@ def test_c_beta_and_clip_beta_formulas():
     ("random", 5_000, 0.5), ("random", 10_000, 0.0), ("expert", 50_000, 1.0),
 ])
 def test_k_schedule(level, steps, expect):
-    _, (k0, K, k_min), _ = aca_online.LEVEL_SETTINGS[level]
+    cfg = C.ACA_LEVEL_SETTINGS[level]
+    k0, K, k_min = cfg.k0, cfg.K, cfg.k_min
     k = k0
     for _ in range(steps):
         k = aca_online.k_schedule(k, k0, K, k_min)
@@ -210,3 +213,42 @@ def test_help_lists_every_flag_with_its_docstring(script):
         flag = name.replace("_", "-")
         assert f"--{flag}" in text or name == "run_dirs", (script, flag)
         assert " ".join(doc.split()[:3]) in text, (script, name, doc)
+
+
+def test_align_t0_td_error_is_the_first_online_updates(tmp_path):
+    """align.py's t=0 TD error (its report's bellman_residual_t0) is the TD error of the online
+    critic's first update on the same batch, at k = 1, alpha = 1, pi = pi0, the same a' ~ pi0(s'),
+    including actions far into tanh's tails (|u| ~ 8), where log pi0 through atanh(tanh u) is off."""
+    torch.manual_seed(0)
+    actor0 = align.Actor(11, 3).requires_grad_(False)
+    with torch.no_grad():
+        actor0.log_std.bias.fill_(1.5)  # wide: some u' far in the tails
+    zf = align.Twin(11)
+    rf = align.r_from_z(zf, 3)
+    B = 256
+    s, s2 = torch.randn(B, 11), torch.randn(B, 11)
+    a = torch.rand(B, 3) * 1.8 - 0.9
+    r, d = torch.randn(B), (torch.rand(B) < 0.1).float()
+    beta = 30.0  # a floor far down the tails, so that the clip leaves the tails' log pi0 as it is
+    online = aca_online.Actor(11, 3)
+    online.load_state_dict(actor0.state_dict())
+    online0 = aca_online.Actor(11, 3).requires_grad_(False)
+    online0.load_state_dict(actor0.state_dict())
+    rf_on = aca_online.Twin(14)
+    rf_on.load_state_dict(rf.state_dict())
+    log_alpha = torch.zeros(1, requires_grad=True)
+    net = SimpleNamespace(actor=online, actor0=online0, rf=rf_on, rf_target=copy.deepcopy(rf_on), log_alpha=log_alpha)
+    opts = dict(actor=torch.optim.Adam(online.parameters(), lr=3e-4), critic=torch.optim.Adam(rf_on.parameters()),
+                temperature=torch.optim.Adam([log_alpha], lr=0.0))  # alpha stays 1 through the first step
+    args = aca_online.Args(ckpt="")
+    torch.manual_seed(5)
+    out = aca_online.update(net, opts, (s, a, r, s2, d), 1.0, beta, args, -3.0)
+    td_online = (out["q"] - out["y"]).detach()
+    torch.manual_seed(5)
+    torch.randn(B, 3)  # the update's first draw: the temperature's sample at s
+    noise = torch.randn(B, 3)  # its second: a' ~ pi(s') = pi0(s')
+    with torch.no_grad():
+        td_align, _ = align.t0_td_error(actor0, rf, copy.deepcopy(rf), (s, a, r, s2, d), beta, 0.99, noise)
+        u2 = actor0.dist(s2).mu + actor0.dist(s2).log_std.exp() * noise
+    assert u2.abs().max() > 6  # the tails are in the batch
+    torch.testing.assert_close(td_align, td_online, rtol=0, atol=1e-5)

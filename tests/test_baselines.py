@@ -142,7 +142,7 @@ def test_sac_ml_to_sac_and_ablations(tiny_data, tmp_path):
     d = tiny_data / "hopper-medium.hdf5"
     off = tmp_path / "sacml"
     # --bf16 here (the fp32 path runs in test_aca's chain): its checkpoint holds fp32 weights as usual
-    _ok(run_script("sac_ml.py", "--dataset", d, "--env", "hopper", "--total-steps", 30, *STEPS, "--bf16",
+    _ok(run_script("sac_ml.py", "--dataset", d, "--env", "hopper", "--total-steps", 30, *STEPS, "--bf16", "--force-bf16",
                    "--run-dir", off))
     blob = C.load_checkpoint(off / "offline.pt", phases=("offline",))
     assert all(v.dtype == torch.float32 for k in ("qf", "zf", "actor") for v in blob[k].values())
@@ -156,7 +156,7 @@ def test_sac_ml_to_sac_and_ablations(tiny_data, tmp_path):
     _ok(run_script("align.py", "--ckpt", off / "offline.pt", "--diag-samples", 200, "--no-figure"))
     for abl, name in (("bc-only", "SAC->ACA (BC only)"), ("r-init-by-q", "SAC->ACA (R init by Q)")):
         _ok(run_script("aca_online.py", "--ckpt", off / "aligned.pt", "--ablation", abl, "--total-steps", 30, *STEPS,
-                       *(["--bf16"] if abl == "bc-only" else []), "--run-dir", tmp_path / abl))
+                       *(["--bf16", "--force-bf16"] if abl == "bc-only" else []), "--run-dir", tmp_path / abl))
         assert json.loads((tmp_path / abl / "summary.json").read_text())["method"] == name
     _ok(run_script("baselines/sac.py", "--env", "hopper", "--total-steps", 300, *STEPS,
                    "--run-dir", tmp_path / "scratch"))

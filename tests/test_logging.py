@@ -68,7 +68,7 @@ def test_episodes_log_each_finished_episode_and_keep_truncation_non_terminal():
     """A scripted env ends its first episode by termination after 2 steps and its second by a
     time-limit truncation after 3; rewards are 1, 2, 3, ...: the logged returns are 1+2 and 3+4+5,
     the lengths 2 and 3, at the env step (plus the offset) where each episode ended; the transition
-    returned is (obs before, action, reward, obs after, terminated), truncation not terminal."""
+    returned is (obs after, reward, terminated, truncated), and `obs` is the reset's after an end."""
 
     class Scripted:
         ends = {2: (True, False), 5: (False, True)}  # step count -> (terminated, truncated)
@@ -94,10 +94,14 @@ def test_episodes_log_each_finished_episode_and_keep_truncation_non_terminal():
 
     env, log = Scripted(), Log()
     ep = C.Episodes(env, log, seed=7, log_offset=100)
-    out = [ep.step(f"a{i}", i) for i in range(5)]
+    before, out = [], []
+    for i in range(5):
+        before.append(ep.obs)
+        out.append(ep.step(f"a{i}", i))
     assert env.resets == [7, None, None]
-    assert [o[4] for o in out] == [False, True, False, False, False]  # terminated only; truncated stays False
-    assert out[0] == ("o0", "a0", 1.0, "o1", False) and out[2][0] == "o2"  # after reset, obs is the reset's
+    assert [o[2] for o in out] == [False, True, False, False, False]  # terminated
+    assert [o[3] for o in out] == [False, False, False, False, True]  # truncated, reported apart
+    assert out[0] == ("o1", 1.0, False, False) and before[2] == "o2"  # after a reset, obs is the reset's
     assert log.rows == [(101, {"charts/episodic_return": 3.0, "charts/episodic_length": 2}),
                         (104, {"charts/episodic_return": 12.0, "charts/episodic_length": 3})]
     assert ep.ret == 0.0 and ep.len == 0

@@ -19,20 +19,6 @@ QUICK = ("--eval-episodes", "1")
 ENV = dict(os.environ, ACA_NO_PROGRESS="1", PYTHONWARNINGS="ignore")
 
 
-@pytest.fixture(scope="module")
-def data(tmp_path_factory):
-    return write_d4rl(tmp_path_factory.mktemp("d") / "hopper_medium-v2.hdf5", n=600)
-
-
-@pytest.fixture(scope="module")
-def offline(data, tmp_path_factory):
-    d = tmp_path_factory.mktemp("off") / "run"
-    p = run_script("sac_ml.py", "--dataset", data, "--env", "hopper", "--total-steps", 20, "--eval-every", 10,
-                   *QUICK, "--run-dir", d)
-    assert p.returncode == 0, p.stderr[-2000:]
-    return d
-
-
 def start(script, *args):
     return subprocess.Popen([sys.executable, str(ROOT / script), *map(str, args)], cwd=str(ROOT), env=ENV,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
@@ -264,3 +250,34 @@ def test_stopping_the_sweep_stops_its_training_processes(tiny_data, tmp_path):
     step = C.load_checkpoint(run / "offline.pt")["step"]
     assert step > 0
     assert "SIGTERM: stopped at step" in "".join(p.read_text() for p in (root / "logs").glob("*.log"))
+
+
+def test_a_slurm_requeue_checkpoints_the_running_step_and_the_requeued_job_resumes_it(data, tmp_path):
+    """SLURM's SIGUSR2 reaches the job (submitit's handler calls the job's checkpoint(), which
+    signals the running training step and waits for it, then exits to be requeued); the step writes
+    its checkpoint; the requeued job resumes it; no evaluation is lost or repeated."""
+    run, logs = tmp_path / "r", tmp_path / "logs"
+    step = [sys.executable, "sac_ml.py", "--dataset", str(data), "--env", "hopper", "--eval-every", "20",
+            "--eval-episodes", "1", "--ckpt-every", "0", "--run-dir", str(run)]
+    job = (f"import json, signal, sys\nsys.path.insert(0, {str(ROOT)!r})\nimport sweep\n"
+           "def requeue(signum, frame):\n    sweep.signal_children(signum)\n    print('requeued', flush=True)\n"
+           "    sys.exit(0)\n"
+           "signal.signal(signal.SIGUSR2, requeue)\n"
+           "sweep.run_job('j', [(json.loads(sys.argv[1]), sys.argv[2], sys.argv[3], 'offline.pt')], sys.argv[4])\n")
+    first = subprocess.Popen([sys.executable, "-c", job, json.dumps(step + ["--total-steps", "100000"]),
+                              str(run / "summary.json"), str(run), str(logs)], cwd=str(ROOT), env=ENV,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    wait_for(run / "evals.csv", first)
+    time.sleep(0.5)
+    first.send_signal(signal.SIGUSR2)
+    out, err = first.communicate(timeout=120)
+    assert first.returncode == 0 and "requeued" in out, (out, err[-2000:])
+    log = (logs / "j.log").read_text()
+    assert "SIGUSR2: stopped at step" in log, log[-2000:]
+    done = C.load_checkpoint(run / "offline.pt")["step"]
+    import sweep
+
+    sweep.run_job("j", [(step + ["--total-steps", str(done + 40)], run / "summary.json", run, "offline.pt")], logs)
+    assert f"resumed {run / 'offline.pt'} at step {done}" in (logs / "j.log").read_text()
+    rows = [ln.split(",")[1] for ln in (run / "evals.csv").read_text().splitlines()[1:]]
+    assert rows == [str(s) for s in sorted(set(range(0, done + 41, 20)) | {done + 40})], (done, rows)

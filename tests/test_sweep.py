@@ -72,15 +72,18 @@ def test_sweep_unknown_method(tmp_path):
 
 
 def test_sweep_cql_bf16_reaches_cql_only(tmp_path):
-    p = run_script("sweep.py", "--methods", "SAC-ACA", "CQL-SAC", "--cql-bf16", "--root", tmp_path, "--dry-run")
+    p = run_script("sweep.py", "--methods", "SAC-ACA", "CQL-SAC", "--cql-bf16", "--force-bf16", "--root", tmp_path,
+                   "--dry-run")
     assert p.returncode == 0, p.stderr[-2000:]
     lines = [ln for ln in p.stdout.splitlines() if ".py" in ln]
     assert [("--bf16" in ln) for ln in lines] == [("baselines/cql.py" in ln) for ln in lines]
+    assert [("--force-bf16" in ln) for ln in lines] == [("--bf16" in ln) for ln in lines]
     assert any("baselines/cql.py" in ln for ln in lines)
 
 
 def test_sweep_bf16_reaches_every_phase_that_has_it(tmp_path):
-    p = run_script("sweep.py", "--methods", "SAC-ACA", "SAC-SAC", "CQL-SAC", "--bf16", "--root", tmp_path, "--dry-run")
+    p = run_script("sweep.py", "--methods", "SAC-ACA", "SAC-SAC", "CQL-SAC", "--bf16", "--force-bf16", "--root",
+                   tmp_path, "--dry-run")
     assert p.returncode == 0, p.stderr[-2000:]
     lines = [ln for ln in p.stdout.splitlines() if ".py" in ln]
     has = ("sac_ml.py", "baselines/cql.py", "aca_online.py")
@@ -163,3 +166,24 @@ def test_a_job_over_the_time_limit_is_split_by_phase(tiny_data, tmp_path):
     queued = json.loads((root / "submitit" / "queued.json").read_text())
     assert sorted(queued) == [f"hopper-medium-sac_ml-1.{k}" for k in range(3)]  # SAC+ML, align, ACA online
     assert len(set(queued.values())) == 3  # three submissions
+
+
+def test_a_finished_step_made_with_other_flags_is_not_done(tiny_data, tmp_path):
+    """A sweep run again with other steps or flags does not count the old runs as done: it names
+    them and stops (exit 2) unless --resume-changed, which continues them with the new flags."""
+    root = tmp_path / "sweep"
+    base = ("--envs", "hopper", "--levels", "medium", "--seeds", "1", "--methods", "SAC-SAC", "--dataset-template",
+            str(tiny_data / "hopper-{level}.hdf5"), "--root", root, "--offline-steps", 40, "--eval-every", 20,
+            "--eval-episodes", 1)
+    p = run_script("sweep.py", *base, "--online-steps", 30)
+    assert p.returncode == 0, p.stderr[-3000:] + p.stdout[-3000:]
+    online = root / "hopper-medium" / "sac_ml_sac__1"
+    before = (online / "summary.json").read_text()
+    p = run_script("sweep.py", *base, "--online-steps", 50)
+    assert_user_error(p, "--resume-changed")
+    assert "--total-steps 30 -> 50" in p.stdout and (online / "summary.json").read_text() == before
+    p = run_script("sweep.py", *base, "--online-steps", 50, "--resume-changed")
+    assert p.returncode == 0, p.stderr[-3000:] + p.stdout[-3000:]
+    assert json.loads((online / "summary.json").read_text())["steps"] == 50
+    p = run_script("sweep.py", *base, "--online-steps", 50)  # now it is done
+    assert p.returncode == 0 and "1 already done, 0 to run" in p.stdout, p.stdout

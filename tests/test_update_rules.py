@@ -18,6 +18,7 @@ from types import SimpleNamespace
 import pytest
 import torch
 import torch.nn.functional as F
+from torch.overrides import TorchFunctionMode
 
 from conftest import C, ROOT
 
@@ -135,6 +136,30 @@ def batch(seed=1, terminal_rows=(1, 5, 9)):
     return s, a, r, s2, d
 
 
+
+class HostReads(TorchFunctionMode):
+    """Counts the tensor reads back to the host (`.item()`, `bool()`, `float()`, `int()`,
+    `.tolist()` of a tensor), which on a GPU each stall the host until the device has caught up."""
+
+    READS = {"item", "__bool__", "__float__", "__int__", "__index__", "tolist"}
+
+    def __init__(self):
+        super().__init__()
+        self.n = 0
+
+    def __torch_function__(self, func, types, args=(), kwargs=None):
+        self.n += getattr(func, "__name__", "") in self.READS
+        return func(*args, **(kwargs or {}))
+
+
+def no_host_read(fn, *args):
+    """fn(*args), asserting that it reads nothing back to the host (an update runs on the device
+    from its minibatch to its optimiser steps)."""
+    with HostReads() as reads:
+        out = fn(*args)
+    assert reads.n == 0, f"{fn.__module__}.{fn.__name__} read {reads.n} value(s) back to the host"
+    return out
+
 def make_actor(seed=0):
     torch.manual_seed(seed)
     return sac_ml.Actor(OD, AD).to(DT)
@@ -167,7 +192,7 @@ def test_sac_ml_update(noise, z_target, lambda_form):
     s, a, r, s2, d = b_
     args = sac_ml.Args(z_target=z_target, lambda_form=lambda_form, omega=30.0)
     before = {k: v.clone() for k, v in actor.state_dict().items()}
-    out = sac_ml.update(net, opts, b_, args, -float(AD))
+    out = no_host_read(sac_ml.update, net, opts, b_, args, -float(AD))
 
     # reference: temperature (11), alpha stepped first
     E = noise((B, AD), "n")
@@ -248,7 +273,7 @@ def test_aca_online_update(noise, ablation):
     s, a, r, s2, d = b_
     k, beta, rho = 0.6, 1.0, 0.75
     args = aca_online.Args(ckpt="", rho=rho, ablation=ablation, actor_grad_clip=0.01)
-    out = aca_online.update(net, opts, b_, k, beta, args, -float(AD))
+    out = no_host_read(aca_online.update, net, opts, b_, k, beta, args, -float(AD))
 
     E = noise((B, AD), "n")
     mu, ls = policy(P, s)
@@ -321,7 +346,7 @@ def test_sac_update(noise):
     la = log_alpha.detach().clone().requires_grad_(True)
     b_ = batch(3)
     s, a, r, s2, d = b_
-    out = sac.update(net, opts, b_, sac.Args(), -float(AD))
+    out = no_host_read(sac.update, net, opts, b_, sac.Args(), -float(AD))
 
     alpha_loss, q_loss, actor_loss, Q1, P1 = sac_reference(P, Q, Qt, la, b_, noise((B, AD), "n"))
     for key, v in dict(alpha_loss=alpha_loss, qf_loss=q_loss, actor_loss=actor_loss).items():
@@ -345,8 +370,8 @@ def test_cql_update(noise):
     lt, ll = (x.detach().clone().requires_grad_(True) for x in (log_temp, log_lag))
     b_ = batch(4)
     s, a, r, s2, d = b_
-    args = cql.Args(n_action_samples=n, conservative_weight=10.0, alpha_threshold=1.0)
-    out = cql.update(net, opts, b_, args)
+    args = cql.Args(n_action_samples=n, conservative_weight=10.0, lagrange_threshold=1.0)
+    out = no_host_read(cql.update, net, opts, b_, args)
 
     E, En, U = noise((B, AD), "n"), noise((B * n, AD), "n"), noise((B * n, AD), "u")
     mu, ls = policy(P, s)
@@ -410,7 +435,7 @@ def test_awac_update(noise):
     P, Q, Qt = (leaves(m.state_dict()) for m in (actor, qf, qf_t))
     b_ = batch(5)
     s, a, r, s2, d = b_
-    out = awac.update(net, opts, b_, awac.Args(lam=0.5))
+    out = no_host_read(awac.update, net, opts, b_, awac.Args(lam=0.5))
 
     E = noise((B, AD), "n")
 
@@ -464,7 +489,8 @@ def test_balanced_replay_update(noise):
     g = torch.Generator().manual_seed(9)
     off = StubFIFO(torch.randn(B, OD, generator=g, dtype=DT), torch.rand(B, AD, generator=g, dtype=DT) * 2 - 1)
     on = StubFIFO(torch.randn(B, OD, generator=g, dtype=DT) + 1, torch.rand(B, AD, generator=g, dtype=DT) * 2 - 1)
-    out = br.update(net, opts, b_, off, on, br.Args(ckpt="", batch_size=B, temperature=5.0), -float(AD))
+    out = no_host_read(br.update, net, opts, b_, off, on, br.Args(ckpt="", batch_size=B, temperature=5.0),
+                       -float(AD))
 
     alpha_loss, q_loss, actor_loss, Q1, P1 = sac_reference(P, Q, Qt, la, b_, noise((B, AD), "n"))
 
@@ -491,12 +517,12 @@ def test_balanced_replay_sampler_entry_write_back_and_fifo():
     rb.add_batch(*(torch.zeros(4, *sh).numpy() for sh in ((OD,), (AD,), (), (OD,), ())))
     pb = br.Prioritised(rb, 4, max_prio=2.0)
     assert pb.prio[:4].tolist() == [1.0] * 4
-    i = pb.add(torch.zeros(OD).numpy(), torch.zeros(AD).numpy(), 0.0, torch.zeros(OD).numpy(), False)
+    i = no_host_read(pb.add, torch.zeros(OD).numpy(), torch.zeros(AD).numpy(), 0.0, torch.zeros(OD).numpy(), False)
     assert i == 4 and pb.prio[4].item() == 2.0  # new samples enter at the running max
-    pb.set(torch.tensor([0, 1]), torch.tensor([6.0, 0.5]))
-    assert pb.max_prio == 6.0 and pb.prio[:5].tolist() == [6.0, 0.5, 1.0, 1.0, 2.0]
+    no_host_read(pb.set, torch.tensor([0, 1]), torch.tensor([6.0, 0.5]))
+    assert pb.max_prio.item() == 6.0 and pb.prio[:5].tolist() == [6.0, 0.5, 1.0, 1.0, 2.0]
     pb.set(torch.tensor([0]), torch.tensor([0.1]))
-    assert pb.max_prio == 6.0  # never decreases
+    assert pb.max_prio.item() == 6.0  # never decreases
     pb.add(torch.zeros(OD).numpy(), torch.zeros(AD).numpy(), 0.0, torch.zeros(OD).numpy(), False)
     assert pb.prio[5].item() == 6.0
     # draws in proportion to priority: 200k draws against p_i / sum p
@@ -505,8 +531,10 @@ def test_balanced_replay_sampler_entry_write_back_and_fifo():
     freq = torch.bincount(idx, minlength=6).double() / 200_000
     p = torch.tensor([0.1, 0.5, 1.0, 1.0, 2.0, 6.0], dtype=torch.float64)
     torch.testing.assert_close(freq, p / p.sum(), atol=4e-3, rtol=0)
-    assert not pb.set(torch.tensor([2]), torch.tensor([float("nan")]))  # refused, nothing written
-    assert pb.prio[2].item() == 1.0 and pb.max_prio == 6.0
+    assert pb.finite.item()
+    pb.set(torch.tensor([2, 3]), torch.tensor([float("nan"), 3.0]))  # the NaN row kept as it was
+    assert pb.prio[2].item() == 1.0 and pb.prio[3].item() == 3.0 and pb.max_prio.item() == 6.0
+    assert not pb.finite.item()  # which the run's guard reads
     # the FIFO keeps the last `cap` entries
     f = br.FIFO(1, 1, 3, "cpu")
     f.add(torch.arange(5.0)[:, None], torch.arange(5.0)[:, None])
@@ -524,3 +552,21 @@ def test_every_mutation_of_the_mutation_check_applies_exactly_once():
     assert len(mutations.MUTATIONS) >= 20
     for name, path, old, new, _ in mutations.MUTATIONS:
         assert (ROOT / path).read_text().count(old) == 1 and old != new, name
+
+
+def test_replay_add_stores_what_add_batch_stores_without_a_host_read():
+    """ReplayBuffer.add (one staging row, one copy, a Python-int index) keeps exactly the float32
+    values add_batch keeps, wraps around at capacity, and reads nothing back to the host."""
+    import numpy as np
+
+    one, many = C.ReplayBuffer(OD, AD, 5, "cpu"), C.ReplayBuffer(OD, AD, 5, "cpu")
+    rng = np.random.default_rng(0)
+    for i in range(7):
+        t = (rng.normal(size=OD), rng.normal(size=AD).astype(np.float32), float(rng.normal()), rng.normal(size=OD),
+             bool(i % 3 == 0))
+        no_host_read(one.add, *t)
+        many.add_batch(*(np.asarray(x, dtype=np.float64)[None] for x in t[:2]), np.asarray([t[2]]),
+                       np.asarray(t[3])[None], np.asarray([float(t[4])]))
+    assert (one.ptr, one.size) == (many.ptr, many.size) == (2, 5)
+    for k in C.TRANSITION_FIELDS:
+        assert torch.equal(getattr(one, k), getattr(many, k)), k

@@ -1,0 +1,37 @@
+"""A behaviour agent continues on another machine from what is committed beside its snapshots
+(agent_state.pt: networks, optimisers, temperature, RNG, step; no replay buffer)."""
+
+import json
+
+import torch
+
+from conftest import C, assert_user_error, run_script
+
+
+def test_an_agent_continues_from_its_committed_state_without_its_buffer(tmp_path):
+    snaps = tmp_path / "agents" / "hopper"
+    first = ("baselines/sac.py", "--env", "hopper", "--seed", 3, "--eval-every", 20, "--eval-episodes", 1,
+             "--snapshot-every", 20, "--ckpt-every", 20, "--snapshot-dir", snaps)
+    p = run_script(*first, "--total-steps", 300, "--run-dir", tmp_path / "run-a")
+    assert p.returncode == 0, p.stderr[-2000:]
+    state = C.load_checkpoint(snaps / "agent_state.pt", phases=("online",))
+    assert state["step"] == 300 and "buffer" not in state and "qf" in state and "optimizers" in state
+    assert "buffer" in C.load_checkpoint(tmp_path / "run-a" / "online.pt")  # the run's own keeps it
+    # another machine: a new run dir, the committed snapshot dir
+    p = run_script(*first, "--total-steps", 600, "--run-dir", tmp_path / "run-b", "--continue-from",
+                   snaps / "agent_state.pt")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert f"continued {snaps / 'agent_state.pt'} at step 300" in p.stdout
+    steps = [s["step"] for s in json.loads((snaps / "manifest.json").read_text())["snapshots"]]
+    assert steps == list(range(0, 601, 20)), steps
+    evals = (tmp_path / "run-b" / "evals.csv").read_text().splitlines()
+    assert evals[1].split(",")[1] == "0" and evals[-1].split(",")[1] == "600"  # the agent's whole history
+    after = C.load_checkpoint(snaps / "agent_state.pt")
+    assert after["step"] == 600
+    assert any(not torch.equal(after["actor"][k], v) for k, v in state["actor"].items())  # it trained on
+
+
+def test_continue_from_needs_a_snapshot_dir(tmp_path):
+    p = run_script("baselines/sac.py", "--env", "hopper", "--total-steps", 5, "--continue-from", tmp_path / "x.pt",
+                   "--run-dir", tmp_path / "r")
+    assert_user_error(p, "--snapshot-dir")

@@ -1,0 +1,157 @@
+"""Bad input at the edges is one line and exit status 2, never a traceback: seeds and devices out of
+range, a policy's log_std floor above its ceiling, empty or malformed files (datasets, checkpoints,
+evals.csv, summary.json), a level that contradicts the dataset, a sweep's dataset template, and
+--bf16 where the CPU has no native bf16."""
+
+import json
+import sys
+from types import SimpleNamespace
+
+import h5py
+import numpy as np
+import pytest
+import torch
+
+from conftest import C, assert_user_error, run_script
+
+QUICK = ("--eval-episodes", "1")
+
+
+@pytest.mark.parametrize("flags, needle", [
+    (("--seed", "-1"), "--seed"), (("--seed", "99999999999"), "--seed"),
+    (("--device", "foo"), "not a torch device"), (("--device", "meta"), "cpu or cuda"),
+    (("--log-std-min", "5"), "--log-std-min")])
+def test_flags_out_of_range_are_refused_before_a_run_dir_exists(data, tmp_path, flags, needle):
+    run = tmp_path / "r"
+    p = run_script("sac_ml.py", "--dataset", data, "--env", "hopper", "--total-steps", 5, *QUICK, "--run-dir", run,
+                   *flags)
+    assert_user_error(p, needle)
+    assert not run.exists()
+
+
+def test_an_empty_dataset_without_next_observations_is_one_line(tmp_path):
+    f = tmp_path / "hopper_medium-v2.hdf5"
+    with h5py.File(f, "w") as h:
+        for k, shape in (("observations", (0, 11)), ("actions", (0, 3)), ("rewards", (0,)), ("terminals", (0,)),
+                         ("timeouts", (0,))):
+            h.create_dataset(k, data=np.zeros(shape, np.float32))
+    assert_user_error(run_script("sac_ml.py", "--dataset", f, "--env", "hopper", "--total-steps", 5, "--run-dir",
+                                 tmp_path / "r"), "no transitions")
+
+
+def test_a_level_that_contradicts_a_named_dataset_is_refused(tmp_path):
+    p = run_script("sac_ml.py", "--dataset", "builtin:hopper-medium", "--level", "expert", "--total-steps", 5,
+                   "--run-dir", tmp_path / "r")
+    assert_user_error(p, "medium data", "--level expert")
+
+
+def _edited_checkpoint(offline, tmp_path, edit):
+    blob = torch.load(offline / "offline.pt", weights_only=True)
+    edit(blob["actor"])
+    out = tmp_path / "run" / "offline.pt"
+    out.parent.mkdir()
+    torch.save(blob, out)
+    return out
+
+
+@pytest.mark.parametrize("what, edit, needle", [
+    ("missing tensor", lambda a: a.pop(next(iter(a))), "does not match"),
+    ("mis-shaped tensor", lambda a: a.update({k: torch.zeros(3, 3) for k in list(a)[:1]}), "does not match"),
+    ("NaN weights", lambda a: a.update({k: torch.full_like(v, float("nan")) for k, v in list(a.items())[:1]}),
+     "non-finite")])
+def test_a_damaged_policy_in_a_checkpoint_is_one_line(offline, tmp_path, what, edit, needle):
+    ckpt = _edited_checkpoint(offline, tmp_path, edit)
+    assert_user_error(run_script("align.py", "--ckpt", ckpt, "--diag-samples", 100, "--no-figure"), needle)
+
+
+def test_resume_with_a_garbage_evals_csv_is_one_line(data, tmp_path):
+    run = tmp_path / "r"
+    assert run_script("sac_ml.py", "--dataset", data, "--env", "hopper", "--total-steps", 10, "--eval-every", 5,
+                      *QUICK, "--run-dir", run).returncode == 0
+    (run / "summary.json").unlink()
+    (run / "evals.csv").write_text("phase,step\noffline,five\n")
+    assert_user_error(run_script("sac_ml.py", "--dataset", data, "--env", "hopper", "--total-steps", 20,
+                                 "--eval-every", 5, *QUICK, "--run-dir", run, "--resume"), "evals.csv")
+
+
+def _online_run(d, seed=1, summary=None, evals="phase,step,return_mean,return_std,normalized_score\n"
+                "offline,0,1,0,10\nonline,0,1,0,10\nonline,5,2,0,20\n"):
+    d.mkdir(parents=True)
+    (d / "evals.csv").write_text(evals)
+    (d / "summary.json").write_text(json.dumps(summary if summary is not None else dict(
+        method="AWAC", env="hopper", level="medium", seed=seed, final_normalized_score=20.0,
+        offline_normalized_score=10.0)))
+
+
+def test_report_refuses_bad_summaries_and_evals_and_counts_each_run_once(tmp_path):
+    good = tmp_path / "runs" / "a"
+    _online_run(good)
+    # overlapping folders name the run once; an unfinished online run is listed, not counted
+    (tmp_path / "runs" / "b").mkdir()
+    (tmp_path / "runs" / "b" / "online.pt").write_bytes(b"x")
+    p = run_script("report.py", tmp_path / "runs", good, "--out", tmp_path / "rep")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert "not finished" in p.stdout and str(tmp_path / "runs" / "b") in p.stdout
+    runs_csv = (tmp_path / "rep" / "runs.csv").read_text().splitlines()
+    assert len(runs_csv) == 2, runs_csv
+    for i, (summary, evals, needle) in enumerate([
+            (None, "", "empty"),
+            (None, "phase,step,return_mean,return_std,normalized_score\nonline,3", "truncated"),
+            ("null", None, "not a run's summary"),
+            (dict(method="AWAC", final_normalized_score=1.0, offline_normalized_score=0.0), None, "seed")]):
+        root = tmp_path / f"bad{i}"
+        kw = {} if evals is None else dict(evals=evals)
+        _online_run(root / "r", summary=None if summary in (None, "null") else summary, **kw)
+        if summary == "null":
+            (root / "r" / "summary.json").write_text("null")
+        assert_user_error(run_script("report.py", root, "--out", tmp_path / f"rep{i}"), needle)
+
+
+def test_sweep_dataset_template_with_an_unknown_field_is_one_line(tmp_path):
+    p = run_script("sweep.py", "--methods", "SAC-ACA", "--dataset-template", "data/{env}-{lvl}.hdf5", "--root",
+                   tmp_path, "--dry-run")
+    assert_user_error(p, "--dataset-template", "{env} and {level}")
+
+
+def test_bf16_is_refused_where_the_cpu_has_no_native_bf16(monkeypatch):
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
+    monkeypatch.setattr(sys.modules["aca_common.cli"], "_cpu_flags", lambda: set())
+    args = SimpleNamespace(bf16=True, force_bf16=False, device="cpu")
+    with pytest.raises(C.UserError, match="AVX2.*drop it"):
+        C.check_bf16(args)
+    C.check_bf16(SimpleNamespace(bf16=True, force_bf16=True, device="cpu"))  # forced
+    C.check_bf16(SimpleNamespace(bf16=False, force_bf16=False, device="cpu"))
+    monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
+    C.check_bf16(args)  # native there
+
+
+def test_capture_video_is_checked_before_training(data, tmp_path):
+    """--capture-video where MuJoCo cannot render (here: an unknown GL backend) stops before any
+    training with one line, not at the final evaluation."""
+    run = tmp_path / "r"
+    p = run_script("sac_ml.py", "--dataset", data, "--env", "hopper", "--total-steps", 100000, *QUICK,
+                   "--capture-video", "--run-dir", run, env=dict(MUJOCO_GL="no-such-backend"))
+    assert_user_error(p, "--capture-video")
+    assert not (run / "evals.csv").exists()
+
+
+def test_a_failed_checkpoint_write_is_one_line_and_leaves_no_partial_file(tmp_path, monkeypatch):
+    def full_disk(obj, f, *a, **k):
+        open(f, "wb").write(b"partial")
+        raise RuntimeError("PytorchStreamWriter failed writing file data/0: file write failed")
+
+    monkeypatch.setattr(torch, "save", full_disk)
+    with pytest.raises(C.UserError, match="cannot write checkpoint.*--resume"):
+        C.save_checkpoint(tmp_path / "offline.pt", "offline", "sac_ml", {}, actor={})
+    assert list(tmp_path.iterdir()) == []
+    with pytest.raises(C.UserError, match="cannot write checkpoint"):  # a directory that cannot be made
+        (tmp_path / "file").write_text("")
+        C.save_checkpoint(tmp_path / "file" / "offline.pt", "offline", "sac_ml", {}, actor={})
+
+
+def test_resume_with_a_smaller_buffer_is_one_line():
+    rb = C.ReplayBuffer(2, 1, 10, "cpu")
+    rb.add_batch(np.zeros((6, 2)), np.zeros((6, 1)), np.zeros(6), np.zeros((6, 2)), np.zeros(6))
+    small = C.ReplayBuffer(2, 1, 4, "cpu")
+    with pytest.raises(C.UserError, match="--buffer-size 6 or more"):
+        small.load_state_dict(rb.state_dict())

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import copy
 import math
+import shlex
 import json
 import time
 from dataclasses import dataclass
@@ -242,7 +243,7 @@ def main():
           f"(unclipped {report['bellman_residual_t0_unclipped']:.4g}), median |C_beta| = "
           f"{report['C_beta_abs_median']:.3g} vs median |Z| = {report['Z_abs_median']:.3g} (beta {report['beta']}; "
           f"suggested {report['beta_suggested']})", flush=True)
-    print(f"wrote {out} and {out_dir / 'align_report.json'}; next: python aca_online.py --ckpt {out}", flush=True)
+    print(f"wrote {out} and {out_dir / 'align_report.json'}; next: python aca_online.py --ckpt {shlex.quote(str(out))}", flush=True)
 
 
 def load_offline(args):

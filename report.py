@@ -108,10 +108,16 @@ def collect(run_dirs) -> list:
                 if not od.is_dir():  # run dirs copied elsewhere (results/): the offline run beside it
                     od = d.parent / od.name
                 offline = [e for e in read_evals(od) if e["phase"] == "offline"]
+            key = (s["method"], s.get("dataset") or "", s.get("env"), s.get("level"), s["seed"], s.get("steps"))
+            twin = next((r for r in recs if r["key"] == key), None)
+            if twin is not None:  # the same run in two places (a copy under results/ and its run dir)
+                print(f"counted once: {d} is the same run as {twin['run_dir']} ({key[0]}, {key[2]}-{key[3]}, seed "
+                      f"{key[4]})", flush=True)
+                continue
             recs.append(dict(method=s["method"], source=s.get("dataset") or "",
                              env=s.get("env", "?"), level=s.get("level", "?"), seed=s["seed"],
                              final=s["final_normalized_score"], offline_score=s.get("offline_normalized_score"),
-                             online=online, offline=offline, run_dir=str(d)))
+                             online=online, offline=offline, run_dir=str(d), key=key))
     # rows are (env, level, dataset source): a Minari, a built-in and a D4RL "hopper-medium" stay
     # apart, and a row names its source only where its env-level has more than one
     sources = defaultdict(set)

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import copy
 import math
+import shlex
 from dataclasses import dataclass
 from types import SimpleNamespace
 from typing import Literal, Optional
@@ -377,7 +378,7 @@ def main():
     save(args.total_steps)
     run.finish(script="sac_ml.py", method="SAC+ML", env=meta["env"], level=meta["level"], env_id=ds.env_id,
                dataset=ds.source, seed=args.seed, steps=args.total_steps, updates_per_s=timer.rate(),
-               checkpoint=str(ckpt_path), next_step=f"python align.py --ckpt {ckpt_path}")
+               checkpoint=str(ckpt_path), next_step=f"python align.py --ckpt {shlex.quote(str(ckpt_path))}")
 
 
 if __name__ == "__main__":

@@ -84,6 +84,8 @@ class Args:
     """further sbatch options as key=value, e.g. constraint=a100 mail-type=END"""
     slurm_array_parallelism: int = 16
     """SLURM array jobs running at once"""
+    runs_per_gpu: int = 1
+    """jobs packed into one array task, side by side on its GPU (a small run leaves most of a GPU idle)"""
     slurm_max_requeues: int = 20
     """times a job that reaches --slurm-time is requeued to continue (submitit's max_num_timeout)"""
     track: bool = False
@@ -355,10 +357,12 @@ def parts(todo: list, args: Args) -> list:
             else [(name, steps)] for name, steps in todo]
 
 
-def wave_after(split: list, k: int, submitted: dict) -> Optional[str]:
-    """The SLURM array ids (colon-separated) wave k waits for: those holding the k-1-th part of
-    every job that has a k-th, whether submitted by this run or still queued from an earlier one."""
-    ids = {str(submitted[job[k - 1][0]]).split("_")[0] for job in split if k and len(job) > k}
+def wave_after(split: list, k: int, submitted: dict, names=None) -> Optional[str]:
+    """The SLURM ids (colon-separated) that the k-th parts named `names` (all of wave k: None)
+    wait for: each one's own job's (k-1)-th part, as its array task id (77_3), whether submitted by
+    this run or still queued from an earlier one; not the whole previous array."""
+    ids = {str(submitted[job[k - 1][0]]) for job in split
+           if k and len(job) > k and (names is None or job[k][0] in names)}
     return ":".join(sorted(ids)) or None
 
 
@@ -366,8 +370,8 @@ def submit(args: Args, todo: list, log_dir: str) -> list:
     """Submit the jobs as SLURM arrays (or submitit's local executor), each task a Checkpointable:
     at its time limit it is requeued and continues where it stopped (every step resumes from its
     checkpoint). A job split by phase (`parts`) goes in waves: wave k holds the k-th part of every
-    job, as one array that starts after the arrays of the previous parts have ended (`wave_after`;
-    SLURM's afterany: a part whose input phase failed stops with a one-line error naming the
+    job; each part of a later wave is its own submission that waits for its own job's previous part
+    (`wave_after`; SLURM's afterany: a part whose input phase failed stops with a one-line error naming the
     missing checkpoint). Parts still queued from
     an earlier run of the same sweep are not submitted again."""
     try:
@@ -376,14 +380,21 @@ def submit(args: Args, todo: list, log_dir: str) -> list:
         raise C.UserError("--executor slurm needs submitit: pip install submitit") from None
 
     class Job(submitit.helpers.Checkpointable):
-        def __call__(self, name, steps, log_dir):
-            return run_job(name, steps, log_dir)
+        """One array task: a pack of --runs-per-gpu jobs side by side (threads, each running its
+        steps in order), sharing the task's GPU."""
 
-        def checkpoint(self, name, steps, log_dir):
-            """SLURM's SIGUSR2 before the time limit (or a preemption): the running training step
-            checkpoints and exits first, then the same job is requeued and resumes it."""
+        def __call__(self, names, steps, log_dir):
+            if len(names) == 1:
+                return run_job(names[0], steps[0], log_dir)
+            with ThreadPoolExecutor(max_workers=len(names)) as pool:
+                futs = [pool.submit(run_job, n, st, log_dir) for n, st in zip(names, steps)]
+                return ", ".join(f.result() for f in futs)
+
+        def checkpoint(self, names, steps, log_dir):
+            """SLURM's SIGUSR2 before the time limit (or a preemption): the running training steps
+            checkpoint and exit first, then the same task is requeued and resumes them."""
             signal_children(signal.SIGUSR2)
-            return super().checkpoint(name, steps, log_dir)
+            return super().checkpoint(names, steps, log_dir)
 
     folder = Path(args.root) / "submitit"
     queued_file = folder / "queued.json"
@@ -410,13 +421,21 @@ def submit(args: Args, todo: list, log_dir: str) -> list:
         wave = [job[k] for job in split if len(job) > k and job[k][0] not in waiting]
         if not wave:
             continue
-        if slurm:
-            ex.update_parameters(**slurm_parameters(args, wave_after(split, k, submitted)))
-        jobs = ex.map_array(Job(), [n for n, _ in wave], [st for _, st in wave], [log_dir] * len(wave))
-        submitted.update({n: j.job_id for (n, _), j in zip(wave, jobs)})
+        packs = [wave[i:i + args.runs_per_gpu] for i in range(0, len(wave), args.runs_per_gpu)]
+        if slurm and k > 0:  # each pack waits for its own jobs' previous parts
+            jobs = []
+            for pk in packs:
+                ex.update_parameters(**slurm_parameters(args, wave_after(split, k, submitted, {n for n, _ in pk})))
+                jobs.append(ex.submit(Job(), [n for n, _ in pk], [st for _, st in pk], log_dir))
+        else:
+            if slurm:
+                ex.update_parameters(**slurm_parameters(args))
+            jobs = ex.map_array(Job(), [[n for n, _ in pk] for pk in packs], [[st for _, st in pk] for pk in packs],
+                                [log_dir] * len(packs))
+        submitted.update({n: j.job_id for pk, j in zip(packs, jobs) for n, _ in pk})
         folder.mkdir(parents=True, exist_ok=True)
         queued_file.write_text(json.dumps(submitted, indent=1))
-        pending += [(n, j) for (n, _), j in zip(wave, jobs)]
+        pending += [(" + ".join(n for n, _ in pk), j) for pk, j in zip(packs, jobs)]
         if not slurm:  # locally, a wave ends before the next starts
             failed += wait(pending)
             pending = []
@@ -457,7 +476,9 @@ def main():
     if args.dry_run:
         hours = [estimate_hours(st, args) for _, st in todo]
         for (name, steps), h in zip(todo, hours):
-            print(f"# job {name}: about {h:.1f} h on one CPU core (measured rates; a GPU is faster)"
+            where = ("one CPU core's measured rates; no GPU rates are measured yet (benchmarks/gpu_check.sh prints "
+                     "yours), a GPU is faster" if args.device.startswith("cuda") else "measured rates")
+            print(f"# job {name}: about {h:.1f} h on one CPU core ({where})"
                   + (f"; over --slurm-time, submitted as {len(steps)} phase jobs" if split_by_phase(steps, args)
                      else ""))
             for cmd, marker, _, _ in steps:

@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 
 from .cli import UserError
-from .envs import evaluate
+from .envs import D4RL_MEDIUM_RETURNS, evaluate
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -89,10 +89,13 @@ def snapshot_return(snap: dict) -> float:
 
 def pick_snapshots(manifest: dict) -> dict:
     """expert = the snapshot with the best return (`snapshot_return`); medium = among the snapshots
-    before it whose return is 0.2-0.55 of the expert's (all of them if none is), the one closest to
-    a third of the expert's return above the random return, where an isolated spike counts against
-    a snapshot: the score is |return - target| + |return - the mean of its neighbours' returns|;
-    replay = every snapshot up to medium. levels.json ("pinned") fixes medium and/or expert by file."""
+    before it, the one closest to a target return, where an isolated spike counts against a
+    snapshot: the score is |return - target| + |return - the mean of its neighbours' returns|. The
+    target is the mean return of D4RL's medium file for the manifest's env (D4RL_MEDIUM_RETURNS),
+    among the snapshots within +-15% of it; for an env D4RL has no file of, a third of the expert's
+    return above the random return, among those at 0.2-0.55 of the expert's (all of them where none
+    is in the band). replay = every snapshot up to medium. levels.json ("pinned") fixes medium
+    and/or expert by file."""
     snaps = sorted(manifest["snapshots"], key=lambda s: s["step"])
     if not snaps:
         raise UserError("behaviour-agent manifest lists no snapshots")
@@ -105,14 +108,16 @@ def pick_snapshots(manifest: dict) -> dict:
     ret = [snapshot_return(x) for x in snaps]
     expert = by_file[pins["expert"]] if "expert" in pins else snaps[max(range(len(snaps)), key=ret.__getitem__)]
     r_exp = snapshot_return(expert)
-    target = r_rand + (r_exp - r_rand) / 3.0
+    d4rl = D4RL_MEDIUM_RETURNS.get(manifest.get("env"))
+    target = d4rl if d4rl is not None else r_rand + (r_exp - r_rand) / 3.0
+    lo, hi = (0.85 * d4rl, 1.15 * d4rl) if d4rl is not None else (0.2 * r_exp, 0.55 * r_exp)
 
     def score(i: int) -> float:
         nb = [ret[k] for k in (i - 1, i + 1) if 0 <= k < len(snaps)]
         return abs(ret[i] - target) + (abs(ret[i] - sum(nb) / len(nb)) if nb else 0.0)
 
     before = [i for i, x in enumerate(snaps) if x["step"] < expert["step"]] or [snaps.index(expert)]
-    band = [i for i in before if 0.2 * r_exp <= ret[i] <= 0.55 * r_exp] or before
+    band = [i for i in before if lo <= ret[i] <= hi] or before
     medium = by_file[pins["medium"]] if "medium" in pins else snaps[min(band, key=score)]
     replay = [x for x in snaps if x["step"] <= medium["step"]]
     return dict(expert=expert, medium=medium, replay=replay)

@@ -5,6 +5,7 @@ from committed behaviour agents by make_dataset.py, cached), all returned as one
 from __future__ import annotations
 
 import fcntl
+import json
 import os
 import re
 import subprocess
@@ -43,6 +44,7 @@ class Dataset:
     own_ref_max: Optional[float] = None
     env_name: str = ""
     level: str = ""
+    snapshots: Optional[list] = None  # built-in data: the behaviour snapshots it was rolled out from
 
     def __len__(self):
         return len(self.rewards)
@@ -90,7 +92,10 @@ class Dataset:
 
     def identity(self) -> dict:
         """What names these data in a run's record: the source, the file's name and the size."""
-        return dict(source=self.source, file=Path(self.path).name if self.path else None, transitions=len(self))
+        out = dict(source=self.source, file=Path(self.path).name if self.path else None, transitions=len(self))
+        if self.snapshots:
+            out["snapshots"] = list(self.snapshots)
+        return out
 
     def describe(self) -> dict:
         return dict(source=self.source, path=self.path, env_id=self.env_id, transitions=len(self),
@@ -201,8 +206,18 @@ def read_d4rl_hdf5(path, env_name: Optional[str] = None, level: str = "", source
     ds = Dataset(obs, act, rew, nxt.astype(np.float32), term, tout, env_id=env_id or info.env_id,
                  source=source or f"file:{path}", path=str(path), ref_min=info.ref_min, ref_max=info.ref_max,
                  own_ref_min=_opt_float(md.get("ref_min_score")), own_ref_max=_opt_float(md.get("ref_max_score")),
-                 env_name=env_name, level=level or _as_str(md.get("level", "")))
+                 env_name=env_name, level=level or _as_str(md.get("level", "")),
+                 snapshots=_provenance(md).get("snapshots"))
     return validate_dataset(ds, info)
+
+
+def _provenance(md: dict) -> dict:
+    """A built file's provenance (make_dataset's JSON in its metadata), or {} where it has none."""
+    try:
+        prov = json.loads(_as_str(md["provenance"]))
+    except (KeyError, ValueError, TypeError):
+        return {}
+    return prov if isinstance(prov, dict) else {}
 
 
 def _as_str(x) -> str:

@@ -30,6 +30,10 @@ ENVS = {
 }
 LEVELS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 
+# The mean episode return of D4RL's <env>-medium-v2 file, what a built-in medium level aims at
+# (within +-15%); the values the commonly used D4RL download scripts print for the v2 files.
+D4RL_MEDIUM_RETURNS = {"hopper": 1422.0, "walker2d": 2852.0, "halfcheetah": 4770.0}
+
 
 class LevelSettings(NamedTuple):
     """ACA's settings for a dataset level (Table 8, the authors' configs), which align.py (beta) and

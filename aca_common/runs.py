@@ -449,6 +449,8 @@ class Run:
 
     def write_summary(self, **summary) -> None:
         summary.setdefault("args", self.args)  # every flag of the run, as parsed
+        if self.record.get("data"):  # the dataset (for built-in data: the behaviour snapshots it came from)
+            summary.setdefault("data", self.record["data"])
         tmp = self.dir / ".summary.json.tmp"
         tmp.write_text(json.dumps(summary, indent=2, default=float))
         os.replace(tmp, self.dir / "summary.json")

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import copy
 import math
+import shlex
 import sys
 from dataclasses import dataclass
 from types import SimpleNamespace
@@ -326,7 +327,7 @@ def main():
     save(args.total_steps)
     run.finish(script="baselines/cql.py", method="CQL", env=meta["env"], level=meta["level"], env_id=ds.env_id,
                dataset=ds.source, seed=args.seed, steps=args.total_steps, updates_per_s=timer.rate(),
-               checkpoint=str(ckpt_path), next_step=f"python baselines/balanced_replay.py --ckpt {ckpt_path}")
+               checkpoint=str(ckpt_path), next_step=f"python baselines/balanced_replay.py --ckpt {shlex.quote(str(ckpt_path))}")
 
 
 if __name__ == "__main__":

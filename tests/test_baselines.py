@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import C, ROOT, assert_user_error, run_script, sac_ml
+from conftest import C, ROOT, assert_user_error, run_script, sac_ml, write_d4rl
 
 sys.path.insert(0, str(ROOT / "baselines"))
 import awac  # noqa: E402
@@ -170,3 +170,28 @@ def test_awac_offline_then_online(tiny_data, tmp_path):
     C.load_checkpoint(run / "online.pt", phases=("online",), algos=("awac",))
     # its policy is not a squashed Gaussian: align.py says so
     assert_user_error(run_script("align.py", "--ckpt", run / "offline.pt"), "sac_ml")
+
+
+def test_sac_refuses_an_explicit_env_that_is_not_the_checkpoints(tmp_path):
+    """--env hopper given on the command line is checked against a walker2d checkpoint like any
+    other --env (it is not mistaken for the flag's absence)."""
+    walker = write_d4rl(tmp_path / "walker2d_medium-v2.hdf5", n=400, obs_dim=17, act_dim=6)
+    off = tmp_path / "off"
+    _ok(run_script("sac_ml.py", "--dataset", walker, "--total-steps", 5, "--eval-every", 0, "--eval-episodes", 1,
+                   "--run-dir", off))
+    assert_user_error(run_script("baselines/sac.py", "--ckpt", off / "offline.pt", "--env", "hopper", "--total-steps", 5,
+                                 "--run-dir", tmp_path / "on"), "--env hopper")
+
+
+def test_sac_logs_an_update_at_the_env_step_after_it(tmp_path):
+    """Like every online script, baselines/sac.py logs the losses of the update made at env step t
+    (0-based) at step t + 1: the first update, once the buffer holds more than a batch (257 rows,
+    after step 256), is logged at 257."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = tmp_path / "r"
+    _ok(run_script("baselines/sac.py", "--env", "hopper", "--total-steps", 260, "--eval-every", 0, "--eval-episodes", 1,
+                   "--run-dir", run))
+    acc = EventAccumulator(str(run))
+    acc.Reload()
+    assert [e.step for e in acc.Scalars("losses/qf_loss")][:2] == [257, 258]

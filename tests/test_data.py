@@ -333,3 +333,17 @@ def test_complete_episodes_leave_out_the_budget_cut(tmp_path):
 def test_describe_names_missing_files(tmp_path):
     p = run_script("make_dataset.py", "--env", "hopper", "--out", tmp_path, "--levels", "medium", "--describe")
     assert_user_error(p, "hopper-medium.hdf5")
+
+
+def test_medium_aims_at_d4rls_medium_return_for_a_d4rl_env():
+    """For an env with a D4RL medium file, medium is the snapshot closest to that file's mean return
+    (hopper 1422) among those within +-15% of it (1208.7-1635.3), a spike counted against it: p4 at
+    1300 between 1250 and 1430 (score 122 + 40) beats p3 at 1250 (172 + 0) and p5 at 1430 between
+    1300 and 900 (8 + 330); p2 at 1200 is outside the band."""
+    m = _manifest([20, 600, 1200, 1250, 1300, 1430, 900, 2900, 3100])
+    m["env"] = "hopper"
+    picks = C.pick_snapshots(m)
+    assert picks["medium"]["file"] == "p4.pt", picks["medium"]
+    # an env without a D4RL file: a third of the expert's return (20 + 3080 / 3 = 1046.7) within 0.2-0.55 of
+    # 3100: p3 1250 (203 + 0) beats p4 (253 + 40), p2 1200 (153 + 275), p5 (383 + 330), p6 900 (147 + 1265)
+    assert C.pick_snapshots(dict(m, env="no-d4rl-env"))["medium"]["file"] == "p3.pt"

@@ -94,6 +94,13 @@ def test_report_refuses_bad_summaries_and_evals_and_counts_each_run_once(tmp_pat
     assert "not finished" in p.stdout and str(tmp_path / "runs" / "b") in p.stdout
     runs_csv = (tmp_path / "rep" / "runs.csv").read_text().splitlines()
     assert len(runs_csv) == 2, runs_csv
+    # the same run copied elsewhere (results/ keeps copies) is counted once too
+    import shutil
+
+    shutil.copytree(good, tmp_path / "copy" / "a")
+    p = run_script("report.py", tmp_path / "runs", tmp_path / "copy", "--out", tmp_path / "rep-copy")
+    assert p.returncode == 0 and "counted once" in p.stdout, p.stdout
+    assert len((tmp_path / "rep-copy" / "runs.csv").read_text().splitlines()) == 2
     for i, (summary, evals, needle) in enumerate([
             (None, "", "empty"),
             (None, "phase,step,return_mean,return_std,normalized_score\nonline,3", "truncated"),
@@ -155,3 +162,38 @@ def test_resume_with_a_smaller_buffer_is_one_line():
     small = C.ReplayBuffer(2, 1, 4, "cpu")
     with pytest.raises(C.UserError, match="--buffer-size 6 or more"):
         small.load_state_dict(rb.state_dict())
+
+
+def test_a_run_dir_without_room_for_a_checkpoint_is_refused_before_work(tmp_path, monkeypatch):
+    import shutil
+    from types import SimpleNamespace as NS
+
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: NS(total=1 << 30, used=(1 << 30) - (10 << 20), free=10 << 20))
+    with pytest.raises(C.UserError, match="MiB free"):
+        C.Run(tmp_path / "r", dict(seed=1), "sac_ml")
+    assert not (tmp_path / "r").exists()
+
+
+def test_the_next_command_is_quoted_for_paths_with_spaces(data, tmp_path):
+    run = tmp_path / "with space" / "r"
+    p = run_script("sac_ml.py", "--dataset", data, "--env", "hopper", "--total-steps", 5, "--eval-every", 0, *QUICK,
+                   "--run-dir", run)
+    assert p.returncode == 0, p.stderr[-2000:]
+    line = next(ln for ln in p.stdout.splitlines() if ln.startswith("next: "))
+    import shlex
+
+    assert shlex.split(line[6:]) == ["python", "align.py", "--ckpt", str(run / "offline.pt")]
+
+
+def test_awac_logs_its_online_evaluations_after_its_offline_ones(data, tmp_path):
+    """AWAC's two phases share one tensorboard axis: online evaluations at offline steps + step."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = tmp_path / "r"
+    p = run_script("baselines/awac.py", "--dataset", data, "--env", "hopper", "--offline-steps", 20, "--total-steps", 20,
+                   "--eval-every", 10, *QUICK, "--run-dir", run)
+    assert p.returncode == 0, p.stderr[-2000:]
+    acc = EventAccumulator(str(run))
+    acc.Reload()
+    steps = [e.step for e in acc.Scalars("eval/return_mean")]
+    assert steps == [0, 10, 20, 20, 30, 40], steps  # offline 0-20, online 0-20 shifted by 20

@@ -211,3 +211,16 @@ def test_align_z_fit_stops_on_sigterm_with_a_checkpoint_and_resumes_only_its_own
     finally:
         proc.send_signal(signal.SIGTERM)
         proc.communicate(timeout=120)
+
+
+def test_a_run_on_built_data_names_the_behaviour_snapshots_it_came_from(tiny_data, tmp_path):
+    import h5py
+
+    f = tiny_data / "hopper-medium.hdf5"
+    with h5py.File(f, "r") as h:
+        expect = json.loads(h["metadata"].attrs["provenance"])["snapshots"]
+    p = run_script("sac_ml.py", "--dataset", f, "--env", "hopper", "--total-steps", 5, "--eval-every", 0, *QUICK,
+                   "--run-dir", tmp_path / "r")
+    assert p.returncode == 0, p.stderr[-2000:]
+    summary = json.loads((tmp_path / "r" / "summary.json").read_text())
+    assert summary["data"]["snapshots"] == expect and expect and all(s.startswith("policy_") for s in expect)

@@ -227,9 +227,11 @@ def test_sweep_rerun_continues_every_interrupted_step(tmp_path):
     assert "--overwrite" not in log
 
 
-def test_stopping_the_sweep_stops_its_training_processes(tiny_data, tmp_path):
-    """SIGTERM to sweep.py reaches the run it started: the run writes its checkpoint and exits, its
-    run dir is left to a re-run (which resumes it, as the test above checks)."""
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
+def test_stopping_the_sweep_stops_its_training_processes(tiny_data, tmp_path, sig):
+    """SIGTERM (or a hang-up, which reaches the run as SIGTERM) to sweep.py reaches the run it
+    started: the run writes its checkpoint and exits, its run dir is left to a re-run (which
+    resumes it, as the test above checks)."""
     root = tmp_path / "sweep"
     args = ("--envs", "hopper", "--levels", "medium", "--seeds", "1", "--methods", "SAC-ACA", "--offline-steps",
             "100000", "--online-steps", "10", "--eval-every", "20", "--eval-episodes", "1", "--z-steps", "10",
@@ -239,12 +241,12 @@ def test_stopping_the_sweep_stops_its_training_processes(tiny_data, tmp_path):
     try:
         wait_for(run / "evals.csv", sweep)
         child = int((run / ".lock").read_text())
-        os.kill(sweep.pid, signal.SIGTERM)
+        os.kill(sweep.pid, sig)
         sweep.communicate(timeout=120)
     finally:
         if sweep.poll() is None:
             os.killpg(sweep.pid, signal.SIGKILL)
-    assert sweep.returncode == 128 + signal.SIGTERM
+    assert sweep.returncode == 128 + sig
     with pytest.raises(ProcessLookupError):
         os.kill(child, 0)  # the training process is gone, not left writing beside a re-run
     step = C.load_checkpoint(run / "offline.pt")["step"]

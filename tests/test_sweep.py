@@ -151,11 +151,13 @@ def test_a_job_over_the_time_limit_is_split_by_phase(tiny_data, tmp_path):
     split = sweep.parts([("long", steps), ("short", steps[2:])], args)
     assert [[n for n, _ in job] for job in split] == [["long.0", "long.1", "long.2"], ["short"]]
     assert [st for _, st in split[0]] == [[s] for s in steps]
-    # on SLURM, wave 1 waits for the array of long.0, also when that part is still queued from an
-    # earlier run of the sweep; the whole job "short" is no one's predecessor
+    # on SLURM, long.1 waits for long.0's own array task, also when that part is still queued from
+    # an earlier run of the sweep; the whole job "short" is no one's predecessor
     assert sweep.wave_after(split, 0, {}) is None
-    assert sweep.wave_after(split, 1, {"long.0": "77_3", "short": "80_1"}) == "77"
-    assert sweep.wave_after(split, 2, {"long.1": "91_0"}) == "91"
+    assert sweep.wave_after(split, 1, {"long.0": "77_3", "short": "80_1"}) == "77_3"
+    assert sweep.wave_after(split, 2, {"long.1": "91_0"}) == "91_0"
+    assert sweep.wave_after(split, 1, {"long.0": "77_3"}, names={"long.1"}) == "77_3"
+    assert sweep.wave_after(split, 1, {"long.0": "77_3"}, names={"other.1"}) is None
     root = tmp_path / "sweep"
     p = run_script("sweep.py", *GRID, "--methods", "SAC-ACA", "--dataset-template",
                    str(tiny_data / "hopper-{level}.hdf5"), "--root", root, "--executor", "submitit-local",
@@ -187,3 +189,17 @@ def test_a_finished_step_made_with_other_flags_is_not_done(tiny_data, tmp_path):
     assert json.loads((online / "summary.json").read_text())["steps"] == 50
     p = run_script("sweep.py", *base, "--online-steps", 50)  # now it is done
     assert p.returncode == 0 and "1 already done, 0 to run" in p.stdout, p.stdout
+
+
+def test_runs_per_gpu_packs_jobs_into_one_task(tiny_data, tmp_path):
+    """--runs-per-gpu 2: two jobs run side by side in one array task, both finish."""
+    root = tmp_path / "sweep"
+    p = run_script("sweep.py", "--envs", "hopper", "--levels", "medium", "--seeds", "1", "2", "--methods", "AWAC",
+                   "--offline-steps", "20", "--online-steps", "20", "--eval-every", "10", "--eval-episodes", "1",
+                   "--dataset-template", str(tiny_data / "hopper-{level}.hdf5"), "--root", root,
+                   "--executor", "submitit-local", "--runs-per-gpu", "2")
+    assert p.returncode == 0, p.stderr[-3000:] + p.stdout[-3000:]
+    for seed in (1, 2):
+        assert (root / "hopper-medium" / f"awac__{seed}" / "summary.json").is_file()
+    queued = json.loads((root / "submitit" / "queued.json").read_text())
+    assert len(queued) == 2 and len(set(queued.values())) == 1  # one task holds both

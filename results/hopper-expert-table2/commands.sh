@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# Table 2's hopper-expert row with all five methods at the paper's protocol, on the built-in
+# hopper-expert data (the same file results/hopper-protocol used: the agent's 240k snapshot, 1M
+# transitions). SAC->ACA and SAC->SAC are results/hopper-protocol's runs (seeds 1, 2); this study
+# adds CQL->SAC, CQL->BR and AWAC. Run from the repository root, one job per core; R is where the
+# run directories go (outside the checkout). fp32 throughout: the CPU these ran on has no native
+# bf16 (torch.backends.cpu.get_cpu_capability() == "AVX2"), where --bf16 is about 12x slower.
+set -euo pipefail
+R=${R:-runs/hopper-expert-table2}
+SEED=${SEED:-1}
+CQL=$R/hopper-expert__cql__${SEED}
+
+# 1. offline CQL, 500k updates, an evaluation (10 episodes) every 5000, a checkpoint every 5000.
+#    Seed 1 started at commit 9f825c0 (2026-12-17) and continues with --resume from the committed
+#    checkpoint (a run stopped by SIGTERM writes one; copy it back first):
+#      mkdir -p $R && cp -r results/hopper-expert-table2/runs/hopper-expert__cql__${SEED} $R/
+python baselines/cql.py --env hopper --level expert --seed $SEED --total-steps 500000 --eval-every 5000 \
+    --eval-episodes 10 --ckpt-every 5000 --threads 1 --run-dir $CQL --resume
+# 2. CQL->SAC and CQL->BR from the same checkpoint, 100k online steps, an evaluation every 1000,
+#    fresh Adam states (the rule for every transfer)
+python baselines/sac.py --ckpt $CQL/offline.pt --seed $SEED --run-dir $R/hopper-expert__sac_from_cql__${SEED} --threads 1
+python baselines/balanced_replay.py --ckpt $CQL/offline.pt --seed $SEED --run-dir $R/hopper-expert__br_from_cql__${SEED} --threads 1
+# 3. AWAC: 500k offline updates, then 100k online steps (one --eval-every for both phases: 1000, as online)
+python baselines/awac.py --env hopper --level expert --seed $SEED --offline-steps 500000 --total-steps 100000 \
+    --eval-every 1000 --ckpt-every 5000 --threads 1 --run-dir $R/hopper-expert__awac__${SEED}
+# 4. the committed copy (no replay buffers) and the report, with the ACA study's runs beside them
+#    python report.py results/hopper-expert-table2/runs results/hopper-protocol/runs --out results/hopper-expert-table2/report

@@ -108,7 +108,7 @@ class Run:
         if cfg.get("capture_video") and env_id:  # before any training, not at the last evaluation
             check_video(env_id)
         self._lock()
-        old = self._read_record()
+        old = self._read_record(strict=not overwrite)  # --overwrite replaces a damaged record too
         held = [m for m in markers if (self.dir / m).exists()]
         foreign = (f"run dir {self.dir} holds a run of {old.get('script')}, not of {script}; "
                    f"{'--resume' if resume else '--overwrite'} acts only on this script's own run: use another "
@@ -151,7 +151,7 @@ class Run:
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGUSR2):  # SIGUSR2: SLURM's warning before its limit
             signal.signal(sig, self._on_signal)
 
-    def _read_record(self) -> Optional[dict]:
+    def _read_record(self, strict: bool = True) -> Optional[dict]:
         f = self.dir / self.record_name
         if not f.is_file():
             return None
@@ -160,6 +160,8 @@ class Run:
         except (OSError, ValueError):
             rec = None
         if not isinstance(rec, dict) or "script" not in rec:
+            if not strict:
+                return None
             raise UserError(f"{f} is not a run record (truncated or edited); restore it, or start the run "
                             "afresh with --overwrite or another --run-dir")
         return rec

@@ -144,6 +144,9 @@ def test_a_corrupt_record_is_one_line(data, tmp_path):
     assert sac_ml(data, run, "--total-steps", 10).returncode == 0
     (run / "run.json").write_text("{trunc")
     assert_user_error(sac_ml(data, run, "--total-steps", 20, "--resume"), "run.json", "not a run record")
+    p = sac_ml(data, run, "--total-steps", 10, "--overwrite")  # what the message offers works
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert json.loads((run / "run.json").read_text())["script"] == "sac_ml"
 
 
 def test_record_names_script_inputs_data_and_flags(data, aligned_offline):

@@ -1,0 +1,27 @@
+#!/usr/bin/env bash
+# SAC->ACA against SAC->SAC at the paper's protocol beyond hopper-expert: hopper-medium on the
+# D4RL-targeted medium pin (agents/hopper/levels.json: the 200k snapshot, 1431 sampled return against
+# D4RL's 1422), then walker2d-expert and halfcheetah-expert, then the two medium levels, as the cores
+# allow. Each dataset: 500k offline SAC+ML updates, alignment, 100k online steps of each method from
+# the same offline checkpoint, fresh Adam states, an evaluation of 10 episodes every 1000 online
+# steps (every 5000 offline). fp32 on a CPU without native bf16 (AVX2); say which CPU each run used.
+# Run from the repository root, one job per core; R is where the run directories go.
+set -euo pipefail
+R=${R:-runs/aca-vs-sac-protocol}
+ENV=${ENV:-hopper}       # hopper | walker2d | halfcheetah
+LEVEL=${LEVEL:-medium}   # medium | expert
+SEED=${SEED:-1}
+OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
+# the built-in data at this commit's pins (make_dataset.py --describe prints a built file's scores)
+python sac_ml.py --env $ENV --level $LEVEL --seed $SEED --total-steps 500000 --eval-every 5000 \
+    --eval-episodes 10 --ckpt-every 25000 --run-dir $OFF --threads 1
+python align.py --ckpt $OFF/offline.pt --seed $SEED --threads 1
+python aca_online.py --ckpt $OFF/aligned.pt --seed $SEED --run-dir $R/${ENV}-${LEVEL}__aca_online__${SEED} --threads 1
+python baselines/sac.py --ckpt $OFF/offline.pt --seed $SEED --run-dir $R/${ENV}-${LEVEL}__sac_from_sac_ml__${SEED} --threads 1
+# the diagnostics the hopper-medium comparison with the old data needs
+python checks/policy_fragility.py $OFF/offline.pt > $R/${ENV}-${LEVEL}_fragility_${SEED}.md
+# the committed copy (no replay buffers, no tensorboard events) and the report
+#    for d in $R/*__*; do mkdir -p results/aca-vs-sac-protocol/runs/$(basename $d); \
+#      cp $d/{evals.csv,diagnostics.csv,summary.json,run.json,offline.pt,aligned.pt,align_report.json} \
+#         results/aca-vs-sac-protocol/runs/$(basename $d)/ 2>/dev/null || true; done
+#    python report.py results/aca-vs-sac-protocol/runs --out results/aca-vs-sac-protocol/report

@@ -86,7 +86,7 @@ def collect(run_dirs) -> list:
         if not root.exists():
             raise C.UserError(f"{root} does not exist")
         for ckpt in sorted(root.rglob("online.pt")):  # an online run without a summary has not finished
-            if not (ckpt.parent / "summary.json").is_file() and ckpt.parent.resolve() not in seen:
+            if not (ckpt.parent / "summary.json").is_file():
                 unfinished.append(ckpt.parent.resolve())
         for summ in sorted(root.rglob("summary.json")):
             d = summ.parent

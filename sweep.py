@@ -211,7 +211,7 @@ def stop_children(signum, frame) -> None:
 
 # What a finished step's record may differ in from the sweep's command and still count as done:
 # the flags that change no result (threads, device, logging), and paths compared by content.
-NOT_COMPARED = (set(C.SAFE_ON_RESUME) - {"total_steps"}) | set(C.BY_CONTENT) | {"resume"}
+NOT_COMPARED = (set(C.SAFE_ON_RESUME) - {"total_steps"}) | set(C.BY_CONTENT)
 
 
 def recorded_flags(marker: Path) -> Optional[dict]:
@@ -230,7 +230,7 @@ def recorded_flags(marker: Path) -> Optional[dict]:
     return None
 
 
-def changed_flags(cmd: list, marker) -> list:
+def flags_changed_since(cmd: list, marker) -> list:
     """'--flag recorded -> asked' for each flag of a step's command that its finished run was made
     with another value of (a longer --online-steps, another --eval-every, ...); [] when none, or
     when the run has no record to compare with."""
@@ -250,7 +250,7 @@ def changed_flags(cmd: list, marker) -> list:
         if name in NOT_COMPARED or name not in rec:
             continue
         was = rec[name]
-        same = str(was) == str(asked) or (was is True and asked is True)
+        same = str(was) == str(asked)  # a bare flag is asked as True, as the record stores it
         if not same:
             try:
                 same = float(was) == float(asked)
@@ -460,7 +460,7 @@ def main():
         args.dataset_template = str(Path(args.dataset_template).resolve())
     jobs = build_jobs(args)
     stale = [(n, cmd, m, d) for n, st in jobs for cmd, m, _, _ in st if Path(m).exists()
-             for d in [changed_flags(cmd, m)] if d]
+             for d in [flags_changed_since(cmd, m)] if d]
     for n, cmd, m, d in stale:
         print(f"{n}: {Path(m).parent} was made with other flags ({'; '.join(d)})", flush=True)
     if stale and not args.resume_changed:

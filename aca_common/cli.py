@@ -102,27 +102,22 @@ def cli(args_cls, description: Optional[str] = None):
     return args
 
 
-def cpu_model() -> str:
-    """The CPU's model name (/proc/cpuinfo), or the platform's processor string."""
+def _cpuinfo(field: str) -> Optional[str]:
+    """The value of the first `field: value` line of /proc/cpuinfo, or None where there is none."""
     try:
         for line in open("/proc/cpuinfo"):
-            if line.lower().startswith("model name"):
+            if line.lower().startswith(field):
                 return line.split(":", 1)[1].strip()
     except OSError:
         pass
+    return None
+
+
+def cpu_model() -> str:
+    """The CPU's model name (/proc/cpuinfo), or the platform's processor string."""
     import platform
 
-    return platform.processor() or "unknown"
-
-
-def _cpu_flags() -> set:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.lower().startswith("flags"):
-                return set(line.split(":", 1)[1].split())
-    except OSError:
-        pass
-    return set()
+    return _cpuinfo("model name") or platform.processor() or "unknown"
 
 
 def native_bf16(device: str) -> bool:
@@ -135,7 +130,7 @@ def native_bf16(device: str) -> bool:
     if dev.type != "cpu":
         return True  # other accelerators: their own business
     return torch.backends.cpu.get_cpu_capability().startswith("AVX512") or bool(
-        {"avx512_bf16", "amx_bf16"} & _cpu_flags())
+        {"avx512_bf16", "amx_bf16"} & set((_cpuinfo("flags") or "").split()))
 
 
 def check_bf16(args) -> None:

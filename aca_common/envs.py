@@ -134,44 +134,33 @@ def evaluate(actor, env_id: str, episodes: int = 10, seed: int = 0, device="cpu"
 
 
 def check_video(env_id: str) -> None:
-    """--capture-video before any training: MuJoCo renders here and imageio writes an mp4, or one
-    line saying what is missing."""
-    try:
-        import imageio.v3 as iio
-    except ImportError:
-        raise UserError("--capture-video needs imageio with ffmpeg: pip install 'imageio[ffmpeg]'") from None
+    """--capture-video before any training: a two-frame video of `env_id` written to a temporary
+    file, so that a missing renderer or mp4 writer is one line now, not at the last evaluation."""
     import tempfile
 
-    try:
-        env = gym_module().make(env_id, render_mode="rgb_array")
-        env.reset(seed=0)
-        frame = env.render()
-        env.close()
-    except Exception as e:  # no GL context: a headless machine without EGL / OSMesa
-        raise UserError(f"--capture-video: MuJoCo cannot render here ({type(e).__name__}: {e}); set MUJOCO_GL=egl "
-                        "or osmesa, or drop --capture-video") from None
     with tempfile.TemporaryDirectory() as d:
-        try:
-            iio.imwrite(Path(d) / "check.mp4", np.stack([frame, frame]), fps=30)
-        except Exception as e:  # no ffmpeg plugin (ImportError, OSError, ...), or one that fails
-            raise UserError(f"--capture-video: imageio cannot write an mp4 here ({type(e).__name__}: {e}); "
-                            "pip install 'imageio[ffmpeg]', or drop --capture-video") from None
+        record_video(None, env_id, Path(d) / "check.mp4", max_steps=1)
 
 
 def record_video(actor, env_id: str, path, seed: int = 0, device="cpu", max_steps: int = 1000) -> Path:
-    """One evaluation episode (the deterministic action tanh(mu)) rendered headless to an mp4 at
-    `path` (MUJOCO_GL=egl unless set; --capture-video sets it before MuJoCo loads)."""
+    """One evaluation episode (the deterministic action tanh(mu); zero actions where `actor` is
+    None) rendered headless to an mp4 at `path` (MUJOCO_GL=egl unless set; --capture-video sets it
+    before MuJoCo loads)."""
     try:
         import imageio.v3 as iio
     except ImportError:
         raise UserError("--capture-video needs imageio with ffmpeg: pip install 'imageio[ffmpeg]'") from None
-    env = gym_module().make(env_id, render_mode="rgb_array")
+    env = None
     try:
+        env = gym_module().make(env_id, render_mode="rgb_array")
         obs, _ = env.reset(seed=seed)
         frames = [env.render()]
         for _ in range(max_steps):
-            with torch.no_grad():
-                a = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None], True)[0].cpu().numpy()
+            if actor is None:
+                a = np.zeros(env.action_space.shape, dtype=np.float32)
+            else:
+                with torch.no_grad():
+                    a = actor.act(torch.as_tensor(obs, dtype=torch.float32, device=device)[None], True)[0].cpu().numpy()
             obs, _, term, trunc, _ = env.step(a)
             frames.append(env.render())
             if term or trunc:
@@ -180,11 +169,13 @@ def record_video(actor, env_id: str, path, seed: int = 0, device="cpu", max_step
         raise UserError(f"--capture-video: MuJoCo cannot render here ({type(e).__name__}: {e}); set MUJOCO_GL=egl "
                         "or osmesa, or drop --capture-video") from None
     finally:
-        env.close()
+        if env is not None:
+            env.close()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     try:
         iio.imwrite(path, np.stack(frames), fps=env.metadata.get("render_fps", 30))
-    except (ImportError, OSError, RuntimeError) as e:
-        raise UserError(f"--capture-video: cannot write {path} ({e}); pip install 'imageio[ffmpeg]'") from None
+    except Exception as e:  # no ffmpeg plugin (ImportError, OSError, ...), or one that fails
+        raise UserError(f"--capture-video: cannot write {path} ({type(e).__name__}: {e}); "
+                        "pip install 'imageio[ffmpeg]', or drop --capture-video") from None
     return path

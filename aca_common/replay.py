@@ -19,6 +19,28 @@ def diagnostic_states(ds: "Dataset", device, n: int = 2048, seed: int = 0) -> to
     return torch.as_tensor(ds.observations[idx.numpy()], device=device)
 
 
+class Staging:
+    """Host-to-device copies without a host sync: values are written into a float32 host row
+    (pinned where `device` is a GPU) and the row is copied in one asynchronous copy. Two rows are
+    taken in turn, so that a row is never rewritten while its copy may still run."""
+
+    def __init__(self, width: int, device):
+        self.device = torch.device(device)
+        self._rows = [torch.zeros(width, pin_memory=self.device.type == "cuda") for _ in range(2)]
+        self._turn = 0
+
+    def send(self, *parts) -> torch.Tensor:
+        """The parts (arrays or scalars) side by side, as one (width,) tensor on the device."""
+        row = self._rows[self._turn]
+        self._turn ^= 1
+        buf, at = row.numpy(), 0
+        for x in parts:
+            n = np.size(x)
+            buf[at:at + n] = x
+            at += n
+        return row.to(self.device, non_blocking=True)
+
+
 TRANSITION_FIELDS = ("obs", "act", "rew", "next_obs", "done")  # a transition's fields, in the order `sample` returns them
 
 
@@ -32,12 +54,7 @@ class ReplayBuffer:
         self.obs, self.act, self.rew, self.next_obs, self.done = z(obs_dim), z(act_dim), z(), z(obs_dim), z()
         self.ptr = 0
         self.size = 0
-        # `add`'s staging rows (obs, act, rew, next_obs, done side by side), pinned where the buffer
-        # is on a GPU, two of them so that a row is never rewritten while its copy may still run
-        cuda = self.device.type == "cuda"
-        self._split = (obs_dim, act_dim, 1, obs_dim, 1)
-        self._stage = [torch.zeros(sum(self._split), pin_memory=cuda) for _ in range(2)]
-        self._turn = 0
+        self._stage = Staging(2 * obs_dim + act_dim + 2, self.device)  # `add`'s row: obs, act, rew, next_obs, done
 
     def add_batch(self, obs, act, rew, next_obs, done) -> None:
         n = len(rew)
@@ -54,12 +71,8 @@ class ReplayBuffer:
         """One transition: written into a staging row on the host, copied to the device in one
         copy (asynchronous from pinned memory), and put in place at a Python-int index: no host
         sync, one host-to-device copy."""
-        row = self._stage[self._turn]
-        self._turn ^= 1
-        o, a, _, _, _ = self._split
-        buf = row.numpy()
-        buf[:o], buf[o:o + a], buf[o + a], buf[o + a + 1:-1], buf[-1] = obs, act, rew, next_obs, float(done)
-        dev = row.to(self.device, non_blocking=True)
+        o, a = self.obs.shape[1], self.act.shape[1]
+        dev = self._stage.send(obs, act, rew, next_obs, float(done))
         i = self.ptr
         self.obs[i], self.act[i], self.rew[i] = dev[:o], dev[o:o + a], dev[o + a]
         self.next_obs[i], self.done[i] = dev[o + a + 1:-1], dev[-1]

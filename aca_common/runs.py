@@ -23,6 +23,7 @@ import torch
 from .checkpoints import check_ckpt_dims, load_checkpoint, save_checkpoint
 from .cli import AlreadyDone, NonFiniteError, UserError
 from .envs import check_video, evaluate, normalized_score, record_video
+from .replay import Staging
 
 EVAL_FIELDS = ("phase", "step", "return_mean", "return_std", "normalized_score")
 RUN_MARKERS = ("summary.json", "evals.csv", "offline.pt", "aligned.pt", "online.pt")
@@ -201,9 +202,8 @@ class Run:
                             f"({old_data.get('file')}), and this run reads {new_data.get('source')} "
                             f"({new_data.get('file')}); resume on the run's own dataset, or {how}")
         old_f, new_f = old.get("flags") or {}, self.record["flags"]
-        changed = [f"--{k.replace('_', '-')} {old_f.get(k)!r} -> {new_f.get(k)!r}"
-                   for k in sorted(set(old_f) | set(new_f))
-                   if k not in SAFE_ON_RESUME + BY_CONTENT and k in old_f and k in new_f and old_f[k] != new_f[k]]
+        changed = [f"--{k.replace('_', '-')} {old_f[k]!r} -> {new_f[k]!r}" for k in sorted(set(old_f) & set(new_f))
+                   if k not in SAFE_ON_RESUME + BY_CONTENT and old_f[k] != new_f[k]]
         if changed:
             raise UserError(f"--resume: flags differ from the run's ({'; '.join(changed)}); resume with the run's "
                             f"own values (only {', '.join('--' + k.replace('_', '-') for k in SAFE_ON_RESUME[2:])} "
@@ -574,17 +574,11 @@ class Episodes:
         self._stage = None
 
     def obs_tensor(self, device) -> torch.Tensor:
-        """`obs` as a (1, obs_dim) float32 tensor on `device` (the policy's input); on a GPU through
-        pinned staging rows, copied asynchronously (no host sync)."""
-        device = torch.device(device)
-        if device.type != "cuda":
-            return torch.as_tensor(self.obs, dtype=torch.float32)[None]
+        """`obs` as a (1, obs_dim) float32 tensor on `device` (the policy's input), through staging
+        rows (on a GPU: pinned, copied asynchronously, no host sync)."""
         if self._stage is None:
-            self._stage, self._turn = [torch.zeros(1, len(self.obs), pin_memory=True) for _ in range(2)], 0
-        row = self._stage[self._turn]
-        self._turn ^= 1
-        row.numpy()[0] = self.obs
-        return row.to(device, non_blocking=True)
+            self._stage = Staging(len(self.obs), device)
+        return self._stage.send(self.obs)[None]
 
     def step(self, action, step: int):
         """Take `action` at env step `step`; returns (next_obs, reward, terminated, truncated). A

@@ -425,7 +425,7 @@ def main():
     args = C.cli(Args, description=__doc__)
     dev = C.setup_torch(0, args.threads, args.device)
     torch.set_default_device(dev)  # every network, buffer and batch below is made there
-    res = dict(machine=dict(torch=torch.__version__, threads=args.threads, cpu=_cpu_name(),
+    res = dict(machine=dict(torch=torch.__version__, threads=args.threads, cpu=C.cpu_model(),
                             capability=torch.backends.cpu.get_cpu_capability(), device=str(dev),
                             gpu=torch.cuda.get_device_name(dev) if dev.type == "cuda" else None), updates=args.updates)
     peak = matmul_peak()
@@ -531,16 +531,6 @@ def eval_cost():
     t = time.perf_counter()
     _, lens = C.evaluate(actor, "Hopper-v4", 10, seed=0)
     return time.perf_counter() - t, int(lens.sum())
-
-
-def _cpu_name() -> str:
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return "unknown"
 
 
 if __name__ == "__main__":

@@ -122,7 +122,7 @@ def test_sweep_dataset_template_with_an_unknown_field_is_one_line(tmp_path):
 
 def test_bf16_is_refused_where_the_cpu_has_no_native_bf16(monkeypatch):
     monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
-    monkeypatch.setattr(sys.modules["aca_common.cli"], "_cpu_flags", lambda: set())
+    monkeypatch.setattr(sys.modules["aca_common.cli"], "_cpuinfo", lambda field: None)  # no bf16 instructions
     args = SimpleNamespace(bf16=True, force_bf16=False, device="cpu")
     with pytest.raises(C.UserError, match="AVX2.*drop it"):
         C.check_bf16(args)

@@ -24,7 +24,6 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
-from types import SimpleNamespace
 from typing import Literal, Optional
 
 import aca_common as C
@@ -93,6 +92,8 @@ class Args(C.RunFlags):
     """run directory (default runs/<env>-<level>__aca_online__<seed>)"""
     bf16: bool = False
     """run the twin critics' hidden layers in bf16 (output layers, losses and log-probs stay fp32; see benchmarks/RESULTS.md)"""
+    compile: bool = False
+    """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
     force_bf16: bool = False
     """run --bf16 even where bf16 is not native (an AVX2-only CPU, where it is about 12x slower than fp32)"""
 
@@ -214,22 +215,21 @@ def reduce(q: torch.Tensor, rho: float) -> torch.Tensor:
     return q.min(0).values if rho == 1.0 else rho * q.min(0).values + (1 - rho) * q.max(0).values
 
 
-def update(net, opts, batch, k: float, beta: float, args, target_entropy: float) -> dict:
+def update(net, opts, batch, k, beta: float, args, target_entropy: float) -> dict:
     """One online ACA update (Algorithm 3): temperature (11), critic (30)-(31), actor (29), Polyak.
-    --ablation bc-only trains R with the plain SAC critic (32)-(33) instead. pi(.|s), pi(.|s')
-    and pi0(.|s) are each computed once and shared by the losses."""
+    --ablation bc-only trains R with the plain SAC critic (32)-(33) instead. pi(.|s'), pi0(.|s) and
+    pi(.|s) for the targets are each computed once; the actor's loss makes its own forward inside its
+    step. `k`: a float or a 0-dim tensor (a compiled update takes it as a tensor)."""
     s, a, r, s2, d = batch
-    pi_s = net.actor.dist(s)  # keeps its graph for the actor loss (the actor steps last)
-    with torch.no_grad():  # pi0 is frozen; pi(.|s') is only a target
-        pi_s2, pi0_s = net.actor.dist(s2), net.actor0.dist(s)
+    with torch.no_grad():  # pi0 is frozen; pi(.|s) and pi(.|s') are only targets here
+        pi_s, pi_s2, pi0_s = net.actor.dist(s), net.actor.dist(s2), net.actor0.dist(s)
         cb_s = c_beta(pi0_s, beta)
-    # temperature (11)
-    with torch.no_grad():
-        _, logp_t = pi_s.sample()
-    alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()
-    opts["temperature"].zero_grad(set_to_none=True)
-    alpha_loss.backward()
-    opts["temperature"].step()
+
+    def alpha_loss_fn():  # temperature (11)
+        with torch.no_grad():
+            _, logp_t = pi_s.sample()
+        return -(net.log_alpha * (logp_t + target_entropy)).mean()
+    alpha_loss = opts.step(alpha_loss_fn, "temperature")
     alpha = net.log_alpha.detach().exp()
     aca_critic = args.ablation != "bc-only"
     # critic (30)-(31): y = r + gamma (1-d) (min Rbar(s',a') + k CLIP(log pi0(a'|s')) - alpha log pi(a'|s'))
@@ -241,19 +241,17 @@ def update(net, opts, batch, k: float, beta: float, args, target_entropy: float)
             v2 = v2 + k * clip_beta(pi0_s2.log_prob_u(u2), c_beta(pi0_s2, beta))
         y = r + args.gamma * (1.0 - d) * v2
         prior = k * clip_beta(pi0_s.log_prob(a), cb_s) if aca_critic else torch.zeros_like(r)
-    q = net.rf(torch.cat([s, a], -1)) + prior  # Q^{k,beta}_i(s,a), Eq. 28
-    q_loss = (q - y).pow(2).mean(1).sum()
-    opts["critic"].zero_grad(set_to_none=True)
-    q_loss.backward()
-    opts["critic"].step()
-    # actor (29): the gradient flows through log pi0(a|s) via a; R's weights detached
-    pa, logp, u = pi_s.sample(with_u=True)
-    q_pi = k * clip_beta(pi0_s.log_prob_u(u), cb_s) + reduce(net.rf(torch.cat([s, pa], -1), detach=True), args.rho)
-    actor_loss = (alpha * logp - q_pi).mean()
-    opts["actor"].zero_grad(set_to_none=True)
-    actor_loss.backward()
-    grad_norm = nn.utils.clip_grad_norm_(net.actor.parameters(), args.actor_grad_clip)
-    opts["actor"].step()
+
+    def critic_loss_fn():
+        q = net.rf(torch.cat([s, a], -1)) + prior  # Q^{k,beta}_i(s,a), Eq. 28
+        return (q - y).pow(2).mean(1).sum(), q
+    q_loss, q = opts.step(critic_loss_fn, "critic")
+
+    def actor_loss_fn():  # actor (29): the gradient flows through log pi0(a|s) via a; R's weights detached
+        pa, logp, u = net.actor.dist(s).sample(with_u=True)
+        q_pi = k * clip_beta(pi0_s.log_prob_u(u), cb_s) + reduce(net.rf(torch.cat([s, pa], -1), detach=True), args.rho)
+        return (alpha * logp - q_pi).mean()
+    actor_loss, grad_norm = opts.step(actor_loss_fn, "actor", clip_grad_norm=args.actor_grad_clip)
     with torch.no_grad():
         for t, p in zip(net.rf_target.parameters(), net.rf.parameters()):
             t.lerp_(p, args.tau)
@@ -335,13 +333,13 @@ def main():
     rf.load_state_dict(blob[r_init])
     rf_target = copy.deepcopy(rf).requires_grad_(False)
     log_alpha = torch.zeros(1, device=device, requires_grad=True)  # alpha reset to 1
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
-                critic=torch.optim.Adam(rf.parameters(), lr=args.critic_lr, fused=True),
-                temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
+    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
+                        critic=torch.optim.Adam(rf.parameters(), lr=args.critic_lr, fused=True),
+                        temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
     if not run.resuming:  # the offline states travel only with align.py --carry-optimizers (the authors' code)
         C.say_carried(C.carry_optimizers(opts, blob.get("optimizers", {})), "align.py --carry-optimizers")
     target_entropy = -float(act_dim)
-    net = SimpleNamespace(actor=actor, actor0=actor0, rf=rf, rf_target=rf_target, log_alpha=log_alpha)
+    net = C.Nets(actor=actor, actor0=actor0, rf=rf, rf_target=rf_target, log_alpha=log_alpha)
     rb = C.ReplayBuffer(obs_dim, act_dim, args.buffer_size, device)
     if ds is not None:
         rb.add_dataset(ds, ds.top_episodes(top_n))
@@ -374,6 +372,8 @@ def main():
     if step0 == 0:
         do_eval(0)
     episodes = C.Episodes(env, run, seed=args.seed + step0)
+    step_fn = C.compiled(update, net, opts, device) if args.compile else update
+    k_dev = torch.zeros((), device=device)  # k as a device tensor: the compiled update reads it without recompiling
     timer = C.Timer(device)
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, rf))
     for step in run.steps(step0, args.total_steps, save):
@@ -385,7 +385,7 @@ def main():
         if rb.size > args.batch_size:
             with timer:
                 batch = rb.sample(args.batch_size)
-                out = update(net, opts, batch, k, beta, args, target_entropy)
+                out = step_fn(net, opts, batch, k_dev.fill_(k), beta, args, target_entropy)
                 k = k_schedule(k, k0, K, k_min)
                 n_updates += 1
             guard.update(n_updates, out)

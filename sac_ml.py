@@ -26,7 +26,6 @@ import copy
 import math
 import shlex
 from dataclasses import dataclass
-from types import SimpleNamespace
 from typing import Literal, Optional
 
 import aca_common as C
@@ -91,6 +90,8 @@ class Args(C.RunFlags):
     """run directory (default runs/<env>-<level>__sac_ml__<seed>)"""
     bf16: bool = False
     """run the twin critics' hidden layers in bf16 (output layers, losses and log-probs stay fp32; see benchmarks/RESULTS.md)"""
+    compile: bool = False
+    """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
     force_bf16: bool = False
     """run --bf16 even where bf16 is not native (an AVX2-only CPU, where it is about 12x slower than fp32)"""
 
@@ -240,35 +241,23 @@ def actor_loss_fn(net, pi_s, s, a, alpha, omega, lambda_form):
     return lam * (alpha * logp_b - q_b).mean() - ml, ml, lam
 
 
-def step(opts: dict, loss: torch.Tensor, *roles: str) -> None:
-    """One optimiser step of `loss` for the optimisers of `roles`."""
-    for k in roles:
-        opts[k].zero_grad(set_to_none=True)
-    loss.backward()
-    for k in roles:
-        opts[k].step()
-
-
 def update(net, opts, batch, args, target_entropy) -> dict:
     """One SAC+ML iteration (Algorithm 1) in the authors' order: temperature, critics, Z, actor,
-    each seeing the previous one's step; returns the losses. pi(.|s) and pi(.|s') are computed once
-    and shared by every loss (each loss draws its own actions, as the authors' code does).
-    --update-order paper / joint run `update_variant` instead."""
+    each seeing the previous one's step; returns the losses. Each `opts.step(loss, role)` is one
+    optimiser step of that loss. pi(.|s) and pi(.|s') are computed once for the targets; the actor's
+    loss makes its own forward inside its step (each loss draws its own actions, as the authors'
+    code does). --update-order paper / joint run `update_variant` instead."""
     if args.update_order != "authors":
         return update_variant(net, opts, batch, args, target_entropy)
     s, a = batch[0], batch[1]
-    pi_s = net.actor.dist(s)  # keeps its graph for the actor loss
     with torch.no_grad():
-        pi_s2 = net.actor.dist(batch[3])  # only ever a target
-    a_loss = alpha_loss_fn(net, pi_s, target_entropy)  # temperature (11)
-    step(opts, a_loss, "temperature")
+        pi_s, pi_s2 = net.actor.dist(s), net.actor.dist(batch[3])
+    a_loss = opts.step(lambda: alpha_loss_fn(net, pi_s, target_entropy), "temperature")  # temperature (11)
     alpha = net.log_alpha.detach().exp()
-    q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)  # critics (9)-(10)
-    step(opts, q_loss, "critic")
-    z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)  # Z (13)-(15)
-    step(opts, z_loss, "z")
-    pi_loss, ml, lam = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)  # actor (7)-(8)
-    step(opts, pi_loss, "actor")
+    q_loss, q = opts.step(lambda: critic_loss_fn(net, batch, pi_s2, alpha, args.gamma), "critic")  # critics (9)-(10)
+    z_loss, z_res = opts.step(lambda: z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target), "z")  # Z (13)-(15)
+    pi_loss, ml, lam = opts.step(lambda: actor_loss_fn(net, net.actor.dist(s), s, a, alpha, args.omega,
+                                                       args.lambda_form), "actor")  # actor (7)-(8)
     with torch.no_grad():  # Polyak on the Q targets
         for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
             t.lerp_(p, args.tau)
@@ -281,28 +270,27 @@ def update_variant(net, opts, batch, args, target_entropy) -> dict:
       paper  Z steps after the actor (Algorithm 1), so Z's loss sees the stepped policy;
       joint  every loss on one parameter snapshot and one optimiser step each (rlkit's order)."""
     s, a = batch[0], batch[1]
-    pi_s = net.actor.dist(s)
     with torch.no_grad():
-        pi_s2 = net.actor.dist(batch[3])
+        pi_s, pi_s2 = net.actor.dist(s), net.actor.dist(batch[3])
     if args.update_order == "joint":
         alpha = net.log_alpha.detach().exp()
-        a_loss = alpha_loss_fn(net, pi_s, target_entropy)
-        q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
-        z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
-        pi_loss, ml, lam = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)
-        step(opts, a_loss + q_loss + z_loss + pi_loss, *opts)
+
+        def all_losses():
+            a_loss = alpha_loss_fn(net, pi_s, target_entropy)
+            q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
+            z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
+            pi_loss, ml, lam = actor_loss_fn(net, net.actor.dist(s), s, a, alpha, args.omega, args.lambda_form)
+            return a_loss + q_loss + z_loss + pi_loss, a_loss, q_loss, q, z_loss, z_res, pi_loss, ml, lam
+        _, a_loss, q_loss, q, z_loss, z_res, pi_loss, ml, lam = opts.step(all_losses, *opts)
     else:  # paper
-        a_loss = alpha_loss_fn(net, pi_s, target_entropy)
-        step(opts, a_loss, "temperature")
+        a_loss = opts.step(lambda: alpha_loss_fn(net, pi_s, target_entropy), "temperature")
         alpha = net.log_alpha.detach().exp()
-        q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
-        step(opts, q_loss, "critic")
-        pi_loss, ml, lam = actor_loss_fn(net, pi_s, s, a, alpha, args.omega, args.lambda_form)
-        step(opts, pi_loss, "actor")
+        q_loss, q = opts.step(lambda: critic_loss_fn(net, batch, pi_s2, alpha, args.gamma), "critic")
+        pi_loss, ml, lam = opts.step(lambda: actor_loss_fn(net, net.actor.dist(s), s, a, alpha, args.omega,
+                                                           args.lambda_form), "actor")
         with torch.no_grad():  # Z sees the stepped actor
             pi_s, pi_s2 = net.actor.dist(s), net.actor.dist(batch[3])
-        z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
-        step(opts, z_loss, "z")
+        z_loss, z_res = opts.step(lambda: z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target), "z")
     with torch.no_grad():
         for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
             t.lerp_(p, args.tau)
@@ -330,12 +318,12 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     zf = Twin(obs_dim, bf16=args.bf16).to(device)  # Z_1, Z_2 (no target network: semi-gradient, Eq. 14)
     log_alpha = torch.tensor([float(np.log(args.init_alpha))], device=device, requires_grad=True)
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
-                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
-                z=torch.optim.Adam(zf.parameters(), lr=args.z_lr, fused=True),
-                temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
+    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
+                        critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
+                        z=torch.optim.Adam(zf.parameters(), lr=args.z_lr, fused=True),
+                        temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
     target_entropy = -float(act_dim)  # H_bar = |A| (Table 9), standard SAC target entropy -|A|
-    net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, zf=zf, log_alpha=log_alpha)
+    net = C.Nets(actor=actor, qf=qf, qf_target=qf_target, zf=zf, log_alpha=log_alpha)
 
     rb = C.ReplayBuffer(obs_dim, act_dim, len(ds), device)
     rb.add_dataset(ds)
@@ -357,11 +345,12 @@ def main():
 
     if start == 0 and args.eval_every:
         do_eval(0)
+    step_fn = C.compiled(update, net, opts, device) if args.compile else update
     timer = C.Timer(device)
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf, zf))
     for it in run.steps(start, args.total_steps, save):
         with timer:
-            out = update(net, opts, rb.sample(args.batch_size), args, target_entropy)
+            out = step_fn(net, opts, rb.sample(args.batch_size), args, target_entropy)
         done = it + 1
         guard.update(done, out)
         if done % 1000 == 0 or done == args.total_steps:

@@ -100,6 +100,8 @@ class Args:
     """pass --bf16 to every phase that has it: sac_ml.py, baselines/cql.py, aca_online.py"""
     force_bf16: bool = False
     """pass --bf16 even where bf16 is not native (an AVX2-only CPU: about 12x slower than fp32)"""
+    compile: bool = False
+    """pass --compile to every phase that has it: sac_ml.py, aca_online.py, baselines/sac.py"""
     resume_changed: bool = False
     """continue finished steps that were made with other flags (a longer --online-steps, ...) with this sweep's flags"""
     dry_run: bool = False
@@ -118,6 +120,7 @@ def build_jobs(args: Args) -> list:
             C.check_env_level(env, level)
     py = [sys.executable]
     force = ["--force-bf16"] if args.force_bf16 else []
+    comp = ["--compile"] if args.compile else []
     common = ["--eval-every", str(args.eval_every), "--eval-episodes", str(args.eval_episodes),
               "--device", args.device, "--threads", str(args.threads), *args.extra]
     if args.track:
@@ -129,7 +132,7 @@ def build_jobs(args: Args) -> list:
             if "SAC" in args.methods:  # from scratch: one run per env and seed, whatever the level
                 d = root / env / f"sac_scratch__{seed}"
                 cmd = py + ["baselines/sac.py", "--env", env, "--seed", str(seed), "--total-steps",
-                            str(args.online_steps), "--run-dir", str(d), *common]
+                            str(args.online_steps), "--run-dir", str(d), *common, *comp]
                 jobs.append((f"{env}-sac-scratch-{seed}", [(cmd, d / "summary.json", d, "online.pt")]))
             for level in args.levels:
                 data = ["--env", env, "--level", level]
@@ -157,6 +160,7 @@ def build_jobs(args: Args) -> list:
                         continue
                     script = "sac_ml.py" if off == "sac_ml" else "baselines/cql.py"
                     fast = ["--bf16"] + force if args.bf16 or (off == "cql" and args.cql_bf16) else []
+                    fast += comp if off == "sac_ml" else []
                     steps.append((py + [script, *data, *s, "--total-steps", str(args.offline_steps),
                                         "--run-dir", str(od), *common, *fast], od / "summary.json", od, "offline.pt"))
                     ckpt = od / "offline.pt"
@@ -173,9 +177,9 @@ def build_jobs(args: Args) -> list:
                         if tag.startswith("aca"):
                             abl = {"aca": "none", "aca_bc_only": "bc-only", "aca_r_init_by_q": "r-init-by-q"}[tag]
                             cmd = py + ["aca_online.py", "--ckpt", str(od / "aligned.pt"), "--ablation", abl,
-                                        *(["--bf16"] + force if args.bf16 else [])]
+                                        *(["--bf16"] + force if args.bf16 else []), *comp]
                         elif tag == "sac":
-                            cmd = py + ["baselines/sac.py", "--ckpt", str(ckpt)]
+                            cmd = py + ["baselines/sac.py", "--ckpt", str(ckpt), *comp]
                         else:
                             cmd = py + ["baselines/balanced_replay.py", "--ckpt", str(ckpt)]
                         steps.append((cmd + online + ["--run-dir", str(rd)], rd / "summary.json", rd, "online.pt"))

@@ -9,6 +9,7 @@ checkpoint format.
   agents       behaviour agents' snapshot dirs, manifests and the level-selection rule
   replay       the replay buffer
   runs         run directories, the training loop's steps, the non-finite guard, progress, the timer
+  optim        the update's networks as one module, optimisers by role with one `step`, `--compile`
   plots        align.py's Q-vs-action figure
 
 Scripts use it as `import aca_common as C` and call `C.<name>`.
@@ -27,4 +28,5 @@ from .agents import *  # noqa: E402,F401,F403
 from .datasets import *  # noqa: E402,F401,F403
 from .replay import *  # noqa: E402,F401,F403
 from .runs import *  # noqa: E402,F401,F403
+from .optim import *  # noqa: E402,F401,F403
 from .plots import *  # noqa: E402,F401,F403

@@ -20,7 +20,6 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Optional
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -141,22 +140,19 @@ def awac_weights(q_data: torch.Tensor, v: torch.Tensor, lam: float) -> torch.Ten
 
 def update(net, opts, batch, args) -> dict:
     """One AWAC update (d3rlpy 1.1's order): critic, then the actor on weights from the updated
-    critic, then Polyak; returns the losses."""
+    critic, then Polyak; returns the losses. Each `opts.step(loss, role)` is one optimiser step."""
     s, a, r, s2, d = batch
     with torch.no_grad():  # critic target: no entropy term (temperature ~0)
         y = r + args.gamma * (1 - d) * net.qf_target(torch.cat([s2, net.actor.sample(s2)], -1)).min(0).values
-    q = net.qf(torch.cat([s, a], -1))
-    q_loss = (q - y).pow(2).mean(1).sum()
-    opts["critic"].zero_grad(set_to_none=True)
-    q_loss.backward()
-    opts["critic"].step()
+
+    def critic_loss_fn():
+        q = net.qf(torch.cat([s, a], -1))
+        return (q - y).pow(2).mean(1).sum(), q
+    q_loss, q = opts.step(critic_loss_fn, "critic")
     with torch.no_grad():  # advantage weights at the updated critic
         w = awac_weights(net.qf(torch.cat([s, a], -1)).min(0).values,
                          net.qf(torch.cat([s, net.actor.sample(s)], -1)).min(0).values, args.lam)
-    actor_loss = -(w * net.actor.log_prob(s, a)).sum()
-    opts["actor"].zero_grad(set_to_none=True)
-    actor_loss.backward()
-    opts["actor"].step()
+    actor_loss = opts.step(lambda: -(w * net.actor.log_prob(s, a)).sum(), "actor")
     with torch.no_grad():
         for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
             t.lerp_(p, args.tau)
@@ -175,9 +171,9 @@ def main():
     actor = AWACPolicy(obs_dim, act_dim).to(device)
     qf = Twin(obs_dim + act_dim).to(device)
     qf_target = copy.deepcopy(qf).requires_grad_(False)
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),
-                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True))  # keyed by role, as checkpoints store them
-    net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target)
+    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),
+                        critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True))  # keyed by role, as checkpoints store them
+    net = C.Nets(actor=actor, qf=qf, qf_target=qf_target)
     rb = C.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) + args.total_steps), device)
     rb.add_dataset(ds)  # offline: the dataset; online: prefilled with ALL of it
     off_path, on_path = run.dir / "offline.pt", run.dir / "online.pt"

@@ -28,7 +28,6 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Optional
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -270,37 +269,36 @@ class Prioritised:
 def update(net, opts, batch, off_fifo, on_fifo, args, target_entropy: float) -> dict:
     """One CQL->BR update: SAC on the prioritised minibatch (temperature (11), critic, actor,
     Polyak), then the density-ratio net on `batch_size` offline + `batch_size` online samples,
-    then the new priorities of the minibatch's rows (returned as `priorities`)."""
+    then the new priorities of the minibatch's rows (returned as `priorities`). Each
+    `opts.step(loss, role)` is one optimiser step of that loss."""
     s, a, r, s2, d = batch
 
-    def step_(loss, key):
-        opts[key].zero_grad(set_to_none=True)
-        loss.backward()
-        opts[key].step()
-
-    with torch.no_grad():
-        _, logp_t = net.actor.dist(s).sample()
-    alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()
-    step_(alpha_loss, "temperature")
+    def alpha_loss_fn():
+        with torch.no_grad():
+            _, logp_t = net.actor.dist(s).sample()
+        return -(net.log_alpha * (logp_t + target_entropy)).mean()
+    alpha_loss = opts.step(alpha_loss_fn, "temperature")
     alpha = net.log_alpha.detach().exp()
     with torch.no_grad():
         a2, logp2 = net.actor.dist(s2).sample()
         y = r + args.gamma * (1 - d) * (net.qf_target(torch.cat([s2, a2], -1)).min(0).values - alpha * logp2)
-    q = net.qf(torch.cat([s, a], -1))
-    q_loss = (q - y).pow(2).mean(1).sum()
-    step_(q_loss, "critic")
-    pa, logp = net.actor.dist(s).sample()
-    actor_loss = (alpha * logp - net.qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
-    step_(actor_loss, "actor")
+
+    def critic_loss_fn():
+        q = net.qf(torch.cat([s, a], -1))
+        return (q - y).pow(2).mean(1).sum(), q
+    q_loss, q = opts.step(critic_loss_fn, "critic")
+
+    def actor_loss_fn():
+        pa, logp = net.actor.dist(s).sample()
+        return (alpha * logp - net.qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
+    actor_loss = opts.step(actor_loss_fn, "actor")
     with torch.no_grad():
         for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
             t.lerp_(p, args.tau)
     # density-ratio net on offline + online samples, then the new priorities
     s_off, a_off = off_fifo.sample(args.batch_size)
     s_on, a_on = on_fifo.sample(args.batch_size)
-    w_off, w_on = net.wnet(s_off, a_off), net.wnet(s_on, a_on)
-    w_loss = density_loss(w_off, w_on)
-    step_(w_loss, "density")
+    w_loss = opts.step(lambda: density_loss(net.wnet(s_off, a_off), net.wnet(s_on, a_on)), "density")
     with torch.no_grad():
         new_p = priorities(net.wnet(s, a), net.wnet(s_off, a_off), args.temperature)
     return dict(alpha_loss=alpha_loss, qf_loss=q_loss, q=q, actor_loss=actor_loss, alpha=alpha,
@@ -332,15 +330,15 @@ def main():
     qf_target.load_state_dict(blob.get("qf_target", blob["qf"]))
     log_alpha = blob["log_temperature"].clone().to(device).requires_grad_(True)
     wnet = DensityRatio(obs_dim + act_dim).to(device)
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
-                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
-                temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True),
-                density=torch.optim.Adam(wnet.parameters(), lr=args.density_lr, fused=True))
+    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
+                        critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
+                        temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True),
+                        density=torch.optim.Adam(wnet.parameters(), lr=args.density_lr, fused=True))
     if not run.resuming:
         carried = C.carry_optimizers(opts, blob.get("optimizers", {})) if args.carry_optimizers else []
         C.say_carried(carried)
     target_entropy = -float(act_dim)
-    net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, log_alpha=log_alpha, wnet=wnet)
+    net = C.Nets(actor=actor, qf=qf, qf_target=qf_target, log_alpha=log_alpha, wnet=wnet)
 
     # the prioritised RL buffer: dataset (priority 1) followed by every online sample
     cap = len(ds) + args.total_steps

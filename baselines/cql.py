@@ -26,7 +26,6 @@ import math
 import shlex
 import sys
 from dataclasses import dataclass
-from types import SimpleNamespace
 from pathlib import Path
 from typing import Optional
 
@@ -225,43 +224,43 @@ def cql_penalty(qf, pi_s, pi_s2, s, a, n_samples: int, act_dim: int, bf16: bool 
 
 
 def update(net, opts, batch, args) -> dict:
-    """One CQL iteration in d3rlpy 1.1's order: temperature, Lagrange multiplier, critic, actor, Polyak."""
-    def step_(loss, key):
-        opts[key].zero_grad(set_to_none=True)
-        loss.backward()
-        opts[key].step()
-
+    """One CQL iteration in d3rlpy 1.1's order: temperature, Lagrange multiplier, critic, actor, Polyak.
+    Each `opts.step(loss, role)` is one optimiser step of that loss. pi(.|s) and pi(.|s') are
+    computed once for the samples; the actor's loss makes its own forward."""
     s, a, r, s2, d = batch
     qf = net.qf
     target_entropy = -float(a.shape[-1])  # -|A|, as every SAC temperature here
-    pi_s = net.actor.dist(s)  # one forward per state batch, shared by every loss (the actor steps last)
     with torch.no_grad():
-        pi_s2 = net.actor.dist(s2)
-    # SAC temperature (11): -log_temp * (log pi(a~|s) + target_entropy)
-    with torch.no_grad():
-        _, logp_t = pi_s.sample()
-    temp_loss = -(net.log_temp * (logp_t + target_entropy)).mean()
-    step_(temp_loss, "temperature")
+        pi_s, pi_s2 = net.actor.dist(s), net.actor.dist(s2)
+
+    def temp_loss_fn():  # SAC temperature (11): -log_temp * (log pi(a~|s) + target_entropy)
+        with torch.no_grad():
+            _, logp_t = pi_s.sample()
+        return -(net.log_temp * (logp_t + target_entropy)).mean()
+    temp_loss = opts.step(temp_loss_fn, "temperature")
     temp = net.log_temp.detach().exp()
     # critic: TD to the deterministic next action, no entropy term, plus the CQL penalty
     with torch.no_grad():
         a2 = torch.tanh(pi_s2.mu)
         y = r + args.gamma * (1.0 - d) * net.qf_target(torch.cat([s2, a2], -1)).min(0).values
-    penalty, q_data = cql_penalty(qf, pi_s, pi_s2, s, a, args.n_action_samples, a.shape[-1], args.bf16)
-    td = (q_data - y).pow(2).mean(1).sum()
-    # Lagrange multiplier, before the critic step as in d3rlpy: maximise lagrange (w penalty - threshold).
-    # d3rlpy recomputes the penalty with fresh samples at the same Q; we reuse this one (detached).
-    if args.lagrange_lr > 0:
-        lagrange_loss = -(net.log_lagrange.exp().clamp(0.0, 1e6) *
-                          (args.conservative_weight * penalty.detach() - args.lagrange_threshold))
-        step_(lagrange_loss, "lagrange")
-    lagrange = net.log_lagrange.detach().exp().clamp(0.0, 1e6)
-    q_loss = td + lagrange * (args.conservative_weight * penalty - args.lagrange_threshold)
-    step_(q_loss, "critic")
-    # actor: SAC's, Q weights detached
-    pa, logp = pi_s.sample()
-    actor_loss = (temp * logp - qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
-    step_(actor_loss, "actor")
+
+    def critic_loss_fn():
+        penalty, q_data = cql_penalty(qf, pi_s, pi_s2, s, a, args.n_action_samples, a.shape[-1], args.bf16)
+        td = (q_data - y).pow(2).mean(1).sum()
+        # Lagrange multiplier, between the critic's forward and its step as in d3rlpy: maximise
+        # lagrange (w penalty - threshold). d3rlpy recomputes the penalty with fresh samples at the
+        # same Q; we reuse this one (detached).
+        if args.lagrange_lr > 0:
+            opts.step(lambda: -(net.log_lagrange.exp().clamp(0.0, 1e6) *
+                                (args.conservative_weight * penalty.detach() - args.lagrange_threshold)), "lagrange")
+        lagrange = net.log_lagrange.detach().exp().clamp(0.0, 1e6)
+        return td + lagrange * (args.conservative_weight * penalty - args.lagrange_threshold), td, penalty, q_data, lagrange
+    q_loss, td, penalty, q_data, lagrange = opts.step(critic_loss_fn, "critic")
+
+    def actor_loss_fn():  # actor: SAC's, Q weights detached
+        pa, logp = net.actor.dist(s).sample()
+        return (temp * logp - qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
+    actor_loss = opts.step(actor_loss_fn, "actor")
     with torch.no_grad():
         for t, p in zip(net.qf_target.parameters(), qf.parameters()):
             t.lerp_(p, args.tau)
@@ -282,11 +281,11 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     log_temp = torch.tensor([math.log(args.init_temperature)], device=device, requires_grad=True)
     log_lagrange = torch.tensor([math.log(args.init_lagrange)], device=device, requires_grad=True)  # multiplier
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
-                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
-                temperature=torch.optim.Adam([log_temp], lr=args.temp_lr, fused=True),
-                lagrange=torch.optim.Adam([log_lagrange], lr=max(args.lagrange_lr, 1e-12), fused=True))
-    net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, log_temp=log_temp, log_lagrange=log_lagrange)
+    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
+                        critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
+                        temperature=torch.optim.Adam([log_temp], lr=args.temp_lr, fused=True),
+                        lagrange=torch.optim.Adam([log_lagrange], lr=max(args.lagrange_lr, 1e-12), fused=True))
+    net = C.Nets(actor=actor, qf=qf, qf_target=qf_target, log_temp=log_temp, log_lagrange=log_lagrange)
     rb = C.ReplayBuffer(obs_dim, act_dim, len(ds), device)
     rb.add_dataset(ds)
     ckpt_path = run.dir / "offline.pt"

@@ -22,7 +22,6 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Optional
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -86,6 +85,8 @@ class Args(C.RunFlags):
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__sac__<seed>, or __sac_scratch__ without --ckpt)"""
+    compile: bool = False
+    """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -184,33 +185,31 @@ class Twin(nn.Module):
 
 
 def update(net, opts, batch, args, target_entropy: float) -> dict:
-    """One SAC update: temperature (11), critic (9)-(10), actor, Polyak; returns the losses."""
+    """One SAC update: temperature (11), critic (9)-(10), actor, Polyak; returns the losses. Each
+    `opts.step(loss, role)` is one optimiser step of that loss."""
     s, a, r, s2, d = batch
-    # temperature (11): minimise -log_alpha * (log pi(a~|s) - H_bar), H_bar = |A| (target_entropy = -H_bar)
-    with torch.no_grad():
-        _, logp_t = net.actor.dist(s).sample()
-    alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()
-    opts["temperature"].zero_grad(set_to_none=True)
-    alpha_loss.backward()
-    opts["temperature"].step()
+
+    def alpha_loss_fn():  # temperature (11): -log_alpha * (log pi(a~|s) - H_bar), H_bar = |A| (target_entropy = -H_bar)
+        with torch.no_grad():
+            _, logp_t = net.actor.dist(s).sample()
+        return -(net.log_alpha * (logp_t + target_entropy)).mean()
+    alpha_loss = opts.step(alpha_loss_fn, "temperature")
     alpha = net.log_alpha.detach().exp()
     # critic: y = r + gamma (1-d) (min_i Qbar_i(s',a') - alpha log pi(a'|s')), a' ~ pi(s')
     with torch.no_grad():
         next_a, next_logp = net.actor.dist(s2).sample()
         q_next = net.qf_target(torch.cat([s2, next_a], -1)).min(0).values - alpha * next_logp
         y = r + args.gamma * (1.0 - d) * q_next
-    q = net.qf(torch.cat([s, a], -1))
-    q_loss = (q - y).pow(2).mean(1).sum()
-    opts["critic"].zero_grad(set_to_none=True)
-    q_loss.backward()
-    opts["critic"].step()
-    # actor: mean(alpha log pi(a|s) - min_i Q_i(s,a)), a ~ pi(s) reparameterised
-    pi_a, logp = net.actor.dist(s).sample()
-    q_pi = net.qf(torch.cat([s, pi_a], -1), detach=True).min(0).values
-    actor_loss = (alpha * logp - q_pi).mean()
-    opts["actor"].zero_grad(set_to_none=True)
-    actor_loss.backward()
-    opts["actor"].step()
+
+    def critic_loss_fn():
+        q = net.qf(torch.cat([s, a], -1))
+        return (q - y).pow(2).mean(1).sum(), q
+    q_loss, q = opts.step(critic_loss_fn, "critic")
+
+    def actor_loss_fn():  # actor: mean(alpha log pi(a|s) - min_i Q_i(s,a)), a ~ pi(s) reparameterised
+        pi_a, logp = net.actor.dist(s).sample()
+        return (alpha * logp - net.qf(torch.cat([s, pi_a], -1), detach=True).min(0).values).mean()
+    actor_loss = opts.step(actor_loss_fn, "actor")
     with torch.no_grad():
         for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
             t.lerp_(p, args.tau)
@@ -275,14 +274,14 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     if blob is not None and "qf_target" in blob:
         qf_target.load_state_dict(blob["qf_target"])
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
-                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
-                temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
+    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
+                        critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
+                        temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
     if blob is not None and not run.resuming:
         carried = C.carry_optimizers(opts, blob.get("optimizers", {})) if args.carry_optimizers else []
         C.say_carried(carried)
     target_entropy = -float(act_dim)
-    net = SimpleNamespace(actor=actor, actor0=actor0, qf=qf, qf_target=qf_target, log_alpha=log_alpha)
+    net = C.Nets(actor=actor, actor0=actor0, qf=qf, qf_target=qf_target, log_alpha=log_alpha)
 
     rb = C.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) if ds is not None else 0), device)
     if ds is not None:
@@ -325,6 +324,7 @@ def main():
             snaps.add(0, actor, row)
 
     episodes = C.Episodes(env, run, seed=args.seed + start_step)
+    step_fn = C.compiled(update, net, opts, device) if args.compile else update
     timer = C.Timer(device)
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf))
     for step in run.steps(start_step, args.total_steps, save):
@@ -339,7 +339,7 @@ def main():
         if rb.size > args.batch_size:
             with timer:
                 batch = rb.sample(args.batch_size)
-                out = update(net, opts, batch, args, target_entropy)
+                out = step_fn(net, opts, batch, args, target_entropy)
                 global_update += 1
             guard.update(global_update, out)
             if global_update % 1000 == 0 or global_update <= 10:

@@ -2,7 +2,7 @@
 # The GPU check, one script (a few minutes on one GPU): every training script a few hundred steps
 # on CUDA (each must finish with its result line), then the update throughput of SAC+ML, online
 # ACA and CQL on that card, ours against the plain CleanRL / CORL-style reference in the same run,
-# fp32 and --bf16, the whole online loop, one evaluation, and from them the paper's protocol per
+# fp32, --bf16 and --compile (SAC+ML, ACA), the whole online loop, one evaluation, and from them the paper's protocol per
 # dataset and seed. Writes everything under $OUT (default benchmarks/gpu_check_out/):
 #   OUT=/tmp/gpu bash benchmarks/gpu_check.sh
 # Commit $OUT/summary.txt and $OUT/throughput.json beside benchmarks/RESULTS.md.
@@ -38,8 +38,12 @@ step data python make_dataset.py --env hopper --levels medium --steps-per-level 
 step sac_ml python sac_ml.py --dataset "$D/hopper-medium.hdf5" --total-steps $N "${E[@]}" --run-dir "$R/sac_ml"
 step sac_ml_bf16 python sac_ml.py --dataset "$D/hopper-medium.hdf5" --total-steps $N "${E[@]}" --bf16 --force-bf16 \
     --run-dir "$R/sac_ml_bf16"
+step sac_ml_compile python sac_ml.py --dataset "$D/hopper-medium.hdf5" --total-steps $N "${E[@]}" --compile \
+    --run-dir "$R/sac_ml_compile"
 step align python align.py --ckpt "$R/sac_ml/offline.pt" --device "$DEV" --diag-samples 2000
 step aca_online python aca_online.py --ckpt "$R/sac_ml/aligned.pt" --total-steps $N "${E[@]}" --run-dir "$R/aca"
+step aca_online_compile python aca_online.py --ckpt "$R/sac_ml/aligned.pt" --total-steps $N "${E[@]}" --compile \
+    --run-dir "$R/aca_compile"
 step sac_from_sac_ml python baselines/sac.py --ckpt "$R/sac_ml/offline.pt" --total-steps $N "${E[@]}" --run-dir "$R/sac"
 step cql python baselines/cql.py --dataset "$D/hopper-medium.hdf5" --total-steps $N "${E[@]}" --run-dir "$R/cql"
 step cql_br python baselines/balanced_replay.py --ckpt "$R/cql/offline.pt" --total-steps $N "${E[@]}" --run-dir "$R/br"
@@ -56,18 +60,19 @@ elif python benchmarks/throughput.py --device "$DEV" --which all --updates 300 -
 import json, sys
 r = json.loads(open(sys.argv[1]).read().strip().splitlines()[-1])
 print(f"throughput ({r['machine']}):")
-for k in ("sac_ml", "sac_ml_joint", "sac_ml_bf16", "aca_online", "aca_online_bf16", "cql", "cql_bf16"):
+for k in ("sac_ml", "sac_ml_joint", "sac_ml_bf16", "sac_ml_compile", "aca_online", "aca_online_bf16",
+          "aca_online_compile", "cql", "cql_bf16"):
     if k in r:
         v = r[k]
         print(f"  {k:<16} ours {v['updates_per_s']:8.1f} upd/s   plain {v['plain_updates_per_s']:8.1f} upd/s   "
               f"ratio {v['speedup']:.2f}x")
-for k in ("online_loop_env_steps_per_s", "online_loop_bf16_env_steps_per_s", "evaluation_10_episodes_s", "sample_ms"):
+for k in ("online_loop_env_steps_per_s", "online_loop_bf16_env_steps_per_s", "online_loop_compile_env_steps_per_s",
+          "evaluation_10_episodes_s", "sample_ms"):
     if k in r:
         print(f"  {k}: {r[k]:.2f}")
-for k in ("fp32", "bf16"):
+for k in ("fp32", "bf16", "compile"):
     if f"protocol_estimate_{k}_s" in r:
         print(f"  paper protocol per dataset and seed ({k}): {r[f'protocol_estimate_{k}_s'] / 60:.1f} min")
-print("  --compile: not implemented yet (eager only)")
 EOF
   say "throughput: $((SECONDS - t0)) s"
 else

@@ -15,7 +15,8 @@ matmul peak measured in the same run, the time our update spends inside matmul k
 and the speedup ceiling it sets (plain ms / that: the ratio if all else took no time). Also:
 environment steps/s of a whole online ACA loop (env step, action, buffer, update), the cost of one
 evaluation (10 episodes, batched), of one minibatch draw, and from these the paper's protocol for
-one dataset and seed (fp32 and --bf16).
+one dataset and seed (fp32, --bf16 and --compile). The `_compile` cases capture the whole update
+in one graph (aca_common.compiled); their first updates, the compilation, fall in the warm-up.
 """
 
 from __future__ import annotations
@@ -43,7 +44,8 @@ import torch.nn.functional as F  # noqa: E402
 
 @dataclass
 class Args:
-    which: Literal["all", "sac_ml", "sac_ml_joint", "sac_ml_bf16", "aca_online", "aca_online_bf16", "cql", "cql_bf16"] = "all"
+    which: Literal["all", "sac_ml", "sac_ml_joint", "sac_ml_bf16", "sac_ml_compile", "aca_online", "aca_online_bf16",
+                   "aca_online_compile", "cql", "cql_bf16"] = "all"
     """which update to time"""
     updates: int = 200
     """timed updates per implementation"""
@@ -251,33 +253,36 @@ def plain_cql_update(ref, batch, n=10, gamma=0.99, tau=0.005, w=10.0, thr=10.0, 
 
 
 # ---- the real updates, built as the scripts build them ----------------------------------------
-def fast_sac_ml(seed=0, order="authors", bf16=False):
+def fast_sac_ml(seed=0, order="authors", bf16=False, compile=False):
     torch.manual_seed(seed)
     actor = sac_ml.Actor(OBS, ACT)
     qf = sac_ml.Twin(OBS + ACT, bf16=bf16)
-    net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=sac_ml.Twin(OBS, bf16=bf16),
-                          log_alpha=torch.zeros(1, requires_grad=True))
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
-                critic=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
-                z=torch.optim.Adam(net.zf.parameters(), lr=3e-4, fused=True),
-                temperature=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
+    net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=sac_ml.Twin(OBS, bf16=bf16),
+                 log_alpha=torch.zeros(1, requires_grad=True))
+    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
+                        critic=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
+                        z=torch.optim.Adam(net.zf.parameters(), lr=3e-4, fused=True),
+                        temperature=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
     args = sac_ml.Args(update_order=order)
-    return net, (lambda batch: sac_ml.update(net, opts, batch, args, -float(ACT)))
+    update = C.compiled(sac_ml.update, net, opts, torch.get_default_device()) if compile else sac_ml.update
+    return net, (lambda batch: update(net, opts, batch, args, -float(ACT)))
 
 
-def fast_aca(seed=0, bf16=False):
+def fast_aca(seed=0, bf16=False, compile=False):
     import aca_online
 
     torch.manual_seed(seed)
     actor = sac_ml.Actor(OBS, ACT)
     rf = aca_online.Twin(OBS + ACT, bf16=bf16)
-    net = SimpleNamespace(actor=actor, actor0=copy.deepcopy(actor).requires_grad_(False), rf=rf,
-                          rf_target=copy.deepcopy(rf).requires_grad_(False), log_alpha=torch.zeros(1, requires_grad=True))
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
-                critic=torch.optim.Adam(rf.parameters(), lr=3e-4, fused=True),
-                temperature=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
+    net = C.Nets(actor=actor, actor0=copy.deepcopy(actor).requires_grad_(False), rf=rf,
+                 rf_target=copy.deepcopy(rf).requires_grad_(False), log_alpha=torch.zeros(1, requires_grad=True))
+    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
+                        critic=torch.optim.Adam(rf.parameters(), lr=3e-4, fused=True),
+                        temperature=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
     args = aca_online.Args(ckpt="")
-    return net, (lambda batch: aca_online.update(net, opts, batch, 1.0, 7.0, args, -float(ACT)))
+    update = C.compiled(aca_online.update, net, opts, torch.get_default_device()) if compile else aca_online.update
+    k = torch.ones(())  # as the script passes it: a device tensor
+    return net, (lambda batch: update(net, opts, batch, k, 7.0, args, -float(ACT)))
 
 
 def fast_cql(seed=0, bf16=False):
@@ -287,12 +292,12 @@ def fast_cql(seed=0, bf16=False):
     torch.manual_seed(seed)
     actor = sac_ml.Actor(OBS, ACT)
     qf = cql.Twin(OBS + ACT)
-    net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False),
-                          log_temp=torch.zeros(1, requires_grad=True), log_lagrange=torch.zeros(1, requires_grad=True))
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=1e-4, fused=True),
-                critic=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
-                temperature=torch.optim.Adam([net.log_temp], lr=1e-4, fused=True),
-                lagrange=torch.optim.Adam([net.log_lagrange], lr=1e-4, fused=True))
+    net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False),
+                 log_temp=torch.zeros(1, requires_grad=True), log_lagrange=torch.zeros(1, requires_grad=True))
+    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=1e-4, fused=True),
+                        critic=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
+                        temperature=torch.optim.Adam([net.log_temp], lr=1e-4, fused=True),
+                        lagrange=torch.optim.Adam([net.log_lagrange], lr=1e-4, fused=True))
     args = cql.Args(bf16=bf16)
     return net, (lambda batch: cql.update(net, opts, batch, args))
 
@@ -315,7 +320,10 @@ CASES = {
     "sac_ml_joint": (lambda seed=0: fast_sac_ml(seed, "joint"), make_plain_sac_ml, plain_sac_ml_update),
     # --bf16: the twins' hidden layers in bf16 (output layers, losses and log-probs fp32)
     "sac_ml_bf16": (lambda seed=0: fast_sac_ml(seed, bf16=True), make_plain_sac_ml, plain_sac_ml_update),
+    # --compile: the whole update as one graph (torch.compile fullgraph; CUDA graphs on CUDA)
+    "sac_ml_compile": (lambda seed=0: fast_sac_ml(seed, compile=True), make_plain_sac_ml, plain_sac_ml_update),
     "aca_online": (fast_aca, make_plain_aca, plain_aca_update),
+    "aca_online_compile": (lambda seed=0: fast_aca(seed, compile=True), make_plain_aca, plain_aca_update),
     "aca_online_bf16": (lambda seed=0: fast_aca(seed, bf16=True), make_plain_aca, plain_aca_update),
     "cql": (fast_cql, make_plain_cql, plain_cql_update),
     # --bf16: the penalty's sampled actions through bf16 hidden layers (the fastest CQL option)
@@ -401,13 +409,16 @@ def matmul_share(fn, bs) -> float:
     return sum(e.self_cpu_time_total for e in prof.key_averages() if e.key in MATMUL_OPS) / 1e6 / wall
 
 
-def online_loop_rate(steps: int, bf16: bool = False) -> float:
-    """Environment steps/s of a whole online ACA loop: act, env step, buffer add, one update."""
-    net, fast = fast_aca(0, bf16)
+def online_loop_rate(steps: int, bf16: bool = False, compile: bool = False) -> float:
+    """Environment steps/s of a whole online ACA loop: act, env step, buffer add, one update
+    (`compile`: the compiled update, compiled before the timing starts)."""
+    net, fast = fast_aca(0, bf16, compile)
     env = C.make_env("Hopper-v4")
     rb = C.ReplayBuffer(OBS, ACT, 100_000, torch.get_default_device())
     for b in batches(2):
         rb.add_batch(*(x.cpu().numpy() for x in b))
+    for _ in range(3 if compile else 0):
+        fast(rb.sample(B))
     obs, _ = env.reset(seed=0)
     sync()
     t = time.perf_counter()
@@ -436,7 +447,8 @@ def main():
         ref = make_plain(net)
         bs = batches(args.warmup + args.updates, seed=1)
         plain = (lambda b, ref=ref, pu=plain_update: pu(ref, b))
-        flops = flops_per_update(fast, bs[0])
+        # a compiled update's FLOPs are its eager twin's (the counter sees only what the dispatcher runs)
+        flops = flops_per_update(CASES[name.removesuffix("_compile")][0](0)[1] if name.endswith("_compile") else fast, bs[0])
         for b in bs[:args.warmup]:
             fast(b)
             plain(b)
@@ -453,13 +465,17 @@ def main():
     if args.loop_steps:
         res["online_loop_env_steps_per_s"] = online_loop_rate(args.loop_steps)
         res["online_loop_bf16_env_steps_per_s"] = online_loop_rate(args.loop_steps, bf16=True)
+        if args.which in ("all", "aca_online_compile"):
+            res["online_loop_compile_env_steps_per_s"] = online_loop_rate(args.loop_steps, compile=True)
     if args.eval_cost:
         res["evaluation_10_episodes_s"], res["evaluation_env_steps"] = eval_cost()
     res["sample_ms"] = sample_cost()
-    if args.loop_steps and args.eval_cost and "sac_ml" in res and "sac_ml_bf16" in res:
+    if args.loop_steps and args.eval_cost:
         for key, off, on in (("fp32", "sac_ml", "online_loop_env_steps_per_s"),
-                             ("bf16", "sac_ml_bf16", "online_loop_bf16_env_steps_per_s")):
-            res[f"protocol_estimate_{key}_s"] = protocol_estimate(res, off, on)
+                             ("bf16", "sac_ml_bf16", "online_loop_bf16_env_steps_per_s"),
+                             ("compile", "sac_ml_compile", "online_loop_compile_env_steps_per_s")):
+            if off in res and on in res:
+                res[f"protocol_estimate_{key}_s"] = protocol_estimate(res, off, on)
     if args.json:
         print(json.dumps(res))
         return
@@ -478,11 +494,13 @@ def main():
         print(f"online ACA loop: {res['online_loop_env_steps_per_s']:.1f} env steps/s (one update each)")
     if "online_loop_bf16_env_steps_per_s" in res:
         print(f"online ACA loop --bf16: {res['online_loop_bf16_env_steps_per_s']:.1f} env steps/s")
+    if "online_loop_compile_env_steps_per_s" in res:
+        print(f"online ACA loop --compile: {res['online_loop_compile_env_steps_per_s']:.1f} env steps/s")
     if "evaluation_10_episodes_s" in res:
         print(f"one evaluation (10 episodes, batched): {res['evaluation_10_episodes_s']:.2f} s "
               f"for {res['evaluation_env_steps']} env steps")
     print(f"one offline minibatch of {B} from 1M transitions: {res['sample_ms']:.2f} ms")
-    for key in ("fp32", "bf16"):
+    for key in ("fp32", "bf16", "compile"):
         if f"protocol_estimate_{key}_s" in res:
             print(f"paper protocol estimate ({key}): {res[f'protocol_estimate_{key}_s'] / 3600:.2f} h "
                   f"(500k SAC+ML updates + sampling, 600 evaluations, 100k online steps; alignment not included)")

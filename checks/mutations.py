@@ -54,7 +54,7 @@ MUTATIONS = [
      "dropped term: (1 - d) in the critic target"),
     ("cql_sum", "baselines/cql.py", "penalty = (torch.logsumexp(scored, -1) - q_data).mean()",
      "penalty = (torch.logsumexp(scored, -1) - q_data).mean(1).sum()", "CQL penalty summed over the critics"),
-    ("lagrange_sign", "baselines/cql.py", "lagrange_loss = -(net.log_lagrange.exp()", "lagrange_loss = (net.log_lagrange.exp()",
+    ("lagrange_sign", "baselines/cql.py", "opts.step(lambda: -(net.log_lagrange.exp()", "opts.step(lambda: (net.log_lagrange.exp()",
      "flipped sign: the Lagrange step"),
     ("sac_polyak", "baselines/sac.py", "t.lerp_(p, args.tau)", "t.lerp_(p, 1 - args.tau)",
      "Polyak step (SAC)"),

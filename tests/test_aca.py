@@ -238,8 +238,8 @@ def test_align_t0_td_error_is_the_first_online_updates(tmp_path):
     rf_on.load_state_dict(rf.state_dict())
     log_alpha = torch.zeros(1, requires_grad=True)
     net = SimpleNamespace(actor=online, actor0=online0, rf=rf_on, rf_target=copy.deepcopy(rf_on), log_alpha=log_alpha)
-    opts = dict(actor=torch.optim.Adam(online.parameters(), lr=3e-4), critic=torch.optim.Adam(rf_on.parameters()),
-                temperature=torch.optim.Adam([log_alpha], lr=0.0))  # alpha stays 1 through the first step
+    opts = C.Optimisers(actor=torch.optim.Adam(online.parameters(), lr=3e-4), critic=torch.optim.Adam(rf_on.parameters()),
+                        temperature=torch.optim.Adam([log_alpha], lr=0.0))  # alpha stays 1 through the first step
     args = aca_online.Args(ckpt="")
     torch.manual_seed(5)
     out = aca_online.update(net, opts, (s, a, r, s2, d), 1.0, beta, args, -3.0)

@@ -67,7 +67,8 @@ def test_benchmark_runs_and_prints_json():
     assert r["speedup"] > 0 and res["sample_ms"] > 0 and res["evaluation_10_episodes_s"] > 0
     assert 0 < r["matmul_ms"] < r["ms_per_update"] and r["speedup_ceiling"] > r["speedup"]
     assert r["speedup_ceiling"] == pytest.approx(r["plain_ms_per_update"] / r["matmul_ms"])
-    assert "protocol_estimate_fp32_s" not in res  # needs sac_ml_bf16 too: only with --which all
+    assert res["protocol_estimate_fp32_s"] > 0  # sac_ml and the online loop were timed
+    assert "protocol_estimate_bf16_s" not in res and "protocol_estimate_compile_s" not in res  # not timed
 
 
 def test_sac_ml_update_orders():

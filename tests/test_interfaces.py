@@ -44,14 +44,19 @@ SCRIPT_FILES = [ROOT / f"{s}.py" for s in ("sac_ml", "align", "aca_online", "mak
 
 
 def test_plumbing_defines_no_network_and_no_loss():
-    """aca_common holds no nn.Module subclass and computes no loss (no torch.nn.functional losses)."""
+    """aca_common defines no network and computes no loss (no torch.nn.functional losses). Its one
+    nn.Module subclass, the container `Nets` that holds a script's networks by name, makes no layer,
+    no parameter and no tensor operation of its own."""
     import ast
     for f in PLUMBING:
         tree = ast.parse(f.read_text())
         for node in ast.walk(tree):
             if isinstance(node, ast.ClassDef):
                 bases = [ast.unparse(b) for b in node.bases]
-                assert not any(b.endswith("Module") for b in bases), f"{f.name}: class {node.name}({bases})"
+                if any(b.endswith("Module") for b in bases):
+                    assert (f.name, node.name) == ("optim.py", "Nets"), f"{f.name}: class {node.name}({bases})"
+                    used = {ast.unparse(n) for n in ast.walk(node) if isinstance(n, ast.Attribute)}
+                    assert not {u for u in used if u.startswith(("nn.", "torch.", "F."))} - {"nn.Module"}, used
             if isinstance(node, ast.Attribute):
                 assert not node.attr.endswith("_loss") or node.attr == "log_loss", f"{f.name}: {ast.unparse(node)}"
 

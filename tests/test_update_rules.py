@@ -184,8 +184,8 @@ def test_sac_ml_update(noise, z_target, lambda_form):
             p.mul_(0.9)
     log_alpha = torch.tensor([math.log(0.5)], dtype=DT, requires_grad=True)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_t, zf=zf, log_alpha=log_alpha)
-    opts = dict(actor=adam(actor.parameters()), critic=adam(qf.parameters()), z=adam(zf.parameters()),
-                temperature=adam([log_alpha]))
+    opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), z=adam(zf.parameters()),
+                        temperature=adam([log_alpha]))
     P, Q, Qt, Z = (leaves(m.state_dict()) for m in (actor, qf, qf_t, zf))
     la = log_alpha.detach().clone().requires_grad_(True)
     b_ = batch()
@@ -266,7 +266,7 @@ def test_aca_online_update(noise, ablation):
             p.mul_(1.1)
     log_alpha = torch.tensor([math.log(0.4)], dtype=DT, requires_grad=True)
     net = SimpleNamespace(actor=actor, actor0=actor0, rf=rf, rf_target=rf_t, log_alpha=log_alpha)
-    opts = dict(actor=adam(actor.parameters()), critic=adam(rf.parameters()), temperature=adam([log_alpha]))
+    opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(rf.parameters()), temperature=adam([log_alpha]))
     P, P0, R, Rt = (leaves(m.state_dict()) for m in (actor, actor0, rf, rf_t))
     la = log_alpha.detach().clone().requires_grad_(True)
     b_ = batch(2)
@@ -341,7 +341,7 @@ def test_sac_update(noise):
             p.mul_(0.8)
     log_alpha = torch.tensor([math.log(2.0)], dtype=DT, requires_grad=True)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_t, log_alpha=log_alpha)
-    opts = dict(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([log_alpha]))
+    opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([log_alpha]))
     P, Q, Qt = (leaves(m.state_dict()) for m in (actor, qf, qf_t))
     la = log_alpha.detach().clone().requires_grad_(True)
     b_ = batch(3)
@@ -364,8 +364,8 @@ def test_cql_update(noise):
     log_temp = torch.tensor([math.log(0.7)], dtype=DT, requires_grad=True)
     log_lag = torch.tensor([math.log(1.5)], dtype=DT, requires_grad=True)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_t, log_temp=log_temp, log_lagrange=log_lag)
-    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=1e-4, fused=True), critic=adam(qf.parameters()),
-                temperature=torch.optim.Adam([log_temp], lr=1e-4, fused=True), lagrange=torch.optim.Adam([log_lag], lr=1e-4, fused=True))
+    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=1e-4, fused=True), critic=adam(qf.parameters()),
+                        temperature=torch.optim.Adam([log_temp], lr=1e-4, fused=True), lagrange=torch.optim.Adam([log_lag], lr=1e-4, fused=True))
     P, Q, Qt = (leaves(m.state_dict()) for m in (actor, qf, qf_t))
     lt, ll = (x.detach().clone().requires_grad_(True) for x in (log_temp, log_lag))
     b_ = batch(4)
@@ -431,7 +431,7 @@ def test_awac_update(noise):
     qf = make_twin(awac, OD + AD, 6)
     qf_t = copy.deepcopy(qf).requires_grad_(False)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_t)
-    opts = dict(actor=adam(actor.parameters()), critic=adam(qf.parameters()))
+    opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()))
     P, Q, Qt = (leaves(m.state_dict()) for m in (actor, qf, qf_t))
     b_ = batch(5)
     s, a, r, s2, d = b_
@@ -480,8 +480,8 @@ def test_balanced_replay_update(noise):
     wnet = br.DensityRatio(OD + AD).to(DT)
     log_alpha = torch.tensor([math.log(0.3)], dtype=DT, requires_grad=True)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_t, log_alpha=log_alpha, wnet=wnet)
-    opts = dict(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([log_alpha]),
-                density=adam(wnet.parameters()))
+    opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([log_alpha]),
+                        density=adam(wnet.parameters()))
     P, Q, Qt, W = (leaves(m.state_dict()) for m in (actor, qf, qf_t, wnet))
     la = log_alpha.detach().clone().requires_grad_(True)
     b_ = batch(6)

@@ -1,0 +1,134 @@
+"""The networks of an update as one module, and its optimisers by role, with one `step` that a
+compiled update can capture whole.
+
+Eager (the default), `opts.step(loss_fn, "critic")` is `zero_grad; loss.backward(); step()`. With
+`--compile`, `torch.compile(update, fullgraph=True)` cannot trace `loss.backward()` or
+`Optimizer.step()` (both break the graph in torch 2.13), so a compiled update takes its gradients with
+`torch.func.grad_and_value` over `torch.func.functional_call(net, ...)` and steps Adam in plain tensor
+arithmetic on the optimiser's own state tensors: the update is the same function, read once, and
+the optimiser states stay torch.optim.Adam's (checkpoints, resume and eager runs are unchanged)."""
+
+from __future__ import annotations
+
+from typing import Callable, Optional
+
+import torch
+import torch.nn as nn
+
+__all__ = ["Nets", "Optimisers", "compiled"]
+
+
+class Nets(nn.Module):
+    """An update's networks and learned scalars by name (`net.qf`, `net.log_alpha`): modules are
+    submodules, tensors are buffers (they keep their identity, so the optimisers still own them).
+    `net(fn)` runs `fn()`: `functional_call(net, params, (fn,))` runs a loss with its parameters
+    replaced by differentiable ones."""
+
+    def __init__(self, **members):
+        super().__init__()
+        for name, m in members.items():
+            if isinstance(m, nn.Module):
+                self.add_module(name, m)
+            else:
+                self.register_buffer(name, m, persistent=False)
+
+    def forward(self, fn: Callable):
+        return fn()
+
+
+def _as_tuple(out):
+    return out if isinstance(out, tuple) else (out,)
+
+
+class Optimisers(dict):
+    """torch.optim optimisers keyed by role (as checkpoints store them), with `step`."""
+
+    functional: Optional[Nets] = None
+
+    def step(self, loss_fn: Callable, *roles: str, clip_grad_norm: Optional[float] = None):
+        """One optimiser step on `loss_fn()`'s first output for the optimisers of `roles`; returns
+        `loss_fn()`'s outputs (a tuple if it returned one), and with `clip_grad_norm` also the
+        gradient norm before clipping (nn.utils.clip_grad_norm_'s)."""
+        if self.functional is None:
+            out = loss_fn()
+            for k in roles:
+                self[k].zero_grad(set_to_none=True)
+            _as_tuple(out)[0].backward()
+            norm = None
+            if clip_grad_norm is not None:
+                params = [p for k in roles for g in self[k].param_groups for p in g["params"]]
+                norm = nn.utils.clip_grad_norm_(params, clip_grad_norm)
+            for k in roles:
+                self[k].step()
+            return (out, norm) if clip_grad_norm is not None else out
+        return self._functional_step(loss_fn, roles, clip_grad_norm)
+
+    # ---- the compiled path ------------------------------------------------------------------
+    def use_functional(self, net: Nets) -> None:
+        """Take gradients by torch.func over `net` and step Adam as tensor arithmetic (what a
+        fullgraph compile can capture). Every optimiser must be a torch.optim.Adam without
+        weight decay or amsgrad; its state is created as Adam's first step would."""
+        names = {id(t): n for n, t in list(net.named_parameters(remove_duplicate=False)) +
+                 list(net.named_buffers(remove_duplicate=False))}
+        self._names = {}
+        for role, opt in self.items():
+            if not isinstance(opt, torch.optim.Adam):
+                raise ValueError(f"--compile steps only torch.optim.Adam; the {role} optimiser is {type(opt).__name__}")
+            for group in opt.param_groups:
+                if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
+                    raise ValueError(f"--compile: the {role} optimiser uses an Adam option it does not implement")
+                for p in group["params"]:
+                    if id(p) not in names:
+                        raise ValueError(f"--compile: a {role} parameter is not a member of the update's networks")
+                    st = opt.state[p]
+                    if not st:  # Adam's lazy state, made now so that the graph sees fixed tensors
+                        st["step"] = torch.zeros((), dtype=torch.float32, device=p.device)
+                        st["exp_avg"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                        st["exp_avg_sq"] = torch.zeros_like(p, memory_format=torch.preserve_format)
+                    elif st["step"].device != p.device:  # a CPU step counter (non-fused Adam) moves to its tensor
+                        st["step"] = st["step"].to(p.device)
+            self._names[role] = {id(p): names[id(p)] for g in opt.param_groups for p in g["params"]}
+        self.functional = net
+
+    def _functional_step(self, loss_fn, roles, clip_grad_norm):
+        params = {self._names[k][id(p)]: p for k in roles for g in self[k].param_groups for p in g["params"]}
+
+        def loss_of(ps):
+            out = torch.func.functional_call(self.functional, ps, (loss_fn,), strict=False)
+            return _as_tuple(out)[0], out
+
+        with torch.no_grad():  # grad_and_value differentiates inside; nothing outside needs a graph
+            grads, (_, out) = torch.func.grad_and_value(loss_of, has_aux=True)(params)
+        norm = None
+        if clip_grad_norm is not None:  # nn.utils.clip_grad_norm_: scale by min(1, max / (norm + 1e-6))
+            norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads.values()]))
+            coef = (clip_grad_norm / (norm + 1e-6)).clamp(max=1.0)
+            grads = {n: g * coef for n, g in grads.items()}
+        with torch.no_grad():
+            for k in roles:
+                opt = self[k]
+                for group in opt.param_groups:
+                    lr, (b1, b2), eps = group["lr"], group["betas"], group["eps"]
+                    for p in group["params"]:
+                        adam_step(p, grads[self._names[k][id(p)]], opt.state[p], lr, b1, b2, eps)
+        return (out, norm) if clip_grad_norm is not None else out
+
+
+def adam_step(p, g, st, lr, b1, b2, eps) -> None:
+    """torch.optim.Adam's update (no weight decay, no amsgrad) on its state tensors."""
+    st["step"].add_(1)
+    st["exp_avg"].lerp_(g, 1 - b1)
+    st["exp_avg_sq"].mul_(b2).addcmul_(g, g, value=1 - b2)
+    bias1, bias2 = 1 - b1 ** st["step"], 1 - b2 ** st["step"]
+    denom = (st["exp_avg_sq"].sqrt() / bias2.sqrt()).add_(eps)
+    p.sub_(lr / bias1 * st["exp_avg"] / denom)
+
+
+def compiled(update: Callable, net: Nets, opts: Optimisers, device) -> Callable:
+    """`update` captured whole (`torch.compile(fullgraph=True)`; on CUDA with CUDA graphs on top,
+    mode "reduce-overhead"): gradients by torch.func and Adam as tensor arithmetic (see the module's
+    docstring). Its random draws come from the compiled generator: the same distributions as eager,
+    not the same numbers."""
+    opts.use_functional(net)
+    mode = "reduce-overhead" if torch.device(device).type == "cuda" else None
+    return torch.compile(update, fullgraph=True, mode=mode)

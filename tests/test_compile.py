@@ -1,0 +1,157 @@
+"""--compile: the whole update captured as one graph (torch.compile fullgraph=True, which raises on
+any graph break) computes what the eager update computes. Both run the same updates from the same
+parameters on the same batches, with the policy's noise fixed per shape (a compiled update draws
+from the compiled generator otherwise); then every loss, every parameter and every Adam moment are
+compared. Tolerance: losses and outputs to 1e-4 relative (1e-5 absolute); parameters to 2e-4
+absolute and Adam's moments to 1e-3 of their largest entry after 5 updates (float reassociation in
+the fused kernels; an Adam step moves a weight by up to lr = 3e-4, so a wrong gradient, a wrong bias
+correction or a skipped step each fail it)."""
+
+import copy
+import json
+import math
+import sys
+
+import pytest
+import torch
+
+from conftest import C, ROOT
+
+sys.path.insert(0, str(ROOT / "baselines"))
+import aca_online  # noqa: E402
+import sac  # noqa: E402
+import sac_ml  # noqa: E402
+
+OD, AD, B, N = 5, 2, 32, 5
+NOISE = {(B, AD): torch.randn(B, AD, generator=torch.Generator().manual_seed(11))}  # module-level: the graph reads it
+
+
+@pytest.fixture
+def fixed_noise(monkeypatch):
+    """Every SquashedGaussian.sample of a script uses one fixed standard normal per shape."""
+    def patch(mod):
+        orig = mod.SquashedGaussian.sample
+
+        def sample(self, noise=None, with_u=False):
+            return orig(self, NOISE[tuple(self.mu.shape)], with_u)
+        monkeypatch.setattr(mod.SquashedGaussian, "sample", sample)
+    return patch
+
+
+def batches(n=N):
+    g = torch.Generator().manual_seed(3)
+    return [(torch.randn(B, OD, generator=g), torch.rand(B, AD, generator=g) * 1.8 - 0.9, torch.randn(B, generator=g),
+             torch.randn(B, OD, generator=g), (torch.rand(B, generator=g) < 0.2).float()) for _ in range(n)]
+
+
+def adam(params):
+    return torch.optim.Adam(params, lr=3e-4, fused=True)
+
+
+def compare(eager, comp):
+    (net_e, opts_e, outs_e), (net_c, opts_c, outs_c) = eager, comp
+    for oe, oc in zip(outs_e, outs_c):
+        for k in oe:
+            torch.testing.assert_close(oc[k].detach(), oe[k].detach(), rtol=1e-4, atol=1e-5, msg=lambda m, k=k: f"{k}: {m}")
+    for (name, pe), pc in zip(net_e.named_parameters(), net_c.parameters()):
+        torch.testing.assert_close(pc, pe, rtol=0, atol=2e-4, msg=lambda m, name=name: f"{name}: {m}")
+    for role in opts_e:
+        se, sc = opts_e[role].state_dict()["state"], opts_c[role].state_dict()["state"]
+        assert se.keys() == sc.keys(), role
+        for i in se:
+            assert float(sc[i]["step"]) == float(se[i]["step"]) == N, role
+            for m in ("exp_avg", "exp_avg_sq"):  # to 1e-3 of the moment's largest entry
+                err, scale = (sc[i][m] - se[i][m]).abs().max(), se[i][m].abs().max()
+                assert err <= 1e-3 * scale + 1e-12, f"{role} {m}: {float(err)} against {float(scale)}"
+
+
+def sac_ml_nets():
+    torch.manual_seed(0)
+    actor, qf, zf = sac_ml.Actor(OD, AD), sac_ml.Twin(OD + AD), sac_ml.Twin(OD)
+    la = torch.tensor([math.log(0.5)], requires_grad=True)
+    opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), z=adam(zf.parameters()),
+                        temperature=adam([la]))
+    return C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=zf, log_alpha=la), opts
+
+
+@pytest.mark.parametrize("order", ["authors", "joint"])
+def test_sac_ml_compiled_equals_eager(fixed_noise, order):
+    fixed_noise(sac_ml)
+    args = sac_ml.Args(update_order=order)
+    runs = []
+    for compiled in (False, True):
+        net, opts = sac_ml_nets()
+        fn = C.compiled(sac_ml.update, net, opts, "cpu") if compiled else sac_ml.update
+        runs.append((net, opts, [fn(net, opts, b, args, -float(AD)) for b in batches()]))
+    compare(*runs)
+
+
+def test_aca_online_compiled_equals_eager(fixed_noise):
+    """k changes every update (a 0-dim tensor, as the script passes it); the gradient clip is active."""
+    fixed_noise(aca_online)
+    args = aca_online.Args(ckpt="unused", actor_grad_clip=0.05, rho=0.8)
+    runs = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        actor0 = aca_online.Actor(OD, AD).requires_grad_(False)
+        actor = copy.deepcopy(actor0).requires_grad_(True)
+        with torch.no_grad():
+            for p in actor.parameters():
+                p.add_(0.05 * torch.randn_like(p))
+        rf, la = aca_online.Twin(OD + AD), torch.tensor([0.0], requires_grad=True)
+        net = C.Nets(actor=actor, actor0=actor0, rf=rf, rf_target=copy.deepcopy(rf).requires_grad_(False), log_alpha=la)
+        opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(rf.parameters()), temperature=adam([la]))
+        fn = C.compiled(aca_online.update, net, opts, "cpu") if compiled else aca_online.update
+        k, outs = torch.zeros(()), []
+        for i, b in enumerate(batches()):
+            outs.append(fn(net, opts, b, k.fill_(0.9 - 0.01 * i), 5.0, args, -float(AD)))
+        assert outs[-1]["grad_norm"] > 0.05  # the clip acted
+        runs.append((net, opts, outs))
+    compare(*runs)
+
+
+def test_sac_compiled_equals_eager(fixed_noise):
+    fixed_noise(sac)
+    args = sac.Args()
+    runs = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        actor, qf = sac.Actor(OD, AD), sac.Twin(OD + AD)
+        la = torch.tensor([0.0], requires_grad=True)
+        net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), log_alpha=la)
+        opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([la]))
+        fn = C.compiled(sac.update, net, opts, "cpu") if compiled else sac.update
+        runs.append((net, opts, [fn(net, opts, b, args, -float(AD)) for b in batches()]))
+    compare(*runs)
+
+
+def test_compile_refuses_an_optimiser_it_does_not_implement():
+    w = torch.nn.Linear(2, 2)
+    opts = C.Optimisers(critic=torch.optim.SGD(w.parameters(), lr=0.1))
+    with pytest.raises(ValueError, match="only torch.optim.Adam"):
+        C.compiled(lambda: None, C.Nets(w=w), opts, "cpu")
+
+
+def test_compiled_runs_checkpoint_resume_and_hand_over(tmp_path):
+    """sac_ml.py --compile writes a checkpoint that an eager --resume continues (Adam states
+    included), that align.py reads, and aca_online.py --compile trains from the aligned critic."""
+    from conftest import run_script, write_d4rl
+    data = write_d4rl(tmp_path / "hopper_medium-v2.hdf5", n=600)
+    off = tmp_path / "off"
+    common = ("--dataset", data, "--env", "hopper", "--eval-every", 0, "--eval-episodes", 1, "--run-dir", off)
+    p = run_script("sac_ml.py", *common, "--total-steps", 20, "--compile")
+    assert p.returncode == 0, p.stderr[-3000:]
+    blob = torch.load(off / "offline.pt", map_location="cpu", weights_only=False)
+    assert {float(s["step"]) for s in blob["optimizers"]["critic"]["state"].values()} == {20.0}
+    p = run_script("sac_ml.py", *common, "--total-steps", 30, "--resume")
+    assert p.returncode == 0, p.stderr[-3000:]
+    blob = torch.load(off / "offline.pt", map_location="cpu", weights_only=False)
+    assert {float(s["step"]) for s in blob["optimizers"]["critic"]["state"].values()} == {30.0}
+    p = run_script("align.py", "--ckpt", off / "offline.pt", "--z-steps", 10)
+    assert p.returncode == 0, p.stderr[-3000:]
+    on = tmp_path / "on"
+    p = run_script("aca_online.py", "--ckpt", off / "aligned.pt", "--run-dir", on, "--total-steps", 300,
+                   "--eval-every", 0, "--eval-episodes", 1, "--compile")
+    assert p.returncode == 0, p.stderr[-3000:]
+    summary = json.loads((on / "summary.json").read_text())
+    assert summary["steps"] == 300

@@ -101,7 +101,7 @@ class Args:
     force_bf16: bool = False
     """pass --bf16 even where bf16 is not native (an AVX2-only CPU: about 12x slower than fp32)"""
     compile: bool = False
-    """pass --compile to every phase that has it: sac_ml.py, aca_online.py, baselines/sac.py"""
+    """pass --compile to every phase that has it: sac_ml.py, baselines/cql.py, aca_online.py, baselines/sac.py"""
     resume_changed: bool = False
     """continue finished steps that were made with other flags (a longer --online-steps, ...) with this sweep's flags"""
     dry_run: bool = False
@@ -160,7 +160,7 @@ def build_jobs(args: Args) -> list:
                         continue
                     script = "sac_ml.py" if off == "sac_ml" else "baselines/cql.py"
                     fast = ["--bf16"] + force if args.bf16 or (off == "cql" and args.cql_bf16) else []
-                    fast += comp if off == "sac_ml" else []
+                    fast += comp
                     steps.append((py + [script, *data, *s, "--total-steps", str(args.offline_steps),
                                         "--run-dir", str(od), *common, *fast], od / "summary.json", od, "offline.pt"))
                     ckpt = od / "offline.pt"

@@ -6,7 +6,10 @@ Eager (the default), `opts.step(loss_fn, "critic")` is `zero_grad; loss.backward
 `Optimizer.step()` (both break the graph in torch 2.13), so a compiled update takes its gradients with
 `torch.func.grad_and_value` over `torch.func.functional_call(net, ...)` and steps Adam in plain tensor
 arithmetic on the optimiser's own state tensors: the update is the same function, read once, and
-the optimiser states stay torch.optim.Adam's (checkpoints, resume and eager runs are unchanged)."""
+the optimiser states stay torch.optim.Adam's (checkpoints, resume and eager runs are unchanged).
+A step may run inside another step's loss (CQL's Lagrange step inside the critic's): eager, it is
+an ordinary step between the loss's forward and its backward; compiled, it writes through to the
+tensors the enclosing step passed into its gradient transform."""
 
 from __future__ import annotations
 
@@ -68,9 +71,11 @@ class Optimisers(dict):
         """Take gradients by torch.func over `net` and step Adam as tensor arithmetic (what a
         fullgraph compile can capture). Every optimiser must be a torch.optim.Adam without
         weight decay or amsgrad; its state is created as Adam's first step would."""
-        names = {id(t): n for n, t in list(net.named_parameters(remove_duplicate=False)) +
-                 list(net.named_buffers(remove_duplicate=False))}
-        self._names = {}
+        members = list(net.named_parameters(remove_duplicate=False)) + list(net.named_buffers(remove_duplicate=False))
+        names = {id(t): n for n, t in members}
+        self._member_tensors = {n: t for n, t in members if t is not None}
+        self._members = list(self._member_tensors)
+        self._names, self._view = {}, None
         for role, opt in self.items():
             if not isinstance(opt, torch.optim.Adam):
                 raise ValueError(f"--compile steps only torch.optim.Adam; the {role} optimiser is {type(opt).__name__}")
@@ -91,14 +96,26 @@ class Optimisers(dict):
         self.functional = net
 
     def _functional_step(self, loss_fn, roles, clip_grad_norm):
-        params = {self._names[k][id(p)]: p for k in roles for g in self[k].param_groups for p in g["params"]}
+        """Gradients of `loss_fn` by torch.func, then Adam in place. Every tensor a step may write
+        (all parameters, buffers and Adam moments) goes into the transform as an input, so that a
+        step nested inside a loss (CQL's Lagrange step inside the critic's) writes through to them:
+        torch.func refuses in-place writes to tensors a transformed function only captures."""
+        tensors = self._view if self._view is not None else self._all_tensors()
+        diff = {n: tensors[n] for k in roles for n in self._names[k].values()}
+        rest = {n: t for n, t in tensors.items() if n not in diff}
 
-        def loss_of(ps):
-            out = torch.func.functional_call(self.functional, ps, (loss_fn,), strict=False)
-            return _as_tuple(out)[0], out
+        def loss_of(diff, rest):
+            view, outer = {**rest, **diff}, self._view
+            self._view = view
+            try:
+                out = torch.func.functional_call(self.functional, {n: view[n] for n in self._members}, (loss_fn,),
+                                                 strict=False)
+            finally:
+                self._view = outer
+            return _as_tuple(out)[0].reshape(()), out  # a one-element loss, as backward() takes it
 
         with torch.no_grad():  # grad_and_value differentiates inside; nothing outside needs a graph
-            grads, (_, out) = torch.func.grad_and_value(loss_of, has_aux=True)(params)
+            grads, (_, out) = torch.func.grad_and_value(loss_of, argnums=0, has_aux=True)(diff, rest)
         norm = None
         if clip_grad_norm is not None:  # nn.utils.clip_grad_norm_: scale by min(1, max / (norm + 1e-6))
             norm = torch.linalg.vector_norm(torch.stack([torch.linalg.vector_norm(g) for g in grads.values()]))
@@ -106,19 +123,32 @@ class Optimisers(dict):
             grads = {n: g * coef for n, g in grads.items()}
         with torch.no_grad():
             for k in roles:
-                opt = self[k]
-                for group in opt.param_groups:
+                for group in self[k].param_groups:
                     lr, (b1, b2), eps = group["lr"], group["betas"], group["eps"]
                     for p in group["params"]:
-                        adam_step(p, grads[self._names[k][id(p)]], opt.state[p], lr, b1, b2, eps)
+                        n = self._names[k][id(p)]
+                        adam_step(tensors[n], grads[n], {m: tensors[f"{n}/{m}"] for m in ADAM_STATE}, lr, b1, b2, eps)
         return (out, norm) if clip_grad_norm is not None else out
+
+    def _all_tensors(self) -> dict:
+        """name -> tensor: the networks' parameters and buffers, and `<param>/<moment>` for Adam's state."""
+        out = dict(self._member_tensors)
+        for role, opt in self.items():
+            for g in opt.param_groups:
+                for p in g["params"]:
+                    out.update({f"{self._names[role][id(p)]}/{m}": opt.state[p][m] for m in ADAM_STATE})
+        return out
+
+
+ADAM_STATE = ("step", "exp_avg", "exp_avg_sq")
 
 
 def adam_step(p, g, st, lr, b1, b2, eps) -> None:
-    """torch.optim.Adam's update (no weight decay, no amsgrad) on its state tensors."""
+    """torch.optim.Adam's update (no weight decay, no amsgrad) on its state tensors, in ops a
+    gradient transform can write through (no lerp_ or addcmul_: their fused forms cannot)."""
     st["step"].add_(1)
-    st["exp_avg"].lerp_(g, 1 - b1)
-    st["exp_avg_sq"].mul_(b2).addcmul_(g, g, value=1 - b2)
+    st["exp_avg"].mul_(b1).add_(g, alpha=1 - b1)
+    st["exp_avg_sq"].mul_(b2).add_(g * g, alpha=1 - b2)
     bias1, bias2 = 1 - b1 ** st["step"], 1 - b2 ** st["step"]
     denom = (st["exp_avg_sq"].sqrt() / bias2.sqrt()).add_(eps)
     p.sub_(lr / bias1 * st["exp_avg"] / denom)

@@ -87,6 +87,8 @@ class Args(C.RunFlags):
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__cql__<seed>)"""
+    compile: bool = False
+    """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
     bf16: bool = False
     """score the penalty's sampled actions with bf16 hidden layers (fast on AMX CPUs and GPUs; see benchmarks/RESULTS.md)"""
     force_bf16: bool = False
@@ -306,11 +308,12 @@ def main():
 
     if start == 0 and args.eval_every:
         do_eval(0)
+    step_fn = C.compiled(update, net, opts, device) if args.compile else update
     timer = C.Timer(device)
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf))
     for it in run.steps(start, args.total_steps, save):
         with timer:
-            out = update(net, opts, rb.sample(args.batch_size), args)
+            out = step_fn(net, opts, rb.sample(args.batch_size), args)
         done = it + 1
         guard.update(done, out)
         if done % 1000 == 0 or done == args.total_steps:

@@ -2,7 +2,7 @@
 # The GPU check, one script (a few minutes on one GPU): every training script a few hundred steps
 # on CUDA (each must finish with its result line), then the update throughput of SAC+ML, online
 # ACA and CQL on that card, ours against the plain CleanRL / CORL-style reference in the same run,
-# fp32, --bf16 and --compile (SAC+ML, ACA), the whole online loop, one evaluation, and from them the paper's protocol per
+# fp32, --bf16 and --compile, the whole online loop, one evaluation, and from them the paper's protocol per
 # dataset and seed. Writes everything under $OUT (default benchmarks/gpu_check_out/):
 #   OUT=/tmp/gpu bash benchmarks/gpu_check.sh
 # Commit $OUT/summary.txt and $OUT/throughput.json beside benchmarks/RESULTS.md.
@@ -46,6 +46,8 @@ step aca_online_compile python aca_online.py --ckpt "$R/sac_ml/aligned.pt" --tot
     --run-dir "$R/aca_compile"
 step sac_from_sac_ml python baselines/sac.py --ckpt "$R/sac_ml/offline.pt" --total-steps $N "${E[@]}" --run-dir "$R/sac"
 step cql python baselines/cql.py --dataset "$D/hopper-medium.hdf5" --total-steps $N "${E[@]}" --run-dir "$R/cql"
+step cql_compile python baselines/cql.py --dataset "$D/hopper-medium.hdf5" --total-steps $N "${E[@]}" --compile \
+    --run-dir "$R/cql_compile"
 step cql_br python baselines/balanced_replay.py --ckpt "$R/cql/offline.pt" --total-steps $N "${E[@]}" --run-dir "$R/br"
 step awac python baselines/awac.py --dataset "$D/hopper-medium.hdf5" --offline-steps $N --total-steps $N "${E[@]}" --run-dir "$R/awac"
 step sac_scratch python baselines/sac.py --env hopper --total-steps $N "${E[@]}" --run-dir "$R/scratch"
@@ -61,7 +63,7 @@ import json, sys
 r = json.loads(open(sys.argv[1]).read().strip().splitlines()[-1])
 print(f"throughput ({r['machine']}):")
 for k in ("sac_ml", "sac_ml_joint", "sac_ml_bf16", "sac_ml_compile", "aca_online", "aca_online_bf16",
-          "aca_online_compile", "cql", "cql_bf16"):
+          "aca_online_compile", "cql", "cql_bf16", "cql_compile"):
     if k in r:
         v = r[k]
         print(f"  {k:<16} ours {v['updates_per_s']:8.1f} upd/s   plain {v['plain_updates_per_s']:8.1f} upd/s   "

@@ -45,7 +45,7 @@ import torch.nn.functional as F  # noqa: E402
 @dataclass
 class Args:
     which: Literal["all", "sac_ml", "sac_ml_joint", "sac_ml_bf16", "sac_ml_compile", "aca_online", "aca_online_bf16",
-                   "aca_online_compile", "cql", "cql_bf16"] = "all"
+                   "aca_online_compile", "cql", "cql_bf16", "cql_compile"] = "all"
     """which update to time"""
     updates: int = 200
     """timed updates per implementation"""
@@ -285,7 +285,7 @@ def fast_aca(seed=0, bf16=False, compile=False):
     return net, (lambda batch: update(net, opts, batch, k, 7.0, args, -float(ACT)))
 
 
-def fast_cql(seed=0, bf16=False):
+def fast_cql(seed=0, bf16=False, compile=False):
     """baselines/cql.py's update, built as its main() builds it."""
     import cql
 
@@ -299,7 +299,8 @@ def fast_cql(seed=0, bf16=False):
                         temperature=torch.optim.Adam([net.log_temp], lr=1e-4, fused=True),
                         lagrange=torch.optim.Adam([net.log_lagrange], lr=1e-4, fused=True))
     args = cql.Args(bf16=bf16)
-    return net, (lambda batch: cql.update(net, opts, batch, args))
+    update = C.compiled(cql.update, net, opts, torch.get_default_device()) if compile else cql.update
+    return net, (lambda batch: update(net, opts, batch, args))
 
 
 def make_plain_cql(fast):
@@ -328,6 +329,7 @@ CASES = {
     "cql": (fast_cql, make_plain_cql, plain_cql_update),
     # --bf16: the penalty's sampled actions through bf16 hidden layers (the fastest CQL option)
     "cql_bf16": (lambda seed=0: fast_cql(seed, bf16=True), make_plain_cql, plain_cql_update),
+    "cql_compile": (lambda seed=0: fast_cql(seed, compile=True), make_plain_cql, plain_cql_update),
 }
 
 

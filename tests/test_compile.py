@@ -11,6 +11,7 @@ import copy
 import json
 import math
 import sys
+import types
 
 import pytest
 import torch
@@ -19,11 +20,19 @@ from conftest import C, ROOT
 
 sys.path.insert(0, str(ROOT / "baselines"))
 import aca_online  # noqa: E402
+import cql  # noqa: E402
 import sac  # noqa: E402
 import sac_ml  # noqa: E402
 
 OD, AD, B, N = 5, 2, 32, 5
-NOISE = {(B, AD): torch.randn(B, AD, generator=torch.Generator().manual_seed(11))}  # module-level: the graph reads it
+NS = 10  # CQL's sampled actions per state
+NOISE = {(B, AD): torch.randn(B, AD, generator=torch.Generator().manual_seed(11)),  # module-level: the graph reads it
+         (B * NS, AD): torch.randn(B * NS, AD, generator=torch.Generator().manual_seed(12))}
+UNIFORM = {(B * NS, AD): torch.rand(B * NS, AD, generator=torch.Generator().manual_seed(13))}
+
+
+def fixed_rand(*size, **kw):
+    return UNIFORM[tuple(size)]
 
 
 @pytest.fixture
@@ -122,6 +131,29 @@ def test_sac_compiled_equals_eager(fixed_noise):
         opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([la]))
         fn = C.compiled(sac.update, net, opts, "cpu") if compiled else sac.update
         runs.append((net, opts, [fn(net, opts, b, args, -float(AD)) for b in batches()]))
+    compare(*runs)
+
+
+def test_cql_compiled_equals_eager(fixed_noise, monkeypatch):
+    """CQL's Lagrange step runs inside the critic's loss (between its forward and its step)."""
+    fixed_noise(cql)
+    fixed_torch = types.ModuleType("torch_with_fixed_rand")  # torch, with torch.rand fixed per shape
+    fixed_torch.__dict__.update(torch.__dict__)
+    fixed_torch.rand = fixed_rand
+    monkeypatch.setattr(cql, "torch", fixed_torch)
+    args = cql.Args(n_action_samples=NS)
+    runs = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        actor, qf = cql.Actor(OD, AD), cql.Twin(OD + AD)
+        lt, ll = torch.tensor([0.0], requires_grad=True), torch.tensor([0.3], requires_grad=True)
+        net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), log_temp=lt, log_lagrange=ll)
+        opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([lt]),
+                            lagrange=adam([ll]))
+        fn = C.compiled(cql.update, net, opts, "cpu") if compiled else cql.update
+        runs.append((net, opts, [fn(net, opts, b, args) for b in batches()]))
+    assert runs[0][0].log_lagrange.item() != 0.3  # the multiplier moved
+    torch.testing.assert_close(runs[1][0].log_lagrange, runs[0][0].log_lagrange, rtol=0, atol=2e-4)
     compare(*runs)
 
 

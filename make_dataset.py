@@ -6,9 +6,10 @@
 Writes DIR/<env>-<level>.hdf5 in D4RL's HDF5 layout (observations, actions, rewards,
 next_observations, terminals, timeouts, infos/qpos, infos/qvel, infos/action_log_probs, metadata/):
   random         uniform random actions
-  medium         the snapshot whose evaluation return is closest to a third of the expert's
-  medium-replay  every snapshot up to medium, each for the share of training steps it stood for
-                 (an approximation of D4RL's replay buffer, which is not kept)
+  medium         the stable snapshot whose sampled return is closest to D4RL's medium file's
+                 (aca_common.pick_snapshots)
+  medium-replay  every snapshot up to medium, each for the share of training steps it stood for,
+                 in whole episodes (an approximation of D4RL's replay buffer, which is not kept)
   expert         the best evaluated snapshot
   medium-expert  medium followed by expert (twice the size)
 Actions are SAMPLED from the stochastic policy, as D4RL did. The metadata holds the env id, the
@@ -27,7 +28,7 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
+from typing import Literal, Optional
 
 import aca_common as C
 
@@ -68,6 +69,9 @@ class Args:
     """build into the built-in cache ($ACA_DATA_DIR or ~/.cache/aca/datasets) under its cache-key names (--out unused)"""
     threads: int = 1
     """torch CPU threads"""
+    replay_recipe: Literal["episodes", "chunks"] = "episodes"
+    """medium-replay: episodes (each snapshot's share in whole episodes, one env, as a replay buffer holds them) or
+    chunks (each share in 16 envs cut at the share's end: the recipe before, whose cut episodes score low)"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -137,10 +141,12 @@ class Actor(nn.Module):
 
 
 def rollout(policy, env_id: str, steps: int, seed: int, num_envs: int = 16, random_actions: bool = False,
-            max_episode_steps: int = 1000) -> dict:
+            max_episode_steps: int = 1000, whole_episodes: bool = False) -> dict:
     """Collect exactly `steps` transitions with actions SAMPLED from the stochastic policy (as D4RL),
     in `num_envs` envs stepped together (one batched policy forward per step). Records qpos/qvel and
-    the action log-probs; `timeouts` marks the 1000-step limit, `terminals` a true termination."""
+    the action log-probs; `timeouts` marks the 1000-step limit, `terminals` a true termination.
+    `whole_episodes`: every episode runs to its end (an env stops at the first episode end after
+    `steps` transitions in all), so it returns `steps` or more and cuts no episode."""
     gym = C.gym_module()
     envs = [gym.make(env_id, max_episode_steps=max_episode_steps) for _ in range(num_envs)]
     gen = torch.Generator().manual_seed(seed)
@@ -148,9 +154,10 @@ def rollout(policy, env_id: str, steps: int, seed: int, num_envs: int = 16, rand
     obs = np.stack([e.reset(seed=seed + i)[0] for i, e in enumerate(envs)]).astype(np.float32)
     per_env = [dict(o=[], a=[], r=[], no=[], d=[], t=[], qp=[], qv=[], lp=[]) for _ in envs]
     total = 0
+    active = [True] * num_envs
     act_dim = envs[0].action_space.shape[0]
     bar = C.progress(steps, 0, desc=f"rollout {'random' if random_actions else 'policy'} on {env_id}")
-    while total < steps:
+    while any(active) if whole_episodes else total < steps:
         if random_actions:
             act = rng.uniform(-1, 1, size=(num_envs, act_dim)).astype(np.float32)
             logp = np.full(num_envs, -act_dim * math.log(2.0), dtype=np.float32)
@@ -163,6 +170,8 @@ def rollout(policy, env_id: str, steps: int, seed: int, num_envs: int = 16, rand
                 logp = squashed_log_prob(mu, log_std, u).numpy()
                 act = act_t.numpy()
         for i, e in enumerate(envs):
+            if not active[i]:
+                continue
             buf = per_env[i]
             data = e.unwrapped.data
             buf["qp"].append(data.qpos.copy())
@@ -175,11 +184,12 @@ def rollout(policy, env_id: str, steps: int, seed: int, num_envs: int = 16, rand
             buf["d"].append(term)
             buf["t"].append(trunc and not term)
             buf["lp"].append(logp[i])
+            total += 1
             if term or trunc:
+                active[i] = not (whole_episodes and total >= steps)
                 nobs, _ = e.reset()
             obs[i] = nobs
-        total += num_envs
-        bar.update(num_envs)
+        bar.update(sum(active) if whole_episodes else num_envs)
     bar.close()
     for e in envs:
         e.close()
@@ -193,7 +203,7 @@ def rollout(policy, env_id: str, steps: int, seed: int, num_envs: int = 16, rand
         for k, src in (("observations", "o"), ("actions", "a"), ("rewards", "r"), ("next_observations", "no"),
                        ("terminals", "d"), ("timeouts", "t"), ("qpos", "qp"), ("qvel", "qv"), ("logp", "lp")):
             out[k].append(np.asarray(buf[src]))
-    out = {k: np.concatenate(v)[:steps] for k, v in out.items()}
+    out = {k: np.concatenate(v) if whole_episodes else np.concatenate(v)[:steps] for k, v in out.items()}
     if len(out["timeouts"]):
         out["timeouts"][-1] |= not out["terminals"][-1]
     return out
@@ -221,8 +231,11 @@ def reference_returns(env: str, snapshots_dir: Path, episodes: int = 20, seed: i
 
 
 def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level: Optional[int] = None,
-                seed: int = 0, refs: Optional[tuple] = None) -> Path:
-    """Write one D4RL-layout HDF5 file for env/level built from the behaviour snapshots."""
+                seed: int = 0, refs: Optional[tuple] = None, replay_recipe: str = "episodes") -> Path:
+    """Write one D4RL-layout HDF5 file for env/level built from the behaviour snapshots.
+    medium-replay with `replay_recipe` "episodes" runs each snapshot's share of the training steps as
+    whole episodes in one env, in training order (a share overshot by its last episode is taken from
+    the next one), and cuts only the file's last episode at D4RL's size: what a replay buffer holds."""
     info = C.check_env_level(env, level)
     snapshots = Path(snapshots) if snapshots is not None else C.agents_dir() / env
     if not (snapshots / "manifest.json").is_file():
@@ -249,11 +262,24 @@ def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level:
         counts = [int(c / total * n) for _, c in spans]
         counts[-1] += n - sum(counts)
         parts = [(snap, c, snap is None) for (snap, _), c in zip(spans, counts) if c > 0]
-    chunks = []
+    chunks, rows = [], []
+    whole = level == "medium-replay" and replay_recipe == "episodes"
+    wanted = 0
     for j, (snap, count, rand) in enumerate(parts):
+        wanted += count
+        budget = wanted - sum(rows)
+        if budget <= 0:  # the previous share's last episode covered this one
+            rows.append(0)
+            continue
         pol = None if rand else load_snapshot_policy(env, snap, snapshots)
-        chunks.append(rollout(pol, info.env_id, count, seed=seed + 1000 * j, random_actions=rand))
-    data = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+        chunks.append(rollout(pol, info.env_id, budget, seed=seed + 1000 * j, random_actions=rand,
+                              num_envs=1 if whole else 16, whole_episodes=whole))
+        rows.append(len(chunks[-1]["rewards"]))
+    data = {k: np.concatenate([c[k] for c in chunks])[:n] for k in chunks[0]}
+    last = max(i for i, r in enumerate(rows) if r > 0)
+    rows[last] -= sum(rows) - n  # the cut at the level's size (only whole-episode medium-replay overshoots)
+    if whole:  # ... ends the last episode
+        data["timeouts"][-1] |= not data["terminals"][-1]
     if refs is None:
         refs = tuple(man["reference_returns"]) if "reference_returns" in man else reference_returns(env, snapshots)
     out_path = Path(out_path)
@@ -278,7 +304,8 @@ def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level:
         md.attrs["ref_max_score"] = refs[1]
         md.attrs["provenance"] = json.dumps(dict(
             builder="aca make_dataset", snapshots=[None if s is None else s["file"] for s, _, _ in parts],
-            steps=[c for _, c, _ in parts], seed=seed, d4rl_procedure=True, actions="sampled from stochastic policy"))
+            steps=[c for _, c, _ in parts], rows=rows, seed=seed, d4rl_procedure=True,
+            actions="sampled from stochastic policy", **({"replay_recipe": replay_recipe} if level == "medium-replay" else {})))
     install(tmp, out_path, env, level)
     return out_path
 
@@ -384,6 +411,9 @@ def main():
         return measure_snapshots(args.env, snaps, args.measure_episodes, args.seed)
     out = Path(args.out)
     if args.cache:  # the built-in cache, under the names scripts look for; present levels are kept
+        if args.replay_recipe != "episodes":
+            raise C.UserError("--cache builds the built-in data, whose medium-replay is in whole episodes; drop "
+                              "--replay-recipe, or build the other recipe into --out")
         if args.snapshots is not None or args.steps_per_level is not None:
             raise C.UserError("--cache builds the committed agent's levels at D4RL sizes; drop --snapshots / "
                               "--steps-per-level, or build into --out instead")
@@ -418,12 +448,12 @@ def main():
                 else:
                     tmpdir = tmpdir or Path(tempfile.mkdtemp(prefix="aca-mx-"))
                     src = build_level(args.env, lv, tmpdir / f"{lv}.hdf5", snaps, args.steps_per_level, args.seed,
-                                      refs)
+                                      refs, args.replay_recipe)
                 parts.append(C.read_d4rl_hdf5(src, args.env, lv))
             concat_levels(parts, path)
         else:
             build_level(args.env, level, path, snapshots=snaps, steps_per_level=args.steps_per_level,
-                        seed=args.seed, refs=refs)
+                        seed=args.seed, refs=refs, replay_recipe=args.replay_recipe)
         print(describe(path, args.env, level), flush=True)
     if tmpdir is not None:
         shutil.rmtree(tmpdir)

@@ -378,7 +378,9 @@ def builtin_path(env: str, level: str) -> Path:
     picks = pick_snapshots(agent_manifest(env))
     base = {"random": [], "medium": [picks["medium"]], "expert": [picks["expert"]],
             "medium-replay": picks["replay"], "medium-expert": [picks["medium"], picks["expert"]]}[level]
-    h = hashlib.sha256(f"{level}:{level_size(env, level, None)}".encode())
+    # medium-replay's recipe changed to whole episodes: a file of the earlier recipe keeps its own name
+    recipe = ":whole-episodes" if level == "medium-replay" else ""
+    h = hashlib.sha256(f"{level}:{level_size(env, level, None)}{recipe}".encode())
     for snap in base:
         h.update(snap["file"].encode())
         h.update((agents_dir() / env / snap["file"]).read_bytes())

@@ -79,6 +79,22 @@ def test_medium_replay_proportions_with_random_warmup(tiny_agent, tmp_path):
     assert prov["steps"] == [200, 200, 400]
 
 
+def test_medium_replay_holds_whole_episodes(tiny_data):
+    """The built medium-replay cuts no episode but the file's last: every other one ends by a
+    termination or at the 1000-step limit, and the rows of the parts add up to the level's size."""
+    import h5py
+
+    path = tiny_data / "hopper-medium-replay.hdf5"
+    ds = C.read_d4rl_hdf5(path, "hopper", "medium-replay")
+    bounds = ds.episode_bounds()
+    assert len(bounds) > 5
+    for s, e in bounds[:-1]:
+        assert ds.terminals[e - 1] or e - s == 1000, (s, e)
+    with h5py.File(path, "r") as f:
+        prov = json.loads(f["metadata"].attrs["provenance"])
+    assert prov["replay_recipe"] == "episodes" and sum(prov["rows"]) == len(ds) == 800
+
+
 @pytest.fixture(scope="module")
 def aligned(tiny_data, tmp_path_factory):
     root = tmp_path_factory.mktemp("aligned")

@@ -11,11 +11,14 @@ SEED=${SEED:-1}
 CQL=$R/hopper-expert__cql__${SEED}
 
 # 1. offline CQL, 500k updates, an evaluation (10 episodes) every 5000, a checkpoint every 5000.
-#    Seed 1 started at commit 9f825c0 (2026-12-17) and continues with --resume from the committed
-#    checkpoint (a run stopped by SIGTERM writes one; copy it back first):
+#    Seed 1 started at commit 9f825c0 (2026-12-17), ran eagerly to update 37,871 and continues
+#    from there with --compile (commit 5270234 or later; README: why the continuation is another
+#    sample), with --resume from the committed checkpoint (a run stopped by SIGTERM writes one;
+#    copy it back first):
 #      mkdir -p $R && cp -r results/hopper-expert-table2/runs/hopper-expert__cql__${SEED} $R/
+#    (an all-eager continuation: copy eager/hopper-expert__cql__1_at_37871/ to $CQL instead and drop --compile)
 python baselines/cql.py --env hopper --level expert --seed $SEED --total-steps 500000 --eval-every 5000 \
-    --eval-episodes 10 --ckpt-every 5000 --threads 1 --run-dir $CQL --resume
+    --eval-episodes 10 --ckpt-every 5000 --threads 1 --run-dir $CQL --resume --compile
 # 2. CQL->SAC and CQL->BR from the same checkpoint, 100k online steps, an evaluation every 1000,
 #    fresh Adam states (the rule for every transfer)
 python baselines/sac.py --ckpt $CQL/offline.pt --seed $SEED --run-dir $R/hopper-expert__sac_from_cql__${SEED} --threads 1

@@ -5,13 +5,16 @@
 Reads every online run under the given directories (their summary.json and evals.csv, and the
 offline run each one started from) and writes into --out:
   table2.md / table2.csv   final online normalised score (mean +- std over seeds) with, in
-                           parentheses, the change against the last offline score; a totals row
+                           parentheses, the change against the last offline score; under each
+                           dataset the paper's Table 2 row for it (D4RL's file); a totals row
   figure2.png              learning curves in Figure 2's grid (levels by rows, envs by columns):
                            offline updates left of the transfer, online steps right of it, mean
                            with a std band over seeds
   curves.csv               the numbers behind figure2.png
   transfer_drop.md / .csv  min normalised score over the first 20 online evaluations minus the
-                           last offline score, per method and dataset (negative = a drop)
+                           last offline score, per method and dataset (negative = a drop), and
+                           the mean of the first 20 online evaluations as a share of the mean of
+                           the last 10 offline ones
   runs.md / runs.csv       per run (dataset, method, seed): the last offline score, the minimum
                            over the first 20 online evaluations, the final score and the delta
   aggregate.md / .csv      per method over all its runs: mean and std, and the interquartile
@@ -33,6 +36,27 @@ import aca_common as C
 
 import numpy as np
 from tyro.conf import Positional
+
+# The paper's Table 2 (D4RL's files): the score at 100k online steps and its change from the end of
+# offline training, per (env, level) and method.
+PAPER_METHODS = ("SAC->SAC", "CQL->SAC", "AWAC", "CQL->BR", "SAC->ACA")
+PAPER_TABLE2 = {(env, level): dict(zip(PAPER_METHODS, cells)) for (env, level), cells in {
+    ("halfcheetah", "random"): [(54.60, 37.31), (54.00, 28.70), (34.26, 18.94), (84.36, 59.06), (72.60, 55.31)],
+    ("hopper", "random"): [(17.62, 9.69), (1.37, 0.72), (16.85, 3.03), (29.80, 29.15), (81.85, 73.92)],
+    ("walker2d", "random"): [(3.86, 0.50), (3.91, 3.25), (4.15, -0.58), (10.05, 9.39), (12.42, 9.06)],
+    ("halfcheetah", "medium"): [(75.20, 28.86), (69.52, 21.10), (50.48, 1.54), (82.95, 34.52), (66.58, 20.25)],
+    ("hopper", "medium"): [(73.39, 19.08), (89.77, 16.30), (97.53, 24.48), (98.14, 24.67), (96.54, 42.24)],
+    ("walker2d", "medium"): [(79.63, -1.53), (81.78, -0.70), (1.93, -0.54), (76.36, -6.11), (74.66, -6.50)],
+    ("halfcheetah", "medium-replay"): [(68.90, 26.37), (63.91, 18.01), (46.84, 2.42), (78.36, 32.46), (59.03, 16.50)],
+    ("hopper", "medium-replay"): [(74.04, 25.22), (92.01, -3.95), (95.98, 0.00), (97.25, 1.28), (85.54, 36.72)],
+    ("walker2d", "medium-replay"): [(85.40, 23.21), (79.28, 0.89), (80.81, 2.97), (100.06, 21.68), (85.17, 22.98)],
+    ("halfcheetah", "medium-expert"): [(82.15, -11.38), (87.85, 46.77), (68.75, 32.30), (91.80, 50.73), (93.74, 0.21)],
+    ("hopper", "medium-expert"): [(65.44, -27.64), (80.46, -13.26), (73.13, 47.50), (78.51, -15.22), (98.02, 4.94)],
+    ("walker2d", "medium-expert"): [(87.18, -20.95), (107.03, -2.63), (45.21, 4.45), (104.43, -5.22), (110.54, 2.42)],
+    ("halfcheetah", "expert"): [(38.17, -55.42), (55.39, 6.86), (21.23, 14.83), (79.69, 31.16), (93.14, -0.46)],
+    ("hopper", "expert"): [(28.20, -82.68), (67.88, -15.48), (57.97, -12.85), (68.55, -14.81), (110.21, -0.67)],
+    ("walker2d", "expert"): [(67.76, -40.45), (81.92, -27.24), (110.68, 0.80), (110.65, 1.50), (109.59, 1.38)],
+}.items()}
 
 METHOD_ORDER = ("SAC->SAC", "CQL->SAC", "AWAC", "CQL->BR", "SAC->ACA", "CQL->ACA", "SAC->ACA (BC only)",
                 "SAC->ACA (R init by Q)", "SAC", "SAC->BR")
@@ -211,12 +235,14 @@ def table2(recs, out: Path) -> str:
     methods = ordered({r["method"] for r in recs})
     level_rank = {lv: i for i, lv in enumerate(C.LEVELS)}
     datasets = sorted({r["dataset"] for r in recs},
-                      key=lambda d: (level_rank.get(d.split("-", 1)[1], 9), d))
+                      key=lambda d: (level_rank.get(d.split("-", 1)[1].split(" ")[0], 9), d))
+    env_level = {r["dataset"]: (r["env"], r["level"]) for r in recs}
     lines = ["| dataset | " + " | ".join(methods) + " |", "|---|" + "---|" * len(methods)]
     rows_csv = []
     totals = {m: [0.0, 0.0, 0, 0] for m in methods}  # sum of finals, sum of deltas, cells, cells with a delta
     for ds in datasets:
         row = [ds]
+        paper = PAPER_TABLE2.get(env_level[ds], {})
         for m in methods:
             rs = cells.get((ds, m), [])
             if not rs:
@@ -230,9 +256,14 @@ def table2(recs, out: Path) -> str:
             totals[m][1] += deltas.mean() if len(deltas) else 0.0
             totals[m][2] += 1
             totals[m][3] += 1 if len(deltas) else 0
+            p_final, p_delta = paper.get(m, ("", ""))
             rows_csv.append(dict(dataset=ds, method=m, seeds=len(rs), final_mean=final.mean(), final_std=final.std(),
-                                 delta_mean=deltas.mean() if len(deltas) else "", delta_std=deltas.std() if len(deltas) else ""))
+                                 delta_mean=deltas.mean() if len(deltas) else "", delta_std=deltas.std() if len(deltas) else "",
+                                 paper_final=p_final, paper_delta=p_delta))
         lines.append("| " + " | ".join(row) + " |")
+        if paper:
+            lines.append(f"| *paper ({env_level[ds][0]}-{env_level[ds][1]}, D4RL)* | " + " | ".join(
+                f"*{paper[m][0]:.2f} ({paper[m][1]:+.2f})*" if m in paper else "-" for m in methods) + " |")
     lines.append("| **total** | " + " | ".join(
         (f"{t[0]:.2f}" + (f" ({t[1]:+.2f})" if t[3] else "")) if t[2] else "-" for t in totals.values()) + " |")
     md = "\n".join(lines) + "\n"
@@ -281,22 +312,33 @@ def per_run(recs, out: Path, first: int) -> str:
     return md
 
 
-def transfer_drop(recs, out: Path, first: int) -> str:
-    cells = defaultdict(list)
+def transfer_drop(recs, out: Path, first: int, last_offline: int = 10) -> str:
+    """Per method and dataset: the drop, min over the first `first` online evaluations minus the
+    last offline score, and the share, the mean of the first `first` online evaluations over the
+    mean of the last `last_offline` offline ones (where the run's offline curve is at hand)."""
+    drops, shares = defaultdict(list), defaultdict(list)
     for r in recs:
         if r["offline_score"] is None or not r["online"]:
             continue
-        cells[(r["dataset"], r["method"])].append(min(e["score"] for e in r["online"][:first]) - r["offline_score"])
-    lines = ["| dataset | method | seeds | drop (mean±std) |", "|---|---|---|---|"]
+        first_scores = [e["score"] for e in r["online"][:first]]
+        drops[(r["dataset"], r["method"])].append(min(first_scores) - r["offline_score"])
+        off = [e["score"] for e in r["offline"][-last_offline:]]
+        if off and np.mean(off) > 0:
+            shares[(r["dataset"], r["method"])].append(np.mean(first_scores) / np.mean(off))
+    lines = [f"| dataset | method | seeds | drop (mean±std) | first-{first} mean / last-{last_offline} offline mean |",
+             "|---|---|---|---|---|"]
     rows = []
-    for (ds, m), v in sorted(cells.items()):
-        v = np.array(v)
-        lines.append(f"| {ds} | {m} | {len(v)} | {v.mean():+.2f}{spread(v)} |")
-        rows.append(dict(dataset=ds, method=m, seeds=len(v), drop_mean=v.mean(), drop_std=v.std()))
+    for (ds, m), v in sorted(drops.items()):
+        v, sh = np.array(v), np.array(shares.get((ds, m), []))
+        sh_txt = f"{sh.mean():.2f}{spread(sh)}" if len(sh) else "-"
+        lines.append(f"| {ds} | {m} | {len(v)} | {v.mean():+.2f}{spread(v)} | {sh_txt} |")
+        rows.append(dict(dataset=ds, method=m, seeds=len(v), drop_mean=v.mean(), drop_std=v.std(),
+                         share_mean=sh.mean() if len(sh) else "", share_std=sh.std() if len(sh) else ""))
     md = "\n".join(lines) + "\n"
     (out / "transfer_drop.md").write_text(md)
     with (out / "transfer_drop.csv").open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=["dataset", "method", "seeds", "drop_mean", "drop_std"])
+        w = csv.DictWriter(fh, fieldnames=["dataset", "method", "seeds", "drop_mean", "drop_std", "share_mean",
+                                           "share_std"])
         w.writeheader()
         w.writerows(rows)
     return md
@@ -384,7 +426,8 @@ def main():
     out.mkdir(parents=True, exist_ok=True)
     (out / MARKER).write_text("\n".join(OUTPUTS) + "\n")
     print("Table 2 (final online score, change against the last offline score):\n" + table2(recs, out))
-    print(f"Transfer drop (min over the first {args.first_evals} online evaluations - last offline):\n"
+    print(f"Transfer drop (min over the first {args.first_evals} online evaluations - last offline; their mean as a "
+          "share of the last 10 offline):\n"
           + transfer_drop(recs, out, args.first_evals))
     print("Per run:\n" + per_run(recs, out, args.first_evals))
     print("Across datasets and seeds (IQM with 95% stratified-bootstrap intervals):\n" + aggregate(recs, out))

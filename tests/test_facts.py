@@ -143,12 +143,14 @@ def test_a_refined_z_names_the_online_runs_method(aligned, tmp_path):
     assert json.loads((tmp_path / "on" / "summary.json").read_text())["method"] == "SAC->ACA [Z refined 5]"
 
 
-def _fake_run(root, name, method, seed, offline, online, level="medium"):
+def _fake_run(root, name, method, seed, offline, online, level="medium", offline_curve=()):
     d = root / name
     d.mkdir(parents=True)
     with (d / "evals.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
         w.writerow(C.EVAL_FIELDS)
+        for i, v in enumerate(offline_curve):  # AWAC's layout: both phases in one file
+            w.writerow(["offline", i * 5000, v * 10, 0.0, v])
         for i, v in enumerate(online):
             w.writerow(["online", i * 1000, v * 10, 0.0, v])
     (d / "summary.json").write_text(json.dumps(dict(method=method, env="hopper", level=level, seed=seed,
@@ -181,6 +183,21 @@ def test_report_statistics_on_a_synthetic_grid(tmp_path):
     per_run = list(csv.DictReader((tmp_path / "rep" / "runs.csv").open()))
     got = {(r["method"], r["seed"]): (float(r["min_first_3"]), float(r["delta"])) for r in per_run}
     assert got == {("SAC->ACA", "1"): (40.0, 20.0), ("SAC->ACA", "2"): (40.0, 50.0), ("SAC->SAC", "1"): (5.0, -30.0)}
+    # the paper's hopper-medium row under ours: SAC->ACA 96.54 (+42.24), SAC->SAC 73.39 (+19.08)
+    assert "*96.54 (+42.24)*" in md and "*73.39 (+19.08)*" in md
+    assert float(rows["SAC->ACA"]["paper_final"]) == 96.54 and float(rows["SAC->SAC"]["paper_delta"]) == 19.08
+
+
+def test_transfer_share_is_the_first_online_mean_over_the_last_offline_mean(tmp_path):
+    """share = mean of the first N online evaluations / mean of the last 10 offline ones: offline
+    curve 0, 10, then ten evaluations at 40 (the last ten: mean 40); online 20, 30, 40, then 90 ->
+    with N = 3 the mean is 30, the share 0.75 (the first two offline evaluations are not among the last ten)."""
+    runs = tmp_path / "runs"
+    _fake_run(runs, "w1", "AWAC", 1, 40.0, [20, 30, 40, 90], offline_curve=[0, 10] + [40] * 10)
+    p = run_script("report.py", runs, "--out", tmp_path / "rep", "--first-evals", 3)
+    assert p.returncode == 0, p.stderr[-2000:]
+    row = next(csv.DictReader((tmp_path / "rep" / "transfer_drop.csv").open()))
+    assert float(row["share_mean"]) == pytest.approx(0.75) and float(row["drop_mean"]) == pytest.approx(-20.0)
 
 
 @pytest.mark.parametrize("ablation,source", [("none", "rf"), ("r-init-by-q", "qf_offline"), ("bc-only", "qf_offline")])

@@ -101,7 +101,7 @@ class Args:
     force_bf16: bool = False
     """pass --bf16 even where bf16 is not native (an AVX2-only CPU: about 12x slower than fp32)"""
     compile: bool = False
-    """pass --compile to every phase that has it: sac_ml.py, baselines/cql.py, aca_online.py, baselines/sac.py"""
+    """pass --compile to every phase that has it: sac_ml.py, baselines/cql.py, baselines/awac.py, aca_online.py, baselines/sac.py"""
     resume_changed: bool = False
     """continue finished steps that were made with other flags (a longer --online-steps, ...) with this sweep's flags"""
     dry_run: bool = False
@@ -154,7 +154,7 @@ def build_jobs(args: Args) -> list:
                     od = base / f"{off}__{seed}"
                     if off == "awac":
                         cmd = py + ["baselines/awac.py", *data, *s, "--offline-steps", str(args.offline_steps),
-                                    "--total-steps", str(args.online_steps), "--run-dir", str(od), *common]
+                                    "--total-steps", str(args.online_steps), "--run-dir", str(od), *common, *comp]
                         steps.append((cmd, od / "summary.json", od, "online.pt"))
                         jobs.append((f"{env}-{level}-awac-{seed}", steps))
                         continue

@@ -72,6 +72,8 @@ class Args(C.RunFlags):
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__awac__<seed>)"""
+    compile: bool = False
+    """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
 
 
 class AWACPolicy(nn.Module):
@@ -206,6 +208,7 @@ def main():
     def save_online(step):
         save(step, "online")
 
+    step_fn = C.compiled(update, net, opts, device) if args.compile else update
     t0, timer = time.time(), C.Timer(device)
     guard = C.FiniteGuard(args.check_every, off_path, (actor, qf))
     # ---- offline ---------------------------------------------------------------------------
@@ -214,7 +217,7 @@ def main():
             do_eval("offline", 0)
         for it in run.steps(off_start, args.offline_steps, save_offline, desc="awac offline"):
             with timer:
-                out = update(net, opts, rb.sample(args.batch_size), args)
+                out = step_fn(net, opts, rb.sample(args.batch_size), args)
             done = it + 1
             guard.update(done, out)
             if done % 1000 == 0:
@@ -240,7 +243,7 @@ def main():
         # a time-limit truncation is not a terminal: the target bootstraps through it (only `terminated` ends it)
         rb.add(obs, action, reward, next_obs, terminated)
         with timer_on:
-            out = update(net, opts, rb.sample(args.batch_size), args)
+            out = step_fn(net, opts, rb.sample(args.batch_size), args)
         done = step + 1
         guard.update(args.offline_steps + done, out)
         if done % 1000 == 0:

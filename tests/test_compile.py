@@ -20,6 +20,7 @@ from conftest import C, ROOT
 
 sys.path.insert(0, str(ROOT / "baselines"))
 import aca_online  # noqa: E402
+import awac  # noqa: E402
 import cql  # noqa: E402
 import sac  # noqa: E402
 import sac_ml  # noqa: E402
@@ -154,6 +155,24 @@ def test_cql_compiled_equals_eager(fixed_noise, monkeypatch):
         runs.append((net, opts, [fn(net, opts, b, args) for b in batches()]))
     assert runs[0][0].log_lagrange.item() != 0.3  # the multiplier moved
     torch.testing.assert_close(runs[1][0].log_lagrange, runs[0][0].log_lagrange, rtol=0, atol=2e-4)
+    compare(*runs)
+
+
+def test_awac_compiled_equals_eager(monkeypatch):
+    """AWAC: the critic's step, then the actor's on advantage weights from the stepped critic."""
+    def sample(self, obs):
+        mean, log_std = self(obs)
+        return (mean + log_std.exp() * NOISE[tuple(mean.shape)]).clamp(-1.0, 1.0)
+    monkeypatch.setattr(awac.AWACPolicy, "sample", sample)
+    args = awac.Args()
+    runs = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        actor, qf = awac.AWACPolicy(OD, AD), awac.Twin(OD + AD)
+        net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False))
+        opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()))
+        fn = C.compiled(awac.update, net, opts, "cpu") if compiled else awac.update
+        runs.append((net, opts, [fn(net, opts, b, args) for b in batches()]))
     compare(*runs)
 
 

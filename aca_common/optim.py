@@ -74,7 +74,6 @@ class Optimisers(dict):
         members = list(net.named_parameters(remove_duplicate=False)) + list(net.named_buffers(remove_duplicate=False))
         names = {id(t): n for n, t in members}
         self._member_tensors = {n: t for n, t in members if t is not None}
-        self._members = list(self._member_tensors)
         self._names, self._view = {}, None
         for role, opt in self.items():
             if not isinstance(opt, torch.optim.Adam):
@@ -108,7 +107,7 @@ class Optimisers(dict):
             view, outer = {**rest, **diff}, self._view
             self._view = view
             try:
-                out = torch.func.functional_call(self.functional, {n: view[n] for n in self._members}, (loss_fn,),
+                out = torch.func.functional_call(self.functional, {n: view[n] for n in self._member_tensors}, (loss_fn,),
                                                  strict=False)
             finally:
                 self._view = outer

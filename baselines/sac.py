@@ -51,6 +51,8 @@ class Args(C.RunFlags):
     """environment steps (one update each)"""
     random_steps: int = 0
     """uniform-random actions for the first N steps (0 as in the paper's SAC; behaviour agents use 5000)"""
+    learning_starts: int = 0
+    """no update until the replay buffer holds N transitions (0: from the first full batch); refills the empty buffer of a --continue-from agent before its critic trains"""
     eval_every: int = 1000
     """evaluate every N steps (0 = only at the end)"""
     eval_episodes: int = 10
@@ -336,7 +338,7 @@ def main():
         next_obs, reward, terminated, truncated = episodes.step(action, step)
         # a time-limit truncation is not a terminal: the target bootstraps through it (only `terminated` ends it)
         rb.add(obs, action, reward, next_obs, terminated)
-        if rb.size > args.batch_size:
+        if rb.size > args.batch_size and rb.size >= args.learning_starts:
             with timer:
                 batch = rb.sample(args.batch_size)
                 out = step_fn(net, opts, batch, args, target_entropy)

@@ -31,6 +31,25 @@ def test_an_agent_continues_from_its_committed_state_without_its_buffer(tmp_path
     assert any(not torch.equal(after["actor"][k], v) for k, v in state["actor"].items())  # it trained on
 
 
+def test_learning_starts_holds_updates_until_the_buffer_refills(tmp_path):
+    """A continued agent with --learning-starts N acts with its policy but does not update until its
+    empty buffer holds N transitions: 350 new steps (more than a batch) under N = 400 leave every network
+    as it was."""
+    snaps = tmp_path / "agents" / "hopper"
+    first = ("baselines/sac.py", "--env", "hopper", "--seed", 4, "--eval-every", 50, "--eval-episodes", 1,
+             "--snapshot-every", 50, "--ckpt-every", 50, "--snapshot-dir", snaps)
+    p = run_script(*first, "--total-steps", 300, "--run-dir", tmp_path / "run-a")
+    assert p.returncode == 0, p.stderr[-2000:]
+    state = C.load_checkpoint(snaps / "agent_state.pt", phases=("online",))
+    p = run_script(*first, "--total-steps", 650, "--run-dir", tmp_path / "run-b", "--learning-starts", 400,
+                   "--continue-from", snaps / "agent_state.pt")
+    assert p.returncode == 0, p.stderr[-2000:]
+    after = C.load_checkpoint(snaps / "agent_state.pt")
+    assert after["step"] == 650 and after["updates"] == state["updates"]
+    for part in ("actor", "qf"):
+        assert all(torch.equal(after[part][k], v) for k, v in state[part].items()), part
+
+
 def test_continue_from_needs_a_snapshot_dir(tmp_path):
     p = run_script("baselines/sac.py", "--env", "hopper", "--total-steps", 5, "--continue-from", tmp_path / "x.pt",
                    "--run-dir", tmp_path / "r")

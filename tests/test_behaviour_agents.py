@@ -8,13 +8,19 @@ import torch
 from conftest import C, assert_user_error, run_script
 
 
-def test_an_agent_continues_from_its_committed_state_without_its_buffer(tmp_path):
+def first_300_steps(tmp_path, seed, every):
+    """A hopper agent's first 300 steps, snapshots and checkpoints every `every`; its command (for
+    the continuation), its snapshot dir and the committed state it leaves there."""
     snaps = tmp_path / "agents" / "hopper"
-    first = ("baselines/sac.py", "--env", "hopper", "--seed", 3, "--eval-every", 20, "--eval-episodes", 1,
-             "--snapshot-every", 20, "--ckpt-every", 20, "--snapshot-dir", snaps)
+    first = ("baselines/sac.py", "--env", "hopper", "--seed", seed, "--eval-every", every, "--eval-episodes", 1,
+             "--snapshot-every", every, "--ckpt-every", every, "--snapshot-dir", snaps)
     p = run_script(*first, "--total-steps", 300, "--run-dir", tmp_path / "run-a")
     assert p.returncode == 0, p.stderr[-2000:]
-    state = C.load_checkpoint(snaps / "agent_state.pt", phases=("online",))
+    return first, snaps, C.load_checkpoint(snaps / "agent_state.pt", phases=("online",))
+
+
+def test_an_agent_continues_from_its_committed_state_without_its_buffer(tmp_path):
+    first, snaps, state = first_300_steps(tmp_path, 3, 20)
     assert state["step"] == 300 and "buffer" not in state and "qf" in state and "optimizers" in state
     assert "buffer" in C.load_checkpoint(tmp_path / "run-a" / "online.pt")  # the run's own keeps it
     # another machine: a new run dir, the committed snapshot dir
@@ -35,12 +41,7 @@ def test_learning_starts_holds_updates_until_the_buffer_refills(tmp_path):
     """A continued agent with --learning-starts N acts with its policy but does not update until its
     empty buffer holds N transitions: 350 new steps (more than a batch) under N = 400 leave every network
     as it was."""
-    snaps = tmp_path / "agents" / "hopper"
-    first = ("baselines/sac.py", "--env", "hopper", "--seed", 4, "--eval-every", 50, "--eval-episodes", 1,
-             "--snapshot-every", 50, "--ckpt-every", 50, "--snapshot-dir", snaps)
-    p = run_script(*first, "--total-steps", 300, "--run-dir", tmp_path / "run-a")
-    assert p.returncode == 0, p.stderr[-2000:]
-    state = C.load_checkpoint(snaps / "agent_state.pt", phases=("online",))
+    first, snaps, state = first_300_steps(tmp_path, 4, 50)
     p = run_script(*first, "--total-steps", 650, "--run-dir", tmp_path / "run-b", "--learning-starts", 400,
                    "--continue-from", snaps / "agent_state.pt")
     assert p.returncode == 0, p.stderr[-2000:]

@@ -69,6 +69,9 @@ class Args:
     """build into the built-in cache ($ACA_DATA_DIR or ~/.cache/aca/datasets) under its cache-key names (--out unused)"""
     threads: int = 1
     """torch CPU threads"""
+    replay_until: Optional[int] = None
+    """rebuild an agent's replay buffer: medium-replay's recipe over the training run up to this step (not up to
+    medium), one transition per step, into <out>/<env>-replay-<step>.hdf5 (for baselines/sac.py --prefill)"""
     replay_recipe: Literal["episodes", "chunks"] = "episodes"
     """medium-replay: episodes (each snapshot's share in whole episodes, one env, as a replay buffer holds them) or
     chunks (each share in 16 envs cut at the share's end: the recipe before, whose cut episodes score low)"""
@@ -231,11 +234,13 @@ def reference_returns(env: str, snapshots_dir: Path, episodes: int = 20, seed: i
 
 
 def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level: Optional[int] = None,
-                seed: int = 0, refs: Optional[tuple] = None, replay_recipe: str = "episodes") -> Path:
+                seed: int = 0, refs: Optional[tuple] = None, replay_recipe: str = "episodes",
+                replay_until: Optional[int] = None) -> Path:
     """Write one D4RL-layout HDF5 file for env/level built from the behaviour snapshots.
     medium-replay with `replay_recipe` "episodes" runs each snapshot's share of the training steps as
     whole episodes in one env, in training order (a share overshot by its last episode is taken from
-    the next one), and cuts only the file's last episode at D4RL's size: what a replay buffer holds."""
+    the next one), and cuts only the file's last episode at D4RL's size: what a replay buffer holds.
+    `replay_until`: medium-replay of the training run up to that step instead of up to medium."""
     info = C.check_env_level(env, level)
     snapshots = Path(snapshots) if snapshots is not None else C.agents_dir() / env
     if not (snapshots / "manifest.json").is_file():
@@ -251,12 +256,14 @@ def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level:
     elif level == "medium-expert":
         parts = [(picks["medium"], n // 2, False), (picks["expert"], n - n // 2, False)]
     else:  # medium-replay: the training run up to medium; snapshot i stands for steps [s_i, s_i+1)
-        replay = picks["replay"]
+        replay = picks["replay"] if replay_until is None else \
+            sorted((s for s in man["snapshots"] if s["step"] <= replay_until), key=lambda s: s["step"])
         steps = [s["step"] for s in replay]
+        ends = steps[1:] + ([] if replay_until is None else [replay_until])  # the last one up to replay_until
         spans = [(None, man.get("random_steps", 0))] if man.get("random_steps", 0) else []
-        for i, snap in enumerate(replay[:-1]):
+        for i, snap in enumerate(replay[:len(ends)]):
             lo = max(steps[i], man.get("random_steps", 0))
-            spans.append((snap, max(steps[i + 1] - lo, 0)))
+            spans.append((snap, max(ends[i] - lo, 0)))
         spans = [sp for sp in spans if sp[1] > 0] or [(replay[-1], 1)]
         total = sum(c for _, c in spans)
         counts = [int(c / total * n) for _, c in spans]
@@ -305,7 +312,8 @@ def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level:
         md.attrs["provenance"] = json.dumps(dict(
             builder="aca make_dataset", snapshots=[None if s is None else s["file"] for s, _, _ in parts],
             steps=[c for _, c, _ in parts], rows=rows, seed=seed, d4rl_procedure=True,
-            actions="sampled from stochastic policy", **({"replay_recipe": replay_recipe} if level == "medium-replay" else {})))
+            actions="sampled from stochastic policy", **({"replay_recipe": replay_recipe} if level == "medium-replay" else {}),
+            **({"replay_until": replay_until} if replay_until is not None else {})))
     install(tmp, out_path, env, level)
     return out_path
 
@@ -410,7 +418,14 @@ def main():
     if args.measure_snapshots:
         return measure_snapshots(args.env, snaps, args.measure_episodes, args.seed)
     out = Path(args.out)
-    if args.cache:  # the built-in cache, under the names scripts look for; present levels are kept
+    if args.replay_until is not None:
+        if args.cache or args.steps_per_level is not None:
+            raise C.UserError("--replay-until writes one transition per training step into --out; drop --cache / "
+                              "--steps-per-level")
+        if args.replay_until <= 0:
+            raise C.UserError(f"--replay-until {args.replay_until}: give the agent's step (a positive number)")
+        targets = {"medium-replay": out / f"{args.env}-replay-{args.replay_until}.hdf5"}
+    elif args.cache:  # the built-in cache, under the names scripts look for; present levels are kept
         if args.replay_recipe != "episodes":
             raise C.UserError("--cache builds the built-in data, whose medium-replay is in whole episodes; drop "
                               "--replay-recipe, or build the other recipe into --out")
@@ -452,8 +467,8 @@ def main():
                 parts.append(C.read_d4rl_hdf5(src, args.env, lv))
             concat_levels(parts, path)
         else:
-            build_level(args.env, level, path, snapshots=snaps, steps_per_level=args.steps_per_level,
-                        seed=args.seed, refs=refs, replay_recipe=args.replay_recipe)
+            build_level(args.env, level, path, snapshots=snaps, seed=args.seed, refs=refs, replay_recipe=args.replay_recipe,
+                        steps_per_level=args.replay_until or args.steps_per_level, replay_until=args.replay_until)
         print(describe(path, args.env, level), flush=True)
     if tmpdir is not None:
         shutil.rmtree(tmpdir)

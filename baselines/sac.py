@@ -81,6 +81,8 @@ class Args(C.RunFlags):
     """steps between snapshots (with --snapshot-dir)"""
     continue_from: Optional[str] = None
     """a behaviour agent's agent_state.pt (its --snapshot-dir's): continue that agent in a new run dir, with an empty replay buffer"""
+    prefill: Optional[str] = None
+    """with --continue-from: a dataset put into the replay buffer first, the agent's buffer rebuilt from its snapshots (make_dataset.py --replay-until STEP)"""
     ckpt_every: int = 10_000
     """steps between resumable checkpoints (0 = only at the end)"""
     check_every: int = 1000
@@ -291,6 +293,14 @@ def main():
 
     if args.continue_from is not None and (args.ckpt is not None or args.snapshot_dir is None):
         raise C.UserError("--continue-from continues a behaviour agent: it needs --snapshot-dir and no --ckpt")
+    if args.prefill is not None:  # the continued agent's history in place of its lost buffer (on --resume: restored below)
+        if args.continue_from is None:
+            raise C.UserError("--prefill refills a --continue-from agent's buffer; add --continue-from, or drop --prefill")
+        pre = C.resolve_dataset(env_name, None, args.prefill)
+        if pre.env_id != env_id:
+            raise C.UserError(f"--prefill {args.prefill} holds {pre.env_id} data, the agent acts in {env_id}; "
+                              "rebuild it from this agent's snapshots")
+        rb.add_dataset(pre)
     snaps = None if args.snapshot_dir is None else C.PolicySnapshots(
         args.snapshot_dir, args.resume or args.continue_from is not None, env_name, env_id, args.seed,
         args.eval_episodes, args.random_steps)

@@ -3,6 +3,7 @@
 
 import json
 
+import h5py
 import torch
 
 from conftest import C, assert_user_error, run_script
@@ -55,3 +56,28 @@ def test_continue_from_needs_a_snapshot_dir(tmp_path):
     p = run_script("baselines/sac.py", "--env", "hopper", "--total-steps", 5, "--continue-from", tmp_path / "x.pt",
                    "--run-dir", tmp_path / "r")
     assert_user_error(p, "--snapshot-dir")
+
+
+def test_a_continued_agent_refills_its_buffer_from_its_own_snapshots(tmp_path):
+    """make_dataset.py --replay-until T rolls each snapshot out for the steps it stood for (snapshot
+    i for [s_i, s_i+1), the last up to T): one transition per training step; sac.py --prefill puts
+    them into the continued agent's buffer before its own steps."""
+    first, snaps, state = first_300_steps(tmp_path, 5, 50)
+    p = run_script("make_dataset.py", "--env", "hopper", "--snapshots", snaps, "--replay-until", 300,
+                   "--out", tmp_path / "data")
+    assert p.returncode == 0, p.stderr[-2000:]
+    path = tmp_path / "data" / "hopper-replay-300.hdf5"
+    ds = C.read_d4rl_hdf5(path, "hopper", "medium-replay")
+    assert len(ds) == 300
+    with h5py.File(path, "r") as f:
+        prov = json.loads(f["metadata"].attrs["provenance"])
+    assert prov["snapshots"] == [f"policy_{s:07d}.pt" for s in range(0, 300, 50)] and prov["steps"] == [50] * 6
+    assert prov["replay_until"] == 300 and sum(prov["rows"]) == 300
+    p = run_script(*first, "--total-steps", 400, "--run-dir", tmp_path / "run-b", "--continue-from",
+                   snaps / "agent_state.pt", "--prefill", path)
+    assert p.returncode == 0, p.stderr[-2000:]
+    buf = C.load_checkpoint(tmp_path / "run-b" / "online.pt")["buffer"]
+    assert buf["size"] == 300 + 100
+    assert torch.equal(buf["obs"][:300], torch.as_tensor(ds.observations))  # the refill first, then its own steps
+    p = run_script(*first, "--total-steps", 400, "--run-dir", tmp_path / "run-c", "--prefill", path)
+    assert_user_error(p, "--continue-from")

@@ -65,6 +65,8 @@ class Args:
     describe: bool = False
     """print what the files already in --out for --levels hold (episodes, complete episodes, their mean return and
     scores: the lines a build ends with) and exit, building nothing"""
+    files: tuple[str, ...] = ()
+    """with --describe: these datasets instead of --out's (paths, d4rl:<env>-<level>-v2, minari:<id>), D4RL's own too"""
     cache: bool = False
     """build into the built-in cache ($ACA_DATA_DIR or ~/.cache/aca/datasets) under its cache-key names (--out unused)"""
     threads: int = 1
@@ -363,7 +365,12 @@ def describe(path, env: str, level: str) -> str:
     mean return and D4RL- / own-reference-normalised scores, of its complete episodes for a level
     rolled out from one policy, of all its episodes for medium-replay (many short rollouts, one per
     snapshot and env, whose complete episodes are mostly the early failures)."""
-    ds = C.read_d4rl_hdf5(path, env, level)
+    return describe_dataset(C.read_d4rl_hdf5(path, env, level), path)
+
+
+def describe_dataset(ds: C.Dataset, name) -> str:
+    """`describe`'s line for a dataset already read (any source; its own level decides the mean)."""
+    level = ds.level
     rets, whole = ds.episode_returns(), complete_episodes(ds)
     all_mean = f"{rets.mean():.1f} over all"
     whole_mean = f"{rets[whole].mean():.1f} over the complete ones" if whole.any() else None
@@ -372,7 +379,7 @@ def describe(path, env: str, level: str) -> str:
     else:
         ret, means = rets[whole].mean(), f"{whole_mean} ({all_mean})"
     own = ds.own_score(ret)
-    return (f"{path}: {len(ds)} transitions, {len(rets)} episodes ({whole.sum()} complete), mean return {means}, "
+    return (f"{name}: {len(ds)} transitions, {len(rets)} episodes ({whole.sum()} complete), mean return {means}, "
             f"D4RL score {ds.score(ret):.1f}" + ("" if own is None else f", own-reference score {own:.1f}"))
 
 
@@ -402,6 +409,12 @@ def main():
     C.check_env_level(args.env, "medium")
     for level in args.levels:
         C.check_env_level(args.env, level)
+    if args.files and not args.describe:
+        raise C.UserError("--files names datasets for --describe; add --describe")
+    if args.describe and args.files:  # any datasets, D4RL's among them: the same line
+        for spec in args.files:
+            print(describe_dataset(C.resolve_dataset(args.env, None, spec, quiet=True), spec), flush=True)
+        return
     if args.describe:  # files already built: no behaviour agent needed
         files = {lv: Path(args.out) / f"{args.env}-{lv}.hdf5" for lv in args.levels}
         missing = [str(p) for p in files.values() if not p.is_file()]

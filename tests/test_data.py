@@ -330,6 +330,27 @@ def test_complete_episodes_leave_out_the_budget_cut(tmp_path):
     assert f"D4RL score {C.normalized_score(every, ds.ref_min, ds.ref_max):.1f}" in line
 
 
+def test_describe_prints_the_same_line_for_any_file(tmp_path):
+    """--describe --files reads any dataset (here a D4RL-named file): its level from the name, the
+    mean over complete episodes for medium, over all of them for medium-replay."""
+    n, ep = 1500, 500  # three 500-step episodes, each ended by a termination, rewards 1, 2, 3 per step
+    paths = [write_d4rl(tmp_path / f"hopper_{lv}-v2.hdf5", n=n, ep_len=ep) for lv in ("medium", "medium-replay")]
+    for path in paths:
+        with h5py.File(path, "r+") as f:
+            term = np.zeros(n, bool)
+            term[ep - 1::ep] = True
+            f["terminals"][...], f["timeouts"][...] = term, np.zeros(n, bool)
+            f["rewards"][...] = np.repeat(np.arange(1, 4, dtype=np.float32), ep)
+            f["observations"][1:] = f["next_observations"][:-1]  # rows continue each other
+    p = run_script("make_dataset.py", "--describe", "--files", *paths)
+    assert p.returncode == 0, p.stderr[-2000:]
+    lines = p.stdout.strip().splitlines()
+    mean = (500.0 + 1000.0 + 1500.0) / 3
+    assert lines[0].startswith(f"{paths[0]}: 1500 transitions, 3 episodes (3 complete), mean return {mean:.1f} over the complete ones")
+    assert f"mean return {mean:.1f} over all (" in lines[1]
+    assert_user_error(run_script("make_dataset.py", "--files", paths[0]), "--describe")
+
+
 def test_describe_names_missing_files(tmp_path):
     p = run_script("make_dataset.py", "--env", "hopper", "--out", tmp_path, "--levels", "medium", "--describe")
     assert_user_error(p, "hopper-medium.hdf5")

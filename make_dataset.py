@@ -250,7 +250,7 @@ def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level:
                         f"--env {env} --random-steps 5000 --snapshot-dir {snapshots}`")
     man = C.load_manifest(snapshots)
     picks = C.pick_snapshots(man)
-    n = C.level_size(env, level, steps_per_level)
+    n = replay_until if replay_until is not None else C.level_size(env, level, steps_per_level)  # one row per step
     if level == "random":
         parts = [(None, n, True)]
     elif level in ("medium", "expert"):
@@ -480,8 +480,8 @@ def main():
                 parts.append(C.read_d4rl_hdf5(src, args.env, lv))
             concat_levels(parts, path)
         else:
-            build_level(args.env, level, path, snapshots=snaps, seed=args.seed, refs=refs, replay_recipe=args.replay_recipe,
-                        steps_per_level=args.replay_until or args.steps_per_level, replay_until=args.replay_until)
+            build_level(args.env, level, path, snapshots=snaps, steps_per_level=args.steps_per_level, seed=args.seed,
+                        refs=refs, replay_recipe=args.replay_recipe, replay_until=args.replay_until)
         print(describe(path, args.env, level), flush=True)
     if tmpdir is not None:
         shutil.rmtree(tmpdir)

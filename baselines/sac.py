@@ -293,14 +293,8 @@ def main():
 
     if args.continue_from is not None and (args.ckpt is not None or args.snapshot_dir is None):
         raise C.UserError("--continue-from continues a behaviour agent: it needs --snapshot-dir and no --ckpt")
-    if args.prefill is not None:  # the continued agent's history in place of its lost buffer (on --resume: restored below)
-        if args.continue_from is None:
-            raise C.UserError("--prefill refills a --continue-from agent's buffer; add --continue-from, or drop --prefill")
-        pre = C.resolve_dataset(env_name, None, args.prefill)
-        if pre.env_id != env_id:
-            raise C.UserError(f"--prefill {args.prefill} holds {pre.env_id} data, the agent acts in {env_id}; "
-                              "rebuild it from this agent's snapshots")
-        rb.add_dataset(pre)
+    if args.prefill is not None and args.continue_from is None:
+        raise C.UserError("--prefill refills a --continue-from agent's buffer; add --continue-from, or drop --prefill")
     snaps = None if args.snapshot_dir is None else C.PolicySnapshots(
         args.snapshot_dir, args.resume or args.continue_from is not None, env_name, env_id, args.seed,
         args.eval_episodes, args.random_steps)
@@ -311,6 +305,12 @@ def main():
     portable = {k: m for k, m in modules.items() if k != "buffer"}  # what another machine needs to continue
     if st is None and args.continue_from is not None:  # an agent's state without its replay buffer
         st = run.restore(args.continue_from, "online", script, portable, opts, (obs_dim, act_dim, env_id), carry=True)
+        if args.prefill is not None:  # its history in place of the lost buffer (a --resume restores its own instead)
+            pre = C.resolve_dataset(env_name, None, args.prefill)
+            if pre.env_id != env_id:
+                raise C.UserError(f"--prefill {args.prefill} holds {pre.env_id} data, the agent acts in {env_id}; "
+                                  "rebuild it from this agent's snapshots")
+            rb.add_dataset(pre)
     start_step, global_update = (st["step"], st["updates"]) if st else (0, 0)
     diag_states = C.diagnostic_states(ds, device) if ds is not None else None
     diag_gen = torch.Generator(device=device)

@@ -466,9 +466,10 @@ def transfer_drop(recs, out: Path, first: int, last_offline: int = 10) -> str:
 
 def figure2(recs, out: Path) -> Path:
     """Figure 2's layout: a grid of panels, levels by rows and envs (with their dataset source
-    where it varies) by columns; each panel the offline phase left of the transfer (x < 0: offline
-    updates before it) and the online phase right of it (x > 0: online steps), thousands of
-    steps, mean with a std band over seeds; one legend below the panels."""
+    where it varies) by columns, where the datasets fill that grid; otherwise the panels side by
+    side, three to a row, in the same order. Each panel the offline phase left of the transfer
+    (x < 0: offline updates before it) and the online phase right of it (x > 0: online steps),
+    thousands of steps, mean with a std band over seeds; one legend below the panels."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -479,40 +480,54 @@ def figure2(recs, out: Path) -> Path:
     level_rank = {lv: i for i, lv in enumerate(C.LEVELS)}
     levels = sorted({r["level"] for r in recs}, key=lambda lv: (level_rank.get(lv, 9), lv))
     cols = sorted({r["dataset"].replace(f"-{r['level']}", "", 1) for r in recs})
-    ncol = max(1, min(len(methods), 3 * len(cols)))  # legend entries per row, about 1.5 inches each
+    panels = {}  # (level, env column) -> its runs, in the grid's order
+    for lv in levels:
+        for col in cols:
+            rs = [r for r in recs if r["level"] == lv and r["dataset"].replace(f"-{lv}", "", 1) == col]
+            if rs:
+                panels[(lv, col)] = rs
+    if len(panels) == len(levels) * len(cols):  # the full grid
+        where = {(lv, col): (i, j) for i, lv in enumerate(levels) for j, col in enumerate(cols)}
+        nrow, npcol = len(levels), len(cols)
+    else:  # a sparse grid would be mostly empty panels
+        npcol = min(3, len(panels))
+        where = {key: divmod(n, npcol) for n, key in enumerate(panels)}
+        nrow = -(-len(panels) // npcol)
+    ncol = max(1, min(len(methods), 3 * npcol))  # legend entries per row, about 1.5 inches each
     legend_in = 0.22 * -(-len(methods) // ncol) + 0.15  # inches below the panels for the legend
-    height = 3.0 * len(levels) + legend_in
-    fig, axes = plt.subplots(len(levels), len(cols), figsize=(4.6 * len(cols), height), squeeze=False)
+    height = 3.0 * nrow + legend_in
+    fig, axes = plt.subplots(nrow, npcol, figsize=(4.6 * npcol, height), squeeze=False)
+    used = set(where.values())
+    for i in range(nrow):
+        for j in range(npcol):
+            if (i, j) not in used:
+                axes[i, j].axis("off")
     rows = []  # the numbers behind the figure, in curves.csv
-    for i, lv in enumerate(levels):
-        for j, col in enumerate(cols):
-            ax = axes[i, j]
-            panel = [r for r in recs if r["level"] == lv and r["dataset"].replace(f"-{lv}", "", 1) == col]
-            if not panel:
-                ax.axis("off")
-                continue
-            ds = panel[0]["dataset"]
-            for m in methods:
-                rs = [r for r in panel if r["method"] == m]
-                for phase in ("offline", "online"):
-                    curves = [r[phase] for r in rs if r[phase]]
-                    if not curves:
-                        continue
-                    n = min(len(c) for c in curves)
-                    steps = np.array([e["step"] for e in curves[0][:n]], dtype=float)
-                    ys = np.array([[e["score"] for e in c[:n]] for c in curves])
-                    x = (steps - steps.max() if phase == "offline" else steps) / 1000.0
-                    mu, sd = ys.mean(0), ys.std(0)
-                    rows += [dict(dataset=ds, method=m, phase=phase, step=int(st), seeds=len(ys), mean=a, std=b)
-                             for st, a, b in zip(steps, mu, sd)]
-                    ax.plot(x, mu, color=colors[m], lw=1.2)
-                    ax.fill_between(x, mu - sd, mu + sd, color=colors[m], alpha=0.15, lw=0)
-            ax.axvline(0.0, color="k", lw=0.8, ls="--")
-            ax.set_title(ds, fontsize=10)
-            if j == 0:
-                ax.set_ylabel("normalised score")
-            if i == len(levels) - 1:
-                ax.set_xlabel("thousand steps (offline < 0 < online)")
+    for key, panel in panels.items():
+        i, j = where[key]
+        ax = axes[i, j]
+        ds = panel[0]["dataset"]
+        for m in methods:
+            rs = [r for r in panel if r["method"] == m]
+            for phase in ("offline", "online"):
+                curves = [r[phase] for r in rs if r[phase]]
+                if not curves:
+                    continue
+                n = min(len(c) for c in curves)
+                steps = np.array([e["step"] for e in curves[0][:n]], dtype=float)
+                ys = np.array([[e["score"] for e in c[:n]] for c in curves])
+                x = (steps - steps.max() if phase == "offline" else steps) / 1000.0
+                mu, sd = ys.mean(0), ys.std(0)
+                rows += [dict(dataset=ds, method=m, phase=phase, step=int(st), seeds=len(ys), mean=a, std=b)
+                         for st, a, b in zip(steps, mu, sd)]
+                ax.plot(x, mu, color=colors[m], lw=1.2)
+                ax.fill_between(x, mu - sd, mu + sd, color=colors[m], alpha=0.15, lw=0)
+        ax.axvline(0.0, color="k", lw=0.8, ls="--")
+        ax.set_title(ds, fontsize=10)
+        if j == 0:
+            ax.set_ylabel("normalised score")
+        if (i + 1, j) not in used:  # the lowest panel of its column
+            ax.set_xlabel("thousand steps (offline < 0 < online)")
     handles = [plt.Line2D([], [], color=colors[m], lw=2) for m in methods]
     fig.legend(handles, methods, loc="lower center", ncol=ncol, fontsize=9, frameon=False)
     fig.tight_layout(rect=(0, legend_in / height, 1, 1))

@@ -5,6 +5,7 @@ loop applies it, App. F's beta x 1.5, and report.py's statistics on a synthetic 
 import csv
 import json
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -356,6 +357,36 @@ def test_report_keeps_dataset_sources_apart_and_draws_the_grid(tmp_path):
     agg = list(csv.DictReader((tmp_path / "rep" / "aggregate.csv").open()))
     assert agg[0]["runs"] == "3" and float(agg[0]["final_iqm"]) == pytest.approx(21.0)
     assert (tmp_path / "rep" / "figure2.png").stat().st_size > 10_000
+
+
+def _png_size(path):
+    """(width, height) in pixels from a PNG's IHDR chunk."""
+    head = Path(path).read_bytes()[:24]
+    assert head[:8] == b"\x89PNG\r\n\x1a\n"
+    return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+
+
+@pytest.mark.parametrize("datasets,panels", [
+    (["hopper-medium", "hopper-expert", "walker2d-medium", "walker2d-expert"], (2, 2)),  # the full grid
+    (["hopper-medium", "walker2d-expert"], (1, 2)),  # a diagonal: side by side, not a 2 x 2 grid
+    (["hopper-medium", "hopper-expert", "walker2d-expert", "halfcheetah-medium"], (2, 3)),  # 4 of 6: three to a row
+])
+def test_figure_is_the_level_by_env_grid_only_where_the_datasets_fill_it(tmp_path, datasets, panels):
+    runs = tmp_path / "runs"
+    for i, ds in enumerate(datasets):
+        env, lv = ds.split("-", 1)
+        d = runs / f"r{i}"
+        d.mkdir(parents=True)
+        (d / "evals.csv").write_text("phase,step,return_mean,return_std,normalized_score\n"
+                                     "online,0,1,0,10\nonline,1000,1,0,20\n")
+        (d / "summary.json").write_text(json.dumps(dict(method="SAC->ACA", env=env, level=lv, seed=1, dataset=ds,
+                                                        final_normalized_score=20.0, offline_normalized_score=10.0)))
+    p = run_script("report.py", runs, "--out", tmp_path / "rep")
+    assert p.returncode == 0, p.stderr[-2000:]
+    rows, cols = panels
+    legend_in = 0.22 + 0.15  # one method: one legend row
+    w, h = _png_size(tmp_path / "rep" / "figure2.png")
+    assert w == pytest.approx(4.6 * cols * 110, abs=1) and h == pytest.approx((3.0 * rows + legend_in) * 110, abs=1)
 
 
 def test_track_syncs_tensorboard_to_wandb_offline(tmp_path):

@@ -28,6 +28,18 @@ python baselines/sac.py --ckpt $OFF/offline.pt --seed $SEED --run-dir $R/${ENV}-
 # fragility beside the earlier medium data's (fragility_hopper-medium.md)
 python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/hopper-medium__sac_ml__1/offline.pt \
     > results/aca-vs-sac-protocol/fragility_${ENV}-${LEVEL}.md
+# walker2d-expert: the offline policy's fragility at the drifts its ACA run reached, beside hopper-expert's
+#    python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/hopper-expert__sac_ml__1/offline.pt \
+#        --drifts 0 0.16 0.64 1.44 2.25 > results/aca-vs-sac-protocol/fragility_walker2d-expert.md
+# walker2d-expert: short ACA variants, one change each, from the same aligned.pt, 30k online steps
+#    (the spread starts at 8k), at commit 6fc39dc with --compile; a changed setting names the method:
+#    A=$OFF/aligned.pt; V=runs/aca-vs-sac-protocol-variants
+#    python aca_online.py --ckpt $A --seed 1 --total-steps 30000 --actor-lr 1e-8 --run-dir $V/walker2d-expert__aca_online_actor_lr1e-8__1 --threads 1 --compile
+#    python align.py --ckpt $OFF/offline.pt --seed 1 --threads 1 --carry-optimizers --run-dir $V/aligned_carried
+#    python aca_online.py --ckpt $V/aligned_carried/aligned.pt --seed 1 --total-steps 30000 --run-dir $V/walker2d-expert__aca_online_carried__1 --threads 1 --compile
+#    python aca_online.py --ckpt $A --seed 1 --total-steps 30000 --alpha-lr 1e-7 --run-dir $V/walker2d-expert__aca_online_alpha_lr1e-7__1 --threads 1 --compile
+#    python aca_online.py --ckpt $A --seed 2 --total-steps 30000 --run-dir $V/walker2d-expert__aca_online_seed2__2 --threads 1 --compile
+#    python report.py results/aca-vs-sac-protocol/variants --offline-dirs results/aca-vs-sac-protocol/runs --out results/aca-vs-sac-protocol/variants/report
 # the committed copy (no replay buffers, no tensorboard events) and the report
 #    for d in $R/*__*; do mkdir -p results/aca-vs-sac-protocol/runs/$(basename $d); \
 #      cp $d/{evals.csv,diagnostics.csv,summary.json,run.json,offline.pt,aligned.pt,align_report.json} \

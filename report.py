@@ -478,14 +478,12 @@ def figure2(recs, out: Path) -> Path:
     methods = ordered({r["method"] for r in recs})
     colors = {m: plt.cm.tab10(i % 10) for i, m in enumerate(methods)}
     level_rank = {lv: i for i, lv in enumerate(C.LEVELS)}
-    levels = sorted({r["level"] for r in recs}, key=lambda lv: (level_rank.get(lv, 9), lv))
-    cols = sorted({r["dataset"].replace(f"-{r['level']}", "", 1) for r in recs})
-    panels = {}  # (level, env column) -> its runs, in the grid's order
-    for lv in levels:
-        for col in cols:
-            rs = [r for r in recs if r["level"] == lv and r["dataset"].replace(f"-{lv}", "", 1) == col]
-            if rs:
-                panels[(lv, col)] = rs
+    panels = {}  # (level, env column: the dataset less its level) -> its runs
+    for r in recs:
+        panels.setdefault((r["level"], r["dataset"].replace(f"-{r['level']}", "", 1)), []).append(r)
+    panels = dict(sorted(panels.items(), key=lambda kv: (level_rank.get(kv[0][0], 9), kv[0])))  # the grid's order
+    levels = list(dict.fromkeys(lv for lv, _ in panels))
+    cols = sorted({col for _, col in panels})
     if len(panels) == len(levels) * len(cols):  # the full grid
         where = {(lv, col): (i, j) for i, lv in enumerate(levels) for j, col in enumerate(cols)}
         nrow, npcol = len(levels), len(cols)

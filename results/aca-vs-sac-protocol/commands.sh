@@ -39,6 +39,8 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 #    python aca_online.py --ckpt $V/aligned_carried/aligned.pt --seed 1 --total-steps 30000 --run-dir $V/walker2d-expert__aca_online_carried__1 --threads 1 --compile
 #    python aca_online.py --ckpt $A --seed 1 --total-steps 30000 --alpha-lr 1e-7 --run-dir $V/walker2d-expert__aca_online_alpha_lr1e-7__1 --threads 1 --compile
 #    python aca_online.py --ckpt $A --seed 2 --total-steps 30000 --run-dir $V/walker2d-expert__aca_online_seed2__2 --threads 1 --compile
+#    python aca_online.py --ckpt $A --seed 1 --total-steps 30000 --actor-lr 3e-5 --run-dir $V/walker2d-expert__aca_online_actor_lr3e-5__1 --threads 1 --compile
+#    python aca_online.py --ckpt $A --seed 1 --total-steps 30000 --critic-lr 3e-5 --run-dir $V/walker2d-expert__aca_online_critic_lr3e-5__1 --threads 1 --compile
 #    python report.py results/aca-vs-sac-protocol/variants --offline-dirs results/aca-vs-sac-protocol/runs --out results/aca-vs-sac-protocol/variants/report
 # the committed copy (no replay buffers, no tensorboard events) and the report
 #    for d in $R/*__*; do mkdir -p results/aca-vs-sac-protocol/runs/$(basename $d); \

@@ -7,10 +7,12 @@ Writes DIR/<env>-<level>.hdf5 in D4RL's HDF5 layout (observations, actions, rewa
 next_observations, terminals, timeouts, infos/qpos, infos/qvel, infos/action_log_probs, metadata/):
   random         uniform random actions
   medium         the stable snapshot whose sampled return is closest to D4RL's medium file's
-                 (aca_common.pick_snapshots)
-  medium-replay  every snapshot up to medium, each for the share of training steps it stood for,
-                 in whole episodes (an approximation of D4RL's replay buffer, which is not kept)
-  expert         the best evaluated snapshot
+                 (aca_common.pick_snapshots), or the one levels.json pins, which may be another
+                 agent's ("../halfcheetah-s1/policy_0260000.pt")
+  medium-replay  every snapshot up to medium, of the agent that holds it, each for the share of
+                 training steps it stood for, in whole episodes (an approximation of D4RL's
+                 replay buffer, which is not kept)
+  expert         the best evaluated snapshot (or the pinned one)
   medium-expert  medium followed by expert (twice the size)
 Actions are SAMPLED from the stochastic policy, as D4RL did. The metadata holds the env id, the
 provenance, and the reference returns of a random and of the expert policy.
@@ -260,11 +262,12 @@ def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level:
     else:  # medium-replay: the training run up to medium; snapshot i stands for steps [s_i, s_i+1)
         replay = picks["replay"] if replay_until is None else \
             sorted((s for s in man["snapshots"] if s["step"] <= replay_until), key=lambda s: s["step"])
+        warmup = picks["replay_random_steps"] if replay_until is None else man.get("random_steps", 0)
         steps = [s["step"] for s in replay]
         ends = steps[1:] + ([] if replay_until is None else [replay_until])  # the last one up to replay_until
-        spans = [(None, man.get("random_steps", 0))] if man.get("random_steps", 0) else []
+        spans = [(None, warmup)] if warmup else []
         for i, snap in enumerate(replay[:len(ends)]):
-            lo = max(steps[i], man.get("random_steps", 0))
+            lo = max(steps[i], warmup)
             spans.append((snap, max(ends[i] - lo, 0)))
         spans = [sp for sp in spans if sp[1] > 0] or [(replay[-1], 1)]
         total = sum(c for _, c in spans)

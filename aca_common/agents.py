@@ -24,11 +24,30 @@ def agents_dir() -> Path:
 
 def load_manifest(snapshots_dir) -> dict:
     """A snapshot dir's manifest.json, with the level pins of levels.json beside it (if any):
-    {"medium": "<file>", "expert": "<file>"} fixes those choices once training is done."""
+    {"medium": "<file>", "expert": "<file>"} fixes those choices once training is done. A pin may
+    name another agent's snapshot of the same env by a path relative to this dir
+    ("../halfcheetah-s1/policy_0260000.pt"): that agent's snapshots are then listed under
+    "linked" (their files as paths relative to this dir), so a level and, for medium, its
+    medium-replay come from the agent that holds the pinned snapshot."""
     d = Path(snapshots_dir)
     man = json.loads((d / "manifest.json").read_text())
     if (d / "levels.json").is_file():
         man["pinned"] = json.loads((d / "levels.json").read_text())
+    for lv, f in man.get("pinned", {}).items():
+        prefix = Path(f).parent.as_posix()
+        if prefix == "." or prefix in man.get("linked", {}):
+            continue
+        other = d / prefix / "manifest.json"
+        if not other.is_file():
+            raise UserError(f"levels.json in {d} pins {lv} to {f}, but {d / prefix} holds no manifest.json; "
+                            "fix the path (relative to that levels.json) or check out that agent")
+        om = json.loads(other.read_text())
+        if om.get("env") != man.get("env"):
+            raise UserError(f"levels.json in {d} pins {lv} to {f}, an agent of {om.get('env')}, not {man.get('env')}; "
+                            "pin a snapshot of the same env")
+        man.setdefault("linked", {})[prefix] = dict(
+            random_steps=om.get("random_steps", 0),
+            snapshots=[dict(s, file=f"{prefix}/{s['file']}") for s in om["snapshots"]])
     return man
 
 
@@ -94,12 +113,14 @@ def pick_snapshots(manifest: dict) -> dict:
     target is the mean return of D4RL's medium file for the manifest's env (D4RL_MEDIUM_RETURNS),
     among the snapshots within +-15% of it; for an env D4RL has no file of, a third of the expert's
     return above the random return, among those at 0.2-0.55 of the expert's (all of them where none
-    is in the band). replay = every snapshot up to medium. levels.json ("pinned") fixes medium
-    and/or expert by file."""
+    is in the band). replay = every snapshot up to medium, of the agent that holds medium, and
+    replay_random_steps that agent's uniform-random warm-up. levels.json ("pinned") fixes medium
+    and/or expert by file, in this agent or in a linked one (`load_manifest`)."""
     snaps = sorted(manifest["snapshots"], key=lambda s: s["step"])
     if not snaps:
         raise UserError("behaviour-agent manifest lists no snapshots")
-    by_file = {s["file"]: s for s in snaps}
+    linked = manifest.get("linked", {})
+    by_file = {s["file"]: s for s in snaps} | {s["file"]: s for a in linked.values() for s in a["snapshots"]}
     pins = manifest.get("pinned", {})
     for lv, f in pins.items():
         if f not in by_file:
@@ -119,5 +140,6 @@ def pick_snapshots(manifest: dict) -> dict:
     before = [i for i, x in enumerate(snaps) if x["step"] < expert["step"]] or [snaps.index(expert)]
     band = [i for i in before if lo <= ret[i] <= hi] or before
     medium = by_file[pins["medium"]] if "medium" in pins else snaps[min(band, key=score)]
-    replay = [x for x in snaps if x["step"] <= medium["step"]]
-    return dict(expert=expert, medium=medium, replay=replay)
+    source = linked.get(Path(medium["file"]).parent.as_posix(), dict(snapshots=snaps, random_steps=manifest.get("random_steps", 0)))
+    replay = sorted((x for x in source["snapshots"] if x["step"] <= medium["step"]), key=lambda s: s["step"])
+    return dict(expert=expert, medium=medium, replay=replay, replay_random_steps=source["random_steps"])

@@ -204,6 +204,46 @@ def test_levels_json_pins_medium(tiny_agent, tmp_path):
         C.pick_snapshots(C.load_manifest(d))
 
 
+def test_a_pin_into_another_agent_takes_medium_and_its_replay_from_that_agent(tiny_agent, tmp_path):
+    """levels.json may pin medium to another agent's snapshot (a path relative to it): the medium
+    level is that snapshot's rollout, row for row as built from its own agent, and medium-replay is
+    that agent's run up to it, with that agent's uniform-random warm-up (300 of its 1000 steps up
+    to the pin: 60 of 200 rows); a path to no agent, or to another env's, is refused."""
+    import shutil
+
+    import h5py
+    import make_dataset
+
+    own, other = tmp_path / "hopper", tmp_path / "hopper-s1"
+    shutil.copytree(tiny_agent, own)
+    shutil.copytree(tiny_agent, other)
+    m = json.loads((other / "manifest.json").read_text())
+    (other / "manifest.json").write_text(json.dumps(dict(m, random_steps=300)))
+    (other / "levels.json").write_text(json.dumps({"medium": "policy_0001000.pt"}))
+    (own / "levels.json").write_text(json.dumps({"medium": "../hopper-s1/policy_0001000.pt",
+                                                 "expert": "policy_0003000.pt"}))
+    picks = C.pick_snapshots(C.load_manifest(own))
+    assert picks["medium"]["file"] == "../hopper-s1/policy_0001000.pt" and picks["expert"]["file"] == "policy_0003000.pt"
+    assert [s["file"] for s in picks["replay"]] == ["../hopper-s1/policy_0000000.pt", "../hopper-s1/policy_0001000.pt"]
+    assert picks["replay_random_steps"] == 300
+    kw = dict(steps_per_level=200, refs=(0.0, 1.0))
+    a = make_dataset.build_level("hopper", "medium", tmp_path / "a.hdf5", snapshots=own, **kw)
+    b = make_dataset.build_level("hopper", "medium", tmp_path / "b.hdf5", snapshots=other, **kw)
+    with h5py.File(a) as fa, h5py.File(b) as fb:
+        np.testing.assert_array_equal(fa["observations"][:], fb["observations"][:])
+    r = make_dataset.build_level("hopper", "medium-replay", tmp_path / "r.hdf5", snapshots=own, **kw)
+    with h5py.File(r) as f:
+        prov = json.loads(f["metadata"].attrs["provenance"])
+    assert prov["snapshots"] == [None, "../hopper-s1/policy_0000000.pt"] and prov["steps"] == [60, 140]
+    (own / "levels.json").write_text(json.dumps({"medium": "../nowhere/policy_0001000.pt"}))
+    with pytest.raises(C.UserError, match="holds no manifest"):
+        C.load_manifest(own)
+    (other / "manifest.json").write_text(json.dumps(dict(m, env="walker2d")))
+    (own / "levels.json").write_text(json.dumps({"medium": "../hopper-s1/policy_0001000.pt"}))
+    with pytest.raises(C.UserError, match="walker2d, not hopper"):
+        C.load_manifest(own)
+
+
 @pytest.mark.parametrize("name,level", [("hopper_medium_replay-v2.hdf5", "medium-replay"),
                                         ("/x/hopper_expert-v2.hdf5", "expert"), ("walker2d-medium-expert.hdf5",
                                                                                   "medium-expert"),

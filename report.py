@@ -35,6 +35,7 @@ seed says n=1 instead of a standard deviation of 0.
 from __future__ import annotations
 
 import csv
+import functools
 import json
 from collections import defaultdict
 from dataclasses import dataclass
@@ -224,9 +225,11 @@ def collect(run_dirs, offline_dirs=()) -> list:
     return recs
 
 
+@functools.lru_cache(maxsize=None)  # online runs of one offline run share it: its checkpoint is read once
 def offline_data(od: Path) -> Optional[dict]:
     """The data record of an offline run: its summary.json's or run.json's, else what its checkpoint's
-    meta says it trained on (runs made before the records named their data); None where none says."""
+    meta says it trained on (runs made before the records named their data); None where none says.
+    Read-only for callers (cached)."""
     for name in ("summary.json", "run.json"):
         try:
             data = json.loads((od / name).read_text()).get("data")

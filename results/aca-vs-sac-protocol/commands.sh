@@ -13,6 +13,10 @@ LEVEL=${LEVEL:-medium}   # medium | expert
 SEED=${SEED:-1}
 OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 # the built-in data at this commit's pins (make_dataset.py --describe prints a built file's scores)
+# halfcheetah-expert seed 1: the offline phase runs at commit 402d5fb with --compile (its expert level
+# is the same file at later commits: the medium re-pin changes only medium, medium-replay and
+# medium-expert), with --resume from its committed checkpoint where a machine was lost:
+#   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/halfcheetah-expert__sac_ml__1 $R/
 # walker2d-expert seed 1: ran at commit 6fc39dc with --compile (500k, finished, aligned); its online
 # phases start from the committed offline.pt and aligned.pt, after
 #   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/walker2d-expert__sac_ml__1 $R/

@@ -1,6 +1,7 @@
 """Reading D4RL / Minari / built-in data, validation, and one-line errors."""
 
 import json
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -447,3 +448,20 @@ def test_trained_data_is_the_checkpoints_data_record():
     assert C.trained_data(meta) == dict(source="builtin:hopper-medium", file="hopper-medium-0123456789.hdf5",
                                         transitions=1000, snapshots=["policy_0200000.pt"])
     assert C.trained_data({}) is None
+
+
+def test_every_committed_agent_pins_snapshots_it_has():
+    """Each committed behaviour agent's levels.json names snapshots its manifest lists and whose
+    files are committed (a pin into another agent too), and the built-in levels of each env come
+    from agents/<env>."""
+    root = Path(__file__).resolve().parents[1] / "agents"
+    dirs = sorted(p.parent for p in root.glob("*/manifest.json"))
+    assert {d.name for d in dirs} >= {"hopper", "walker2d", "halfcheetah"}
+    for d in dirs:
+        man = C.load_manifest(d)
+        picks = C.pick_snapshots(man)
+        for snap in [picks["medium"], picks["expert"], *picks["replay"]]:
+            assert (d / snap["file"]).is_file(), f"{d.name}: {snap['file']} is not committed"
+        if (d / "levels.json").is_file():
+            pins = json.loads((d / "levels.json").read_text())
+            assert {picks[lv]["file"] for lv in pins} == set(pins.values()), d.name

@@ -212,7 +212,6 @@ def test_a_pin_into_another_agent_takes_medium_and_its_replay_from_that_agent(ti
     to the pin: 60 of 200 rows); a path to no agent, or to another env's, is refused."""
     import shutil
 
-    import h5py
     import make_dataset
 
     own, other = tmp_path / "hopper", tmp_path / "hopper-s1"
@@ -452,8 +451,7 @@ def test_trained_data_is_the_checkpoints_data_record():
 
 def test_every_committed_agent_pins_snapshots_it_has():
     """Each committed behaviour agent's levels.json names snapshots its manifest lists and whose
-    files are committed (a pin into another agent too), and the built-in levels of each env come
-    from agents/<env>."""
+    files are committed (a pin into another agent too), and each env has its agents/<env>."""
     root = Path(__file__).resolve().parents[1] / "agents"
     dirs = sorted(p.parent for p in root.glob("*/manifest.json"))
     assert {d.name for d in dirs} >= {"hopper", "walker2d", "halfcheetah"}

@@ -25,6 +25,8 @@ python sac_ml.py --env $ENV --level $LEVEL --seed $SEED --total-steps 500000 --e
 # hopper-medium seed 1: the offline phase ran eagerly at commit 355d233; alignment and both online
 # methods at commit 2f9ab61 with --compile (the same losses as eager, tests/test_compile.py; its own
 # noise stream), both methods alike
+# halfcheetah-expert seed 1: alignment and both online methods at commit 402d5fb with --compile, as its
+# offline phase
 python align.py --ckpt $OFF/offline.pt --seed $SEED --threads 1
 python aca_online.py --ckpt $OFF/aligned.pt --seed $SEED --run-dir $R/${ENV}-${LEVEL}__aca_online__${SEED} --threads 1 --compile
 python baselines/sac.py --ckpt $OFF/offline.pt --seed $SEED --run-dir $R/${ENV}-${LEVEL}__sac_from_sac_ml__${SEED} --threads 1 --compile

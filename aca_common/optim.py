@@ -69,8 +69,8 @@ class Optimisers(dict):
     # ---- the compiled path ------------------------------------------------------------------
     def use_functional(self, net: Nets) -> None:
         """Take gradients by torch.func over `net` and step Adam as tensor arithmetic (what a
-        fullgraph compile can capture). Every optimiser must be a torch.optim.Adam without
-        weight decay or amsgrad; its state is created as Adam's first step would."""
+        fullgraph compile can capture). Every optimiser must be a torch.optim.Adam without amsgrad
+        (weight decay: Adam's own L2 form); its state is created as Adam's first step would."""
         members = list(net.named_parameters(remove_duplicate=False)) + list(net.named_buffers(remove_duplicate=False))
         names = {id(t): n for n, t in members}
         self._member_tensors = {n: t for n, t in members if t is not None}
@@ -79,7 +79,7 @@ class Optimisers(dict):
             if not isinstance(opt, torch.optim.Adam):
                 raise ValueError(f"--compile steps only torch.optim.Adam; the {role} optimiser is {type(opt).__name__}")
             for group in opt.param_groups:
-                if group["weight_decay"] or group["amsgrad"] or group["maximize"]:
+                if group["amsgrad"] or group["maximize"] or group.get("decoupled_weight_decay"):
                     raise ValueError(f"--compile: the {role} optimiser uses an Adam option it does not implement")
                 for p in group["params"]:
                     if id(p) not in names:
@@ -123,10 +123,10 @@ class Optimisers(dict):
         with torch.no_grad():
             for k in roles:
                 for group in self[k].param_groups:
-                    lr, (b1, b2), eps = group["lr"], group["betas"], group["eps"]
+                    lr, (b1, b2), eps, wd = group["lr"], group["betas"], group["eps"], group["weight_decay"]
                     for p in group["params"]:
                         n = self._names[k][id(p)]
-                        adam_step(tensors[n], grads[n], {m: tensors[f"{n}/{m}"] for m in ADAM_STATE}, lr, b1, b2, eps)
+                        adam_step(tensors[n], grads[n], {m: tensors[f"{n}/{m}"] for m in ADAM_STATE}, lr, b1, b2, eps, wd)
         return (out, norm) if clip_grad_norm is not None else out
 
     def _all_tensors(self) -> dict:
@@ -142,9 +142,11 @@ class Optimisers(dict):
 ADAM_STATE = ("step", "exp_avg", "exp_avg_sq")
 
 
-def adam_step(p, g, st, lr, b1, b2, eps) -> None:
-    """torch.optim.Adam's update (no weight decay, no amsgrad) on its state tensors, in ops a
-    gradient transform can write through (no lerp_ or addcmul_: their fused forms cannot)."""
+def adam_step(p, g, st, lr, b1, b2, eps, weight_decay=0.0) -> None:
+    """torch.optim.Adam's update (weight decay as Adam's L2 term g + wd p, no amsgrad) on its state
+    tensors, in ops a gradient transform can write through (no lerp_ or addcmul_: their fused forms cannot)."""
+    if weight_decay:
+        g = g + weight_decay * p
     st["step"].add_(1)
     st["exp_avg"].mul_(b1).add_(g, alpha=1 - b1)
     st["exp_avg_sq"].mul_(b2).add_(g * g, alpha=1 - b2)

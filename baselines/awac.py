@@ -64,6 +64,8 @@ class Args(C.RunFlags):
     """policy learning rate"""
     critic_lr: float = 3e-4
     """Q learning rate"""
+    actor_weight_decay: float = 0.0
+    """the policy's Adam weight decay (L2; the paper's Table 9: 0; d3rlpy 1.1's own default: 1e-4)"""
     lam: float = 1.0
     """lambda of the advantage weights (Table 7)"""
     buffer_size: int = 1_000_000
@@ -175,7 +177,8 @@ def main():
     actor = AWACPolicy(obs_dim, act_dim).to(device)
     qf = Twin(obs_dim + act_dim).to(device)
     qf_target = copy.deepcopy(qf).requires_grad_(False)
-    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),
+    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, weight_decay=args.actor_weight_decay,
+                                              fused=True),
                         critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True))  # keyed by role, as checkpoints store them
     net = C.Nets(actor=actor, qf=qf, qf_target=qf_target)
     rb = C.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) + args.total_steps), device)
@@ -258,7 +261,9 @@ def main():
             save_online(done)
     guard.check(args.offline_steps + args.total_steps)
     save_online(args.total_steps)
-    run.finish(script="baselines/awac.py", method="AWAC", env=meta["env"], level=meta["level"], env_id=ds.env_id,
+    variants = C.changed_flags(args, ("actor_lr", "critic_lr", "actor_weight_decay", "batch_size", "lam", "gamma", "tau"))
+    method = "AWAC" + (f" [{', '.join(variants)}]" if variants else "")  # variants of the paper's settings stay apart
+    run.finish(script="baselines/awac.py", method=method, env=meta["env"], level=meta["level"], env_id=ds.env_id,
                dataset=ds.source, seed=args.seed, steps=args.total_steps, offline_steps=args.offline_steps,
                offline_normalized_score=offline_score, offline_run_dir=str(run.dir),
                updates_per_s=timer_on.rate() if timer_on.count else timer.rate(), offline_updates_per_s=timer.rate(),

@@ -158,8 +158,10 @@ def test_cql_compiled_equals_eager(fixed_noise, monkeypatch):
     compare(*runs)
 
 
-def test_awac_compiled_equals_eager(monkeypatch):
-    """AWAC: the critic's step, then the actor's on advantage weights from the stepped critic."""
+@pytest.mark.parametrize("actor_wd", [0.0, 0.5])
+def test_awac_compiled_equals_eager(monkeypatch, actor_wd):
+    """AWAC: the critic's step, then the actor's on advantage weights from the stepped critic; with
+    the actor's Adam weight decay too (large here, so that a step that ignored it would differ)."""
     def sample(self, obs):
         mean, log_std = self(obs)
         return (mean + log_std.exp() * NOISE[tuple(mean.shape)]).clamp(-1.0, 1.0)
@@ -170,7 +172,8 @@ def test_awac_compiled_equals_eager(monkeypatch):
         torch.manual_seed(0)
         actor, qf = awac.AWACPolicy(OD, AD), awac.Twin(OD + AD)
         net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False))
-        opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()))
+        opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, weight_decay=actor_wd, fused=True),
+                            critic=adam(qf.parameters()))
         fn = C.compiled(awac.update, net, opts, "cpu") if compiled else awac.update
         runs.append((net, opts, [fn(net, opts, b, args) for b in batches()]))
     compare(*runs)

@@ -105,3 +105,31 @@ def test_episodes_log_each_finished_episode_and_keep_truncation_non_terminal():
     assert log.rows == [(101, {"charts/episodic_return": 3.0, "charts/episodic_length": 2}),
                         (104, {"charts/episodic_return": 12.0, "charts/episodic_length": 3})]
     assert ep.ret == 0.0 and ep.len == 0
+
+
+def test_run_scalars_reads_each_step_from_the_latest_event_file_beside_the_first_phases_score(tmp_path):
+    """checks/run_scalars.py: the tag's value at each asked step (a resumed run's later event file
+    wins where both logged it), the first phase's evaluation at that step, "-" where either is
+    missing; a directory without evals.csv is a one-line error."""
+    import os
+    import time
+    from torch.utils.tensorboard import SummaryWriter
+    run = tmp_path / "r__awac__1"
+    run.mkdir()
+    w = SummaryWriter(str(run), filename_suffix=".a")
+    for step, v in [(1000, 1.5), (2000, 2.5)]:
+        w.add_scalar("losses/qf_values", v, step)
+    w.close()
+    first = next(run.glob("events.out.tfevents.*.a"))
+    os.utime(first, (time.time() - 60, time.time() - 60))  # the first start's file is the older one
+    w = SummaryWriter(str(run), filename_suffix=".b")
+    w.add_scalar("losses/qf_values", 7.0, 2000)  # the resumed start logs 2000 again
+    w.close()
+    (run / "evals.csv").write_text("phase,step,return_mean,return_std,normalized_score\n"
+                                   "offline,1000,10,0,12.34\noffline,3000,10,0,5\nonline,2000,10,0,99\n")
+    (run / "summary.json").write_text(json.dumps({"method": "AWAC [batch_size=1024]", "seed": 1}))
+    p = run_script("checks/run_scalars.py", run, "--steps", 1000, 2000, 3000)
+    assert p.returncode == 0, p.stderr
+    row = [line for line in p.stdout.splitlines() if line.startswith("| AWAC")]
+    assert row == ["| AWAC [batch_size=1024], seed 1 | 1.5 (12.3) | 7 (-) | - (5.0) |"], p.stdout
+    assert_user_error(run_script("checks/run_scalars.py", tmp_path), "no evals.csv")

@@ -36,10 +36,15 @@ class Args:
 
 def scalars(run_dir: Path, tag: str) -> dict:
     """step -> value of `tag` over all the run's event files (a resumed run writes one per start; a
-    later file's value wins at a step both logged)."""
+    later start's value wins at a step both logged). Files are ordered by the start time in their
+    names (events.out.tfevents.<unix time>.<host>...), which a copy or a checkout keeps."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    def started(p: Path):
+        t = p.name.split(".")[3]
+        return (int(t) if t.isdigit() else 0, p.name)
     out = {}
-    for f in sorted(run_dir.glob("events.out.tfevents.*"), key=lambda p: p.stat().st_mtime):
+    for f in sorted(run_dir.glob("events.out.tfevents.*"), key=started):
         acc = EventAccumulator(str(f), size_guidance={"scalars": 0})
         acc.Reload()
         if tag in acc.Tags().get("scalars", []):

@@ -120,11 +120,14 @@ def test_run_scalars_reads_each_step_from_the_latest_event_file_beside_the_first
     for step, v in [(1000, 1.5), (2000, 2.5)]:
         w.add_scalar("losses/qf_values", v, step)
     w.close()
-    first = next(run.glob("events.out.tfevents.*.a"))
-    os.utime(first, (time.time() - 60, time.time() - 60))  # the first start's file is the older one
     w = SummaryWriter(str(run), filename_suffix=".b")
     w.add_scalar("losses/qf_values", 7.0, 2000)  # the resumed start logs 2000 again
     w.close()
+    for f, t in ((next(run.glob("*.a")), 1700000000), (next(run.glob("*.b")), 1700000100)):  # start times in the names
+        parts = f.name.split(".")
+        f.rename(run / ".".join(parts[:3] + [str(t)] + parts[4:]))
+    later = next(run.glob("*1700000100*"))
+    os.utime(later, (time.time() - 600, time.time() - 600))  # a checkout's times say nothing: the names decide
     (run / "evals.csv").write_text("phase,step,return_mean,return_std,normalized_score\n"
                                    "offline,1000,10,0,12.34\noffline,3000,10,0,5\nonline,2000,10,0,99\n")
     (run / "summary.json").write_text(json.dumps({"method": "AWAC [batch_size=1024]", "seed": 1}))

@@ -27,6 +27,17 @@ python baselines/balanced_replay.py --ckpt $CQL/offline.pt --seed $SEED --run-di
 #    offline iterations, every 1000 online steps
 python baselines/awac.py --env hopper --level expert --seed $SEED --offline-steps 500000 --total-steps 100000 \
     --offline-eval-every 5000 --eval-every 1000 --ckpt-every 5000 --threads 1 --run-dir $R/hopper-expert__awac__${SEED} --compile
+#    Seed 1 ran at commit 7ef5838 (the same arithmetic at 6ddef16, which adds --actor-weight-decay,
+#    default 0); stopped by SIGTERM and resumed with --resume, from the committed offline.pt where a machine was lost.
+# 3b. AWAC offline, short variants (60k updates), one change each, at commit 6ddef16 (README: why its critic runs away);
+#    each also takes 1000 online steps, unused; the table: python checks/run_scalars.py
+#    results/hopper-expert-table2/runs/hopper-expert__awac__1 results/hopper-expert-table2/variants/hopper-expert__awac* \
+#    --steps 10000 20000 30000 40000 50000 60000
+V=${V:-runs/hopper-expert-table2-variants}
+A="--env hopper --level expert --offline-steps 60000 --total-steps 1000 --offline-eval-every 5000 --eval-every 1000 --ckpt-every 5000 --threads 1 --compile"
+python baselines/awac.py $A --seed 2 --run-dir $V/hopper-expert__awac__2
+python baselines/awac.py $A --seed 1 --actor-weight-decay 1e-4 --run-dir $V/hopper-expert__awac_wd1e-4__1
+python baselines/awac.py $A --seed 1 --batch-size 1024 --run-dir $V/hopper-expert__awac_batch1024__1
 # 4. the committed copy (no replay buffers) and the report, with the ACA study's runs beside them
 #    (hopper-protocol's hopper-expert runs only: its hopper-medium runs are on other data)
 #    python report.py results/hopper-expert-table2/runs results/hopper-protocol/runs/hopper-expert__* --out results/hopper-expert-table2/report

@@ -96,23 +96,6 @@ class Args:
     """replace report files in --out that report.py did not write"""
 
 
-def read_evals(run_dir: Path) -> list:
-    f = run_dir / "evals.csv"
-    if not f.is_file():
-        return []
-    bad = (f"{f} is empty, truncated or not an evals.csv (a row lacks phase/step/normalized_score); re-run or "
-           "--resume that run, or move it out of the report's folders")
-    with f.open() as fh:
-        try:
-            rows = [dict(phase=r["phase"], step=int(r["step"]), score=float(r["normalized_score"]))
-                    for r in csv.DictReader(fh)]
-        except (KeyError, TypeError, ValueError, csv.Error):
-            raise C.UserError(bad) from None
-    if not rows:
-        raise C.UserError(bad)
-    return rows
-
-
 def read_diagnostics(run_dir: Path) -> dict:
     """step -> {column: value} of an online run's diagnostics.csv (empty where it has none)."""
     f = run_dir / "diagnostics.csv"
@@ -163,7 +146,7 @@ def collect(run_dirs, offline_dirs=()) -> list:
             if missing:
                 raise C.UserError(f"{summ} lacks {', '.join(missing)}; re-run or --resume that run, or move it out of "
                                   "the report's folders")
-            ev = read_evals(d)
+            ev = C.read_evals(d)
             online = [e for e in ev if e["phase"] == "online"]
             offline = [e for e in ev if e["phase"] == "offline"]  # AWAC keeps both phases in one dir
             od = None
@@ -173,7 +156,7 @@ def collect(run_dirs, offline_dirs=()) -> list:
                     od = next((p / od.name for p in (d.parent, *map(Path, offline_dirs)) if (p / od.name).is_dir()),
                               d.parent / od.name)
             if not offline and od is not None:
-                offline = [e for e in read_evals(od) if e["phase"] == "offline"]
+                offline = [e for e in C.read_evals(od) if e["phase"] == "offline"]
                 if not offline:
                     no_curve.append((d, Path(s["offline_run_dir"]).name))
             # the data file: the run's own record, else its offline run's (an online run that read no data)

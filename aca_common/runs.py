@@ -58,6 +58,25 @@ def default_run_dir(env: str, level: str, script: str, seed: int, dataset: Optio
     return Path("runs") / f"{tag}__{script}__{seed}"
 
 
+def read_evals(run_dir: Path) -> list:
+    """A finished or running run's evals.csv as rows {phase, step, score} (empty where it has none);
+    a file that is not an evals.csv is a one-line error naming it."""
+    f = run_dir / "evals.csv"
+    if not f.is_file():
+        return []
+    bad = (f"{f} is empty, truncated or not an evals.csv (a row lacks phase/step/normalized_score); re-run or "
+           "--resume that run, or move it out of the report's folders")
+    with f.open() as fh:
+        try:
+            rows = [dict(phase=r["phase"], step=int(r["step"]), score=float(r["normalized_score"]))
+                    for r in csv.DictReader(fh)]
+        except (KeyError, TypeError, ValueError, csv.Error):
+            raise UserError(bad) from None
+    if not rows:
+        raise UserError(bad)
+    return rows
+
+
 class Run:
     """A run directory, held by one process at a time. It refuses to reuse a directory that
     already holds a run unless `resume` (continue it) or `overwrite` (replace this script's own

@@ -12,7 +12,6 @@ step; a step with no logged value or no evaluation shows "-".
 
 from __future__ import annotations
 
-import csv
 import json
 import sys
 from dataclasses import dataclass, field
@@ -54,10 +53,8 @@ def scalars(run_dir: Path, tag: str) -> dict:
 
 def evaluations(run_dir: Path) -> dict:
     """step -> normalised score of the run's first phase (offline for an offline+online script)."""
-    with open(run_dir / "evals.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    first = rows[0]["phase"] if rows else None
-    return {int(r["step"]): float(r["normalized_score"]) for r in rows if r["phase"] == first}
+    rows = C.read_evals(run_dir)
+    return {r["step"]: r["score"] for r in rows if r["phase"] == rows[0]["phase"]}
 
 
 def label(run_dir: Path) -> str:

@@ -254,7 +254,8 @@ def main():
         guard.update(args.offline_steps + done, out)
         if done % 1000 == 0:
             run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
-                          "charts/SPS": run.sps(args.offline_steps + done)}, args.offline_steps + done)
+                          "losses/qf_values": out["q"].mean().item(), "charts/SPS": run.sps(args.offline_steps + done)},
+                         args.offline_steps + done)
         if C.due(done, args.eval_every, args.total_steps):
             do_eval("online", done)
         if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)

@@ -29,6 +29,11 @@ python baselines/awac.py --env hopper --level expert --seed $SEED --offline-step
     --offline-eval-every 5000 --eval-every 1000 --ckpt-every 5000 --threads 1 --run-dir $R/hopper-expert__awac__${SEED} --compile
 #    Seed 1 ran at commit 7ef5838 (the same arithmetic at 6ddef16, which adds --actor-weight-decay,
 #    default 0); stopped by SIGTERM and resumed with --resume, from the committed offline.pt where a machine was lost.
+# 3a. AWAC with d3rlpy 1.1's default actor weight decay (1e-4), the rest at the protocol: the comparison
+#    with the paper's AWAC cell (README: why); seed 1 at commit 50aa1eb
+python baselines/awac.py --env hopper --level expert --seed $SEED --offline-steps 500000 --total-steps 100000 \
+    --offline-eval-every 5000 --eval-every 1000 --ckpt-every 5000 --threads 1 --actor-weight-decay 1e-4 \
+    --run-dir $R/hopper-expert__awac_wd1e-4__${SEED} --compile
 # 3b. AWAC offline, short variants (60k updates), one change each, at commit 6ddef16 (README: why its critic runs away);
 #    each also takes 1000 online steps, unused; the table: python checks/run_scalars.py
 #    results/hopper-expert-table2/runs/hopper-expert__awac__1 results/hopper-expert-table2/variants/hopper-expert__awac* \

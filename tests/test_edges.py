@@ -3,6 +3,7 @@ range, a policy's log_std floor above its ceiling, empty or malformed files (dat
 evals.csv, summary.json), a level that contradicts the dataset, a sweep's dataset template, and
 --bf16 where the CPU has no native bf16."""
 
+import importlib.util
 import json
 import sys
 from types import SimpleNamespace
@@ -201,3 +202,13 @@ def test_awac_logs_its_online_evaluations_after_its_offline_ones(data, tmp_path)
     acc.Reload()
     steps = [e.step for e in acc.Scalars("eval/return_mean")]
     assert steps == [0, 10, 20, 20, 30, 40], steps  # offline 0-20, online 0-20 shifted by 20
+
+
+@pytest.mark.skipif(importlib.util.find_spec("d3rlpy") is not None, reason="d3rlpy is installed here")
+def test_d3rlpy_comparison_without_d3rlpy_says_how_to_install_it(tmp_path):
+    """checks/d3rlpy_awac.py reads d3rlpy, which is not a dependency: without it, one line that
+    names it and where the install command is, exit status 2, and nothing written."""
+    out = tmp_path / "out"
+    p = run_script("checks/d3rlpy_awac.py", "--out", out)
+    assert_user_error(p, "d3rlpy 1.1", "docstring")
+    assert not out.exists()

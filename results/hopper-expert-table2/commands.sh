@@ -43,6 +43,14 @@ A="--env hopper --level expert --offline-steps 60000 --total-steps 1000 --offlin
 python baselines/awac.py $A --seed 2 --run-dir $V/hopper-expert__awac__2
 python baselines/awac.py $A --seed 1 --actor-weight-decay 1e-4 --run-dir $V/hopper-expert__awac_wd1e-4__1
 python baselines/awac.py $A --seed 1 --batch-size 1024 --run-dir $V/hopper-expert__awac_batch1024__1
+# 3c. Is it this implementation? d3rlpy 1.1.1's own AWAC on the same data at the same settings (an
+#    environment of its own: checks/d3rlpy_awac.py's docstring), seeds 1 (60k) and 2 (45k), and this
+#    repository's AWAC eagerly (no --compile), seed 1, 45k, at commit 50aa1eb; the AVX512 machine
+python checks/d3rlpy_awac.py --env hopper --level expert --steps 60000 --seed 1 --out $V/d3rlpy_awac__1
+python checks/d3rlpy_awac.py --env hopper --level expert --steps 45000 --seed 2 --out $V/d3rlpy_awac__2
+python baselines/awac.py --env hopper --level expert --seed 1 --offline-steps 45000 --total-steps 1000 --offline-eval-every 5000 \
+    --eval-every 1000 --ckpt-every 5000 --threads 1 --run-dir $V/hopper-expert__awac_eager__1
+#    (the d3rlpy logs are copied as d3rlpy_logs/; python checks/run_scalars.py reads this repository's runs only)
 # 4. the committed copy (no replay buffers) and the report, with the ACA study's runs beside them
 #    (hopper-protocol's hopper-expert runs only: its hopper-medium runs are on other data)
 #    python report.py results/hopper-expert-table2/runs results/hopper-protocol/runs/hopper-expert__* --out results/hopper-expert-table2/report

@@ -207,6 +207,10 @@ def main():
                      args.offline_steps if phase == "offline" else args.total_steps, device,
                      tb_step=step if phase == "offline" else args.offline_steps + step)
 
+    def log_losses(out, tb_step):  # both phases; tensorboard's axis: the online steps after the offline ones
+        run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
+                      "losses/qf_values": out["q"].mean().item(), "charts/SPS": run.sps(tb_step)}, tb_step)
+
     def save_offline(step):
         save(step, "offline")
 
@@ -227,8 +231,7 @@ def main():
             done = it + 1
             guard.update(done, out)
             if done % 1000 == 0:
-                run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
-                              "losses/qf_values": out["q"].mean().item(), "charts/SPS": run.sps(done)}, done)
+                log_losses(out, done)
             if C.due(done, off_eval_every, args.offline_steps):
                 do_eval("offline", done)
             if args.ckpt_every and done % args.ckpt_every == 0 and done < args.offline_steps:  # resumable (the last: below)
@@ -253,9 +256,7 @@ def main():
         done = step + 1
         guard.update(args.offline_steps + done, out)
         if done % 1000 == 0:
-            run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
-                          "losses/qf_values": out["q"].mean().item(), "charts/SPS": run.sps(args.offline_steps + done)},
-                         args.offline_steps + done)
+            log_losses(out, args.offline_steps + done)
         if C.due(done, args.eval_every, args.total_steps):
             do_eval("online", done)
         if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)

@@ -90,13 +90,13 @@ def main(args: Args) -> None:
                 n_action_samples=1, n_critics=2, use_gpu=False)
     rng = np.random.default_rng(args.seed)
     probe = rng.integers(0, len(ds), 1024)
+    probe_obs, probe_act = ds.observations[probe].astype(np.float32), ds.actions[probe].astype(np.float32)
     out.mkdir(parents=True)
     rows = []
 
     def evaluate(step):
         rets, _ = C.evaluate(_Policy(algo), info.env_id, args.eval_episodes, seed=0)
-        q = float(np.mean(algo.predict_value(ds.observations[probe].astype(np.float32),
-                                             ds.actions[probe].astype(np.float32))))
+        q = float(np.mean(algo.predict_value(probe_obs, probe_act)))
         rows.append(dict(phase="offline", step=step, return_mean=rets.mean(), return_std=rets.std(),
                          normalized_score=C.normalized_score(rets.mean(), info.ref_min, info.ref_max), qf_mean=q))
         print(f"step {step}: score {rows[-1]['normalized_score']:.1f}, mean Q {q:.4g}", flush=True)
@@ -107,7 +107,7 @@ def main(args: Args) -> None:
                                 verbose=False, show_progress=False, save_interval=10 ** 9):
         evaluate(epoch * args.eval_every)
     with open(out / "evals.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w = csv.DictWriter(f, fieldnames=[*C.EVAL_FIELDS, "qf_mean"])
         w.writeheader()
         w.writerows(rows)
     print("| step | " + " | ".join(str(r["step"]) for r in rows) + " |")

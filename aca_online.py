@@ -285,9 +285,7 @@ def diagnostics(net, batch, out: dict, k: float, beta: float, args, diag_states,
                 barrier_frac=barrier.item(), grad_r_norm=g_r.norm(dim=-1).mean().item(),
                 grad_prior_norm=g_p.norm(dim=-1).mean().item())
     if diag_states is not None:
-        with torch.no_grad():
-            p, p0 = net.actor.dist(diag_states), net.actor0.dist(diag_states)
-            diag["drift"] = ((p.mu - p0.mu) / p0.log_std.exp()).pow(2).sum(-1).mean().item()
+        diag["drift"] = C.policy_drift(net.actor, net.actor0, diag_states)
     return diag
 
 

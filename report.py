@@ -389,7 +389,7 @@ def per_run(recs, out: Path, first: int) -> str:
 
 # diagnostics.csv's columns in the order diagnostics.md shows them (a run has those of its script)
 DIAG_COLUMNS = ("k", "alpha", "td_mean", "td_std", "barrier_frac", "grad_r_norm", "grad_prior_norm", "grad_q_norm",
-                "drift")
+                "drift", "online_frac")
 
 
 def diagnostics(recs, out: Path, steps) -> str:

@@ -1,4 +1,5 @@
-"""The replay buffer, and the fixed sample of dataset states the online diagnostics use."""
+"""The replay buffer, and what the online diagnostics share: the fixed sample of dataset states,
+the policy's drift on them, and a SAC critic's TD error and action-gradient."""
 
 from __future__ import annotations
 
@@ -17,6 +18,30 @@ def diagnostic_states(ds: "Dataset", device, n: int = 2048, seed: int = 0) -> to
     g = torch.Generator().manual_seed(seed)
     idx = torch.randperm(len(ds), generator=g)[:n]
     return torch.as_tensor(ds.observations[idx.numpy()], device=device)
+
+
+def policy_drift(actor, actor0, states: torch.Tensor) -> float:
+    """How far a policy moved from where it started, on fixed states: E ||(mu - mu0) / sigma0||^2
+    over the pre-tanh Gaussians (0 where it has not moved; summed over action dimensions)."""
+    with torch.no_grad():
+        p, p0 = actor.dist(states), actor0.dist(states)
+        return ((p.mu - p0.mu) / p0.log_std.exp()).pow(2).sum(-1).mean().item()
+
+
+def sac_critic_diagnostics(actor, q_min, s: torch.Tensor, out: dict, gen: torch.Generator) -> dict:
+    """On an update's minibatch states `s` and its output `out` (q: both critics, y: the target,
+    alpha): the TD error's mean and std, alpha, and the mean norm of the action-gradient of
+    `q_min(s, a)` at policy actions a = tanh(u), u ~ pi(s), taken w.r.t. u (the variable the
+    actor's reparameterised gradient moves). u is drawn from `gen`, so the training's random
+    stream is untouched."""
+    td = (out["q"] - out["y"]).detach()
+    with torch.no_grad():
+        pi = actor.dist(s)
+        u = pi.mu + pi.log_std.exp() * torch.randn(pi.mu.shape, generator=gen, device=gen.device)
+    u = u.requires_grad_(True)
+    g_q = torch.autograd.grad(q_min(s, torch.tanh(u)).sum(), u)[0]
+    return dict(td_mean=td.mean().item(), td_std=td.std().item(), alpha=out["alpha"].item(),
+                grad_q_norm=g_q.norm(dim=-1).mean().item())
 
 
 class Staging:

@@ -16,7 +16,9 @@ original's ensemble of 5 and epoch loop are not used).
 The policy, twin Q (+targets) and the temperature's value come from the checkpoint, with fresh
 Adam states, as in every transfer of this project (--carry-optimizers carries the actor's,
 critic's and temperature's; Off2OnRL restarts its temperature at 1, which we do not).
-Balanced replay needs the offline data: --no-offline-data is refused.
+Balanced replay needs the offline data: --no-offline-data is refused. At each evaluation
+diagnostics.csv gets a row (TD error, temperature, the action-gradient of Q, the minibatch's
+online share, the running max priority, the drift from the offline policy).
 
     python baselines/balanced_replay.py --ckpt runs/hopper-medium__cql__1/offline.pt
 """
@@ -301,8 +303,19 @@ def update(net, opts, batch, off_fifo, on_fifo, args, target_entropy: float) -> 
     w_loss = opts.step(lambda: density_loss(net.wnet(s_off, a_off), net.wnet(s_on, a_on)), "density")
     with torch.no_grad():
         new_p = priorities(net.wnet(s, a), net.wnet(s_off, a_off), args.temperature)
-    return dict(alpha_loss=alpha_loss, qf_loss=q_loss, q=q, actor_loss=actor_loss, alpha=alpha,
+    return dict(alpha_loss=alpha_loss, qf_loss=q_loss, q=q, y=y, actor_loss=actor_loss, alpha=alpha,
                 density_loss=w_loss, priorities=new_p)
+
+
+def diagnostics(net, batch, out: dict, online_frac: float, max_prio: float, diag_states, gen) -> dict:
+    """At an evaluation, on the last update's minibatch: the TD error's mean and std (both
+    critics), alpha, the norm of the action-gradient of min Q at policy actions (w.r.t. the
+    pre-tanh action), the minibatch's share of online rows, the running max priority, and the
+    drift from the offline policy on dataset states, E ||(mu - mu0) / sigma0||^2 (pre-tanh)."""
+    diag = C.sac_critic_diagnostics(net.actor, lambda s, a: net.qf(torch.cat([s, a], -1), detach=True).min(0).values,
+                                    batch[0], out, gen)
+    return dict(diag, online_frac=online_frac, max_priority=max_prio,
+                drift=C.policy_drift(net.actor, net.actor0, diag_states))
 
 
 def main():
@@ -324,6 +337,7 @@ def main():
                    data=ds.identity(), env_id=ds.env_id)
 
     actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
+    actor0 = Actor.from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)  # for the drift
     qf = Twin(obs_dim + act_dim).to(device)
     qf.load_state_dict(blob["qf"])
     qf_target = copy.deepcopy(qf).requires_grad_(False)
@@ -338,7 +352,7 @@ def main():
         carried = C.carry_optimizers(opts, blob.get("optimizers", {})) if args.carry_optimizers else []
         C.say_carried(carried)
     target_entropy = -float(act_dim)
-    net = C.Nets(actor=actor, qf=qf, qf_target=qf_target, log_alpha=log_alpha, wnet=wnet)
+    net = C.Nets(actor=actor, actor0=actor0, qf=qf, qf_target=qf_target, log_alpha=log_alpha, wnet=wnet)
 
     # the prioritised RL buffer: dataset (priority 1) followed by every online sample
     cap = len(ds) + args.total_steps
@@ -362,6 +376,8 @@ def main():
                 script="baselines/balanced_replay.py", offline_ckpt=str(args.ckpt),
                 offline_run_dir=str(Path(args.ckpt).resolve().parent))
     offline_evals = blob.get("evals", [])
+    diag_states = C.diagnostic_states(ds, device)
+    diag_gen = torch.Generator(device=device)
 
     def save(step):
         run.save(ckpt_path, "online", script, meta, modules, opts, actor_config=actor.config, online=rb.rows(len(ds)),
@@ -386,7 +402,8 @@ def main():
         on_fifo.add(rb.obs[i_new:i_new + 1], rb.act[i_new:i_new + 1])
         with timer:
             idx = pb.draw(args.batch_size)
-            out = update(net, opts, rb.at(idx), off_fifo, on_fifo, args, target_entropy)
+            batch = rb.at(idx)
+            out = update(net, opts, batch, off_fifo, on_fifo, args, target_entropy)
             pb.set(idx, out["priorities"])
             n_updates += 1
         guard.update(n_updates, out, {"balanced-replay priority": pb.finite})
@@ -398,6 +415,9 @@ def main():
                           "charts/SPS": run.sps(step + 1)}, step + 1)
         done = step + 1
         if C.due(done, args.eval_every, args.total_steps):
+            diag_gen.manual_seed(args.seed * 1_000_003 + done)
+            run.log_diagnostics("online", done, diagnostics(net, batch, out, float((idx >= len(ds)).float().mean()),
+                                                            pb.max_prio.item(), diag_states, diag_gen))
             do_eval(done)
         if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
             save(done)

@@ -222,22 +222,13 @@ def update(net, opts, batch, args, target_entropy: float) -> dict:
 
 def diagnostics(net, batch, out: dict, diag_states, gen) -> dict:
     """At an evaluation, on the last update's minibatch: the TD error's mean and std (both
-    critics), alpha, the norm of the action-gradient of min Q at policy actions (taken w.r.t. the
-    pre-tanh action u, which the actor's reparameterised gradient moves), and, from a checkpoint,
-    the drift from the starting policy on dataset states, E ||(mu - mu0) / sigma0||^2 (pre-tanh)."""
-    s = batch[0]
-    td = (out["q"] - out["y"]).detach()
-    with torch.no_grad():
-        pi = net.actor.dist(s)
-        u = pi.mu + pi.log_std.exp() * torch.randn(pi.mu.shape, generator=gen, device=gen.device)
-    u = u.requires_grad_(True)
-    g_q = torch.autograd.grad(net.qf(torch.cat([s, torch.tanh(u)], -1), detach=True).min(0).values.sum(), u)[0]
-    diag = dict(td_mean=td.mean().item(), td_std=td.std().item(), alpha=out["alpha"].item(),
-                grad_q_norm=g_q.norm(dim=-1).mean().item())
+    critics), alpha, the norm of the action-gradient of min Q at policy actions (w.r.t. the
+    pre-tanh action), and, from a checkpoint, the drift from the starting policy on dataset
+    states, E ||(mu - mu0) / sigma0||^2 (pre-tanh)."""
+    diag = C.sac_critic_diagnostics(net.actor, lambda s, a: net.qf(torch.cat([s, a], -1), detach=True).min(0).values,
+                                    batch[0], out, gen)
     if net.actor0 is not None:
-        with torch.no_grad():
-            p, p0 = net.actor.dist(diag_states), net.actor0.dist(diag_states)
-            diag["drift"] = ((p.mu - p0.mu) / p0.log_std.exp()).pow(2).sum(-1).mean().item()
+        diag["drift"] = C.policy_drift(net.actor, net.actor0, diag_states)
     return diag
 
 

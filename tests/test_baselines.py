@@ -132,6 +132,8 @@ def test_cql_chain(tiny_data, tmp_path):
     C.load_checkpoint(tmp_path / "cqlsac" / "online.pt", phases=("online",), algos=("sac_from_cql",))
     _ok(run_script("baselines/balanced_replay.py", "--ckpt", off / "offline.pt", "--total-steps", 30, *STEPS,
                    "--run-dir", tmp_path / "br"))
+    diag = (tmp_path / "br" / "diagnostics.csv").read_text().splitlines()  # one row, at the one evaluation (the end)
+    assert len(diag) == 2 and diag[0].split(",")[:2] == ["phase", "step"] and "drift" in diag[0] and "online_frac" in diag[0]
     st = C.load_checkpoint(tmp_path / "br" / "online.pt", phases=("online",), algos=("br_from_cql",))
     prio = st["priorities"]
     assert prio.shape[0] == 800 + 30

@@ -16,6 +16,7 @@ from conftest import C, ROOT, run_script
 sys.path.insert(0, str(ROOT / "baselines"))
 import aca_online  # noqa: E402
 import balanced_replay as br  # noqa: E402
+import sac  # noqa: E402
 import sac_ml  # noqa: E402
 
 OD, AD, B = 5, 2, 16
@@ -191,6 +192,50 @@ def test_online_aca_diagnostics_against_direct_computation():
         m, l_ = net.actor(states)
         m0, l0 = net.actor0(states)
         drift = sum((((m[i] - m0[i]) / l0[i].exp()) ** 2).sum().item() for i in range(50)) / 50
+    assert drift > 0 and diag["drift"] == pytest.approx(drift, rel=1e-6)
+
+
+@pytest.mark.parametrize("script", ["sac", "balanced_replay"])
+def test_sac_and_balanced_replay_diagnostics_against_direct_computation(script):
+    """SAC's and CQL->BR's diagnostics: TD error, alpha, the action-gradient of min Q (w.r.t. the
+    pre-tanh action, by finite differences), the drift from the offline policy, and (BR) the
+    values it is handed."""
+    mod = {"sac": sac, "balanced_replay": br}[script]
+    torch.manual_seed(0)
+    actor0 = mod.Actor(OD, AD).double()
+    actor = copy.deepcopy(actor0)
+    with torch.no_grad():
+        for p in actor.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    net = SimpleNamespace(actor=actor, actor0=actor0.requires_grad_(False), qf=mod.Twin(OD + AD).double())
+    batch = tuple(x.double() for x in _batch(b=64))
+    s = batch[0]
+    out = dict(q=torch.randn(2, 64, dtype=torch.float64), y=torch.randn(64, dtype=torch.float64), alpha=torch.tensor(0.3))
+    states = torch.randn(50, OD, dtype=torch.float64)
+    gen = torch.Generator().manual_seed(7)
+    if script == "sac":
+        diag = sac.diagnostics(net, batch, out, states, gen)
+    else:
+        diag = br.diagnostics(net, batch, out, 0.25, 12.5, states, gen)
+        assert diag["online_frac"] == 0.25 and diag["max_priority"] == 12.5
+    td = out["q"] - out["y"]
+    assert diag["td_mean"] == pytest.approx(td.mean().item()) and diag["td_std"] == pytest.approx(td.std().item())
+    assert diag["alpha"] == pytest.approx(0.3)
+    gen.manual_seed(7)
+    mu, ls = actor(s)
+    u = (mu + ls.exp() * torch.randn(mu.shape, generator=gen)).detach()
+    with torch.no_grad():
+        def q_min(x):
+            return net.qf(torch.cat([s, torch.tanh(x)], -1)).min(0).values
+        g = torch.zeros_like(u)
+        for j in range(AD):
+            e = torch.zeros_like(u)
+            e[:, j] = 1e-5
+            g[:, j] = (q_min(u + e) - q_min(u - e)) / 2e-5
+        m, l_ = actor(states)
+        m0, l0 = actor0(states)
+        drift = sum((((m[i] - m0[i]) / l0[i].exp()) ** 2).sum().item() for i in range(50)) / 50
+    assert diag["grad_q_norm"] == pytest.approx(g.norm(dim=-1).mean().item(), rel=1e-4)
     assert drift > 0 and diag["drift"] == pytest.approx(drift, rel=1e-6)
 
 

@@ -158,10 +158,11 @@ def test_cql_compiled_equals_eager(fixed_noise, monkeypatch):
     compare(*runs)
 
 
-@pytest.mark.parametrize("actor_wd", [0.0, 0.5])
-def test_awac_compiled_equals_eager(monkeypatch, actor_wd):
-    """AWAC: the critic's step, then the actor's on advantage weights from the stepped critic; with
-    the actor's Adam weight decay too (large here, so that a step that ignored it would differ)."""
+def test_awac_compiled_equals_eager(monkeypatch):
+    """AWAC: the critic's step, then the actor's on advantage weights from the stepped critic; the
+    actor's Adam with weight decay (large here, so that a step that ignored it would differ), the
+    critic's without (the default path)."""
+    actor_wd = 0.5
     def sample(self, obs):
         mean, log_std = self(obs)
         return (mean + log_std.exp() * NOISE[tuple(mean.shape)]).clamp(-1.0, 1.0)

@@ -109,7 +109,10 @@ def kill_when_rows(cmd, run_dir, rows, env, timeout=300):
     proc.wait()
 
 
-@pytest.mark.parametrize("phase", ["sac_ml", "cql", "aca_online", "sac_from_ckpt", "br", "awac"])
+# the start-over path is the run plumbing's (Run.restore finds no checkpoint); one script of each
+# shape runs it: an offline phase, an online phase with state of its own to restore (balanced
+# replay's priorities), and a script of two phases. test_kill9_then_resume covers every script.
+@pytest.mark.parametrize("phase", ["sac_ml", "br", "awac"])
 def test_kill9_before_first_checkpoint_then_resume_starts_over(phase, tiny_data, offline_ckpts, tmp_path):
     """--resume after a crash before the first checkpoint starts again from step 0, says so in one
     line, and evals.csv holds only the new attempt's rows."""

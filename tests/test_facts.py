@@ -446,6 +446,46 @@ def test_policy_fragility_check_shifts_the_mean_by_sigma_times_delta(aligned):
         "a/r/offline.pt", "b/r/offline.pt", "b/s/offline.pt"]
 
 
+def test_critic_calibration_check_returns_and_values_against_direct_formulas(aligned):
+    """checks/critic_calibration.py: G_t = sum_k gamma^k r_{t+k} within an episode; of a truncated
+    episode only the steps whose unseen tail weighs at most --tail count; the dataset columns are
+    min_i Q_i at the data's actions; it reads offline checkpoints and refuses others in one line."""
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("critic_calibration", ROOT / "checks" / "critic_calibration.py")
+    cc = importlib.util.module_from_spec(spec)
+    sys.modules["critic_calibration"] = cc  # its dataclass looks its module up there
+    spec.loader.exec_module(cc)
+    x = np.array([1.0, -2.0, 0.5, 3.0])
+    direct = [sum(0.9 ** k * x[t + k] for k in range(len(x) - t)) for t in range(len(x))]
+    np.testing.assert_allclose(cc.discounted_returns(x, 0.9), direct)
+    assert cc.usable(4, True, 0.5, 0.1).all()
+    # step t's unseen tail starts n - t steps on: 0.5^6, 0.5^5, 0.5^4 = 0.0625 <= 0.1 < 0.5^3
+    assert cc.usable(6, False, 0.5, 0.1).tolist() == [True, True, True, False, False, False]
+    off = aligned.parent / "offline.pt"
+    blob = C.load_checkpoint(off)
+    actor = sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
+    qf = sac_ml.Twin(blob["actor_config"]["obs_dim"] + blob["actor_config"]["act_dim"])
+    qf.load_state_dict(blob["qf"])
+    ds = C.checkpoint_dataset(blob, off)
+    idx = torch.randperm(len(ds), generator=torch.Generator().manual_seed(3))[:100].numpy()
+    with torch.no_grad():
+        q_data = qf(torch.cat([torch.as_tensor(ds.observations[idx]), torch.as_tensor(ds.actions[idx])], -1)).min(0).values
+    dv = cc.data_values(actor, lambda s, a: qf(torch.cat([s, a], -1)).min(0).values, blob, off, 100, 3)
+    assert dv["data"] == pytest.approx(q_data.mean().item(), rel=1e-6)
+    p = run_script("checks/critic_calibration.py", off, "--episodes", 2, "--data-states", 100, "--tail", 1.0,
+                   "--branches", 3)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rows = [ln.split("|")[1:-1] for ln in p.stdout.splitlines() if "offline.pt" in ln]
+    assert len(rows) == 2 and rows[0][1].strip() == "sac_ml" and rows[1][1].strip() == "3"  # rollouts, branches
+    q, g, gb, dq, dqb = (float(c) for c in rows[0][5:10])
+    assert dq == pytest.approx(q - g, abs=0.11) and dqb == pytest.approx(q - gb, abs=0.11)
+    q_pi, q_uni, gap = (float(rows[1][i]) for i in (2, 4, 6))
+    assert gap == pytest.approx(q_pi - q_uni, abs=0.11)
+    assert_user_error(run_script("checks/critic_calibration.py", aligned), "offline critic")
+    assert_user_error(run_script("checks/critic_calibration.py", off, "--tail", 0), "tail weight")
+
+
 @pytest.mark.parametrize("unknown", [None, ""])
 def test_an_aligned_checkpoint_of_unknown_level_asks_for_level(aligned, tmp_path, unknown):
     """The per-level settings need a level: an aligned checkpoint whose dataset has none (a file

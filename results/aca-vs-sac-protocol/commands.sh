@@ -34,6 +34,10 @@ python baselines/sac.py --ckpt $OFF/offline.pt --seed $SEED --run-dir $R/${ENV}-
 # fragility beside the earlier medium data's (fragility_hopper-medium.md)
 python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/hopper-medium__sac_ml__1/offline.pt \
     > results/aca-vs-sac-protocol/fragility_${ENV}-${LEVEL}.md
+# the offline critics at the transfer (critic_calibration.md; the dataset columns skipped: --data-states 0)
+#    python checks/critic_calibration.py results/aca-vs-sac-protocol/runs/walker2d-expert__sac_ml__1/offline.pt \
+#        results/aca-vs-sac-protocol/runs/halfcheetah-expert__sac_ml__1/offline.pt \
+#        results/aca-vs-sac-protocol/runs/hopper-medium__sac_ml__1/offline.pt --data-states 0
 # walker2d-expert: the offline policy's fragility at the drifts its ACA run reached, beside hopper-expert's
 #    python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/hopper-expert__sac_ml__1/offline.pt \
 #        --drifts 0 0.16 0.64 1.44 2.25 > results/aca-vs-sac-protocol/fragility_walker2d-expert.md

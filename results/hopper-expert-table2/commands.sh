@@ -23,6 +23,9 @@ python baselines/cql.py --env hopper --level expert --seed $SEED --total-steps 5
 #    fresh Adam states (the rule for every transfer)
 python baselines/sac.py --ckpt $CQL/offline.pt --seed $SEED --run-dir $R/hopper-expert__sac_from_cql__${SEED} --threads 1
 python baselines/balanced_replay.py --ckpt $CQL/offline.pt --seed $SEED --run-dir $R/hopper-expert__br_from_cql__${SEED} --threads 1
+# 2a. the offline critics at the transfer, SAC+ML's beside CQL's (critic_calibration.md)
+#    python checks/critic_calibration.py results/hopper-protocol/runs/hopper-expert__sac_ml__1/offline.pt \
+#        results/hopper-protocol/runs/hopper-expert__sac_ml__2/offline.pt $CQL/offline.pt
 # 3. AWAC: 500k offline updates, then 100k online steps; evaluations as the other methods: every 5000
 #    offline iterations, every 1000 online steps
 python baselines/awac.py --env hopper --level expert --seed $SEED --offline-steps 500000 --total-steps 100000 \

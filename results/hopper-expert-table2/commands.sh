@@ -20,7 +20,8 @@ CQL=$R/hopper-expert__cql__${SEED}
 python baselines/cql.py --env hopper --level expert --seed $SEED --total-steps 500000 --eval-every 5000 \
     --eval-episodes 10 --ckpt-every 5000 --threads 1 --run-dir $CQL --resume --compile
 # 2. CQL->SAC and CQL->BR from the same checkpoint, 100k online steps, an evaluation every 1000,
-#    fresh Adam states (the rule for every transfer)
+#    fresh Adam states (the rule for every transfer); commit each run's evals.csv, diagnostics.csv,
+#    summary.json, run.json and tensorboard events (the critic's losses/qf_values: critic_calibration.md)
 python baselines/sac.py --ckpt $CQL/offline.pt --seed $SEED --run-dir $R/hopper-expert__sac_from_cql__${SEED} --threads 1
 python baselines/balanced_replay.py --ckpt $CQL/offline.pt --seed $SEED --run-dir $R/hopper-expert__br_from_cql__${SEED} --threads 1
 # 2a. the offline critics at the transfer, SAC+ML's beside CQL's (critic_calibration.md)

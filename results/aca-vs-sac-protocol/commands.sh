@@ -17,6 +17,9 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 # is the same file at later commits: the medium re-pin changes only medium, medium-replay and
 # medium-expert), with --resume from its committed checkpoint where a machine was lost:
 #   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/halfcheetah-expert__sac_ml__1 $R/
+# walker2d-medium seed 1: the offline phase runs at commit f76ffd9 with --compile, with --resume from its
+#   committed checkpoint where a machine was lost (build the data first: make_dataset.py --env walker2d --levels medium --cache):
+#   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/walker2d-medium__sac_ml__1 $R/
 # walker2d-expert seed 1: ran at commit 6fc39dc with --compile (500k, finished, aligned); its online
 # phases start from the committed offline.pt and aligned.pt, after
 #   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/walker2d-expert__sac_ml__1 $R/

@@ -15,7 +15,7 @@ original's ensemble of 5 and epoch loop are not used).
   going online.
 The policy, twin Q (+targets) and the temperature's value come from the checkpoint, with fresh
 Adam states, as in every transfer of this project (--carry-optimizers carries the actor's,
-critic's and temperature's; Off2OnRL restarts its temperature at 1, which we do not).
+critic's and temperature's; Off2OnRL restarts its temperature at 1: --init-alpha 1).
 Balanced replay needs the offline data: --no-offline-data is refused. At each evaluation
 diagnostics.csv gets a row (TD error, temperature, the action-gradient of Q, the minibatch's
 online share, the running max priority, the drift from the offline policy).
@@ -76,6 +76,8 @@ class Args(C.RunFlags):
     """temperature learning rate"""
     carry_optimizers: bool = False
     """carry the offline Adam states (actor, critic, temperature) as the authors' code did (default: fresh)"""
+    init_alpha: Optional[float] = None
+    """start the temperature at this value (Off2OnRL's balanced replay: 1; default: the checkpoint's)"""
     density_lr: float = 3e-4
     """density-ratio net learning rate"""
     temperature: float = 5.0
@@ -342,7 +344,10 @@ def main():
     qf.load_state_dict(blob["qf"])
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     qf_target.load_state_dict(blob.get("qf_target", blob["qf"]))
-    log_alpha = blob["log_temperature"].clone().to(device).requires_grad_(True)
+    log_alpha = blob["log_temperature"].clone().to(device)
+    if args.init_alpha is not None:  # Off2OnRL's restart of the temperature (theirs: 1)
+        log_alpha.fill_(math.log(args.init_alpha))
+    log_alpha.requires_grad_(True)
     wnet = DensityRatio(obs_dim + act_dim).to(device)
     opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
                         critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
@@ -423,7 +428,9 @@ def main():
             save(done)
     guard.check(n_updates)
     save(args.total_steps)
-    method = {"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]] + (" [carried Adam]" if args.carry_optimizers else "")
+    variants = (["carried Adam"] if args.carry_optimizers else []) + (
+        [f"alpha0={args.init_alpha:g}"] if args.init_alpha is not None else [])
+    method = {"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]] + (f" [{', '.join(variants)}]" if variants else "")
     run.finish(script="baselines/balanced_replay.py", method=method, env=env_name, level=level,
                env_id=ds.env_id, dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
                offline_normalized_score=offline_evals[-1]["normalized_score"] if offline_evals else None,

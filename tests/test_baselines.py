@@ -105,6 +105,8 @@ def test_awac_weights_and_policy():
 def test_br_refuses_without_offline_data(tmp_path):
     assert_user_error(run_script("baselines/balanced_replay.py", "--ckpt", tmp_path / "x.pt", "--no-offline-data"),
                       "needs the offline dataset")
+    assert_user_error(run_script("baselines/balanced_replay.py", "--ckpt", tmp_path / "x.pt", "--init-alpha", 0),
+                      "--init-alpha must be > 0")
 
 
 STEPS = ("--eval-every", 0, "--eval-episodes", 1)
@@ -139,6 +141,13 @@ def test_cql_chain(tiny_data, tmp_path):
     assert prio.shape[0] == 800 + 30
     assert (prio[:800] != 1.0).any()  # drawn dataset rows got their priorities written back
     assert st["max_prio"] >= float(prio.max())  # the running max covers every stored priority
+    # Off2OnRL's temperature restart: alpha starts at --init-alpha (held there by a zero learning rate)
+    _ok(run_script("baselines/balanced_replay.py", "--ckpt", off / "offline.pt", "--total-steps", 5, *STEPS,
+                   "--init-alpha", 1, "--alpha-lr", 0, "--run-dir", tmp_path / "br_alpha1"))
+    row = dict(zip(*[r.split(",") for r in (tmp_path / "br_alpha1" / "diagnostics.csv").read_text().splitlines()]))
+    assert float(row["alpha"]) == 1.0 and blob["log_temperature"].exp().item() != pytest.approx(1.0)
+    import json
+    assert json.loads((tmp_path / "br_alpha1" / "summary.json").read_text())["method"] == "CQL->BR [alpha0=1]"
 
 
 def test_sac_ml_to_sac_and_ablations(tiny_data, tmp_path):

@@ -27,6 +27,16 @@ python baselines/balanced_replay.py --ckpt $CQL/offline.pt --seed $SEED --run-di
 # 2a. the offline critics at the transfer, SAC+ML's beside CQL's (critic_calibration.md)
 #    python checks/critic_calibration.py results/hopper-protocol/runs/hopper-expert__sac_ml__1/offline.pt \
 #        results/hopper-protocol/runs/hopper-expert__sac_ml__2/offline.pt $CQL/offline.pt
+# 2b. CQL's offline policy's fragility (checks/policy_fragility.py) beside SAC+ML's, at the drifts its online runs reach
+#    python checks/policy_fragility.py $CQL/offline.pt results/hopper-protocol/runs/hopper-expert__sac_ml__1/offline.pt \
+#        --drifts 0 0.16 0.64 1.44 2.25 4 > results/hopper-expert-table2/fragility_cql.md
+# 2c. CQL->SAC and CQL->BR, short variants from the same CQL checkpoint, one change each, at commit
+#    6f12d2e (the same arithmetic as a0f7392 where no flag changes), eager, fp32; a changed setting names the method:
+#    V=runs/hopper-expert-table2-variants
+#    python baselines/sac.py --ckpt $CQL/offline.pt --seed 2 --total-steps 60000 --run-dir $V/hopper-expert__sac_from_cql_seed2__2 --threads 1
+#    python baselines/sac.py --ckpt $CQL/offline.pt --seed 1 --total-steps 40000 --carry-optimizers --run-dir $V/hopper-expert__sac_from_cql_carried__1 --threads 1
+#    python baselines/balanced_replay.py --ckpt $CQL/offline.pt --seed 1 --total-steps 40000 --init-alpha 1 --run-dir $V/hopper-expert__br_from_cql_alpha1__1 --threads 1
+#    python report.py results/hopper-expert-table2/variants/hopper-expert__*cql* --offline-dirs results/hopper-expert-table2/runs --out results/hopper-expert-table2/variants/report_cql
 # 3. AWAC: 500k offline updates, then 100k online steps; evaluations as the other methods: every 5000
 #    offline iterations, every 1000 online steps
 python baselines/awac.py --env hopper --level expert --seed $SEED --offline-steps 500000 --total-steps 100000 \

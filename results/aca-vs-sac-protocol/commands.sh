@@ -20,6 +20,9 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 # walker2d-medium seed 1: the offline phase runs at commit f76ffd9 with --compile, with --resume from its
 #   committed checkpoint where a machine was lost (build the data first: make_dataset.py --env walker2d --levels medium --cache):
 #   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/walker2d-medium__sac_ml__1 $R/
+# halfcheetah-medium seed 1: the offline phase runs at commit 6f12d2e with --compile, with --resume from its
+#   committed checkpoint where a machine was lost (build the data first: make_dataset.py --env halfcheetah --levels medium --cache):
+#   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/halfcheetah-medium__sac_ml__1 $R/
 # walker2d-expert seed 1: ran at commit 6fc39dc with --compile (500k, finished, aligned); its online
 # phases start from the committed offline.pt and aligned.pt, after
 #   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/walker2d-expert__sac_ml__1 $R/
@@ -30,6 +33,8 @@ python sac_ml.py --env $ENV --level $LEVEL --seed $SEED --total-steps 500000 --e
 # noise stream), both methods alike
 # halfcheetah-expert seed 1: alignment and both online methods at commit 402d5fb with --compile, as its
 # offline phase
+# walker2d-medium seed 1: alignment and both online methods at commit 6f12d2e with --compile (the same
+# arithmetic as f76ffd9's offline phase; later commits changed only diagnostics plumbing and balanced replay)
 python align.py --ckpt $OFF/offline.pt --seed $SEED --threads 1
 python aca_online.py --ckpt $OFF/aligned.pt --seed $SEED --run-dir $R/${ENV}-${LEVEL}__aca_online__${SEED} --threads 1 --compile
 python baselines/sac.py --ckpt $OFF/offline.pt --seed $SEED --run-dir $R/${ENV}-${LEVEL}__sac_from_sac_ml__${SEED} --threads 1 --compile

@@ -36,6 +36,7 @@ python baselines/balanced_replay.py --ckpt $CQL/offline.pt --seed $SEED --run-di
 #    python baselines/sac.py --ckpt $CQL/offline.pt --seed 2 --total-steps 60000 --run-dir $V/hopper-expert__sac_from_cql_seed2__2 --threads 1
 #    python baselines/sac.py --ckpt $CQL/offline.pt --seed 1 --total-steps 40000 --carry-optimizers --run-dir $V/hopper-expert__sac_from_cql_carried__1 --threads 1
 #    python baselines/balanced_replay.py --ckpt $CQL/offline.pt --seed 1 --total-steps 40000 --init-alpha 1 --run-dir $V/hopper-expert__br_from_cql_alpha1__1 --threads 1
+#    python baselines/balanced_replay.py --ckpt $CQL/offline.pt --seed 1 --total-steps 40000 --carry-optimizers --run-dir $V/hopper-expert__br_from_cql_carried__1 --threads 1
 #    python report.py results/hopper-expert-table2/variants/hopper-expert__*cql* --offline-dirs results/hopper-expert-table2/runs --out results/hopper-expert-table2/variants/report_cql
 # 3. AWAC: 500k offline updates, then 100k online steps; evaluations as the other methods: every 5000
 #    offline iterations, every 1000 online steps

@@ -59,6 +59,9 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 #    python aca_online.py --ckpt $A --seed 2 --total-steps 30000 --run-dir $V/walker2d-expert__aca_online_seed2__2 --threads 1 --compile
 #    python aca_online.py --ckpt $A --seed 1 --total-steps 30000 --actor-lr 3e-5 --run-dir $V/walker2d-expert__aca_online_actor_lr3e-5__1 --threads 1 --compile
 #    python aca_online.py --ckpt $A --seed 1 --total-steps 30000 --critic-lr 3e-5 --run-dir $V/walker2d-expert__aca_online_critic_lr3e-5__1 --threads 1 --compile
+# walker2d-medium: SAC->SAC with the offline Adam states carried (the authors' d3rlpy load_model), 30k online
+#    steps, at commit 6f12d2e with --compile (ENV=walker2d LEVEL=medium; V as above):
+#    python baselines/sac.py --ckpt $OFF/offline.pt --seed 1 --total-steps 30000 --carry-optimizers --run-dir $V/walker2d-medium__sac_from_sac_ml_carried__1 --threads 1 --compile
 #    python report.py results/aca-vs-sac-protocol/variants --offline-dirs results/aca-vs-sac-protocol/runs --out results/aca-vs-sac-protocol/variants/report
 # the committed copy (no replay buffers, no tensorboard events) and the report
 #    for d in $R/*__*; do mkdir -p results/aca-vs-sac-protocol/runs/$(basename $d); \

@@ -77,6 +77,22 @@ def read_evals(run_dir: Path) -> list:
     return rows
 
 
+def require_evals(run_dirs) -> None:
+    """A one-line error naming the first of `run_dirs` that has no evals.csv."""
+    missing = [d for d in run_dirs if not (Path(d) / "evals.csv").is_file()]
+    if missing:
+        raise UserError(f"{missing[0]} is not a run directory (no evals.csv); pass run directories")
+
+
+def run_label(run_dir: Path) -> str:
+    """A run's name in a table: its summary's method and seed, or the directory's name before it finishes."""
+    s = Path(run_dir) / "summary.json"
+    if s.is_file():
+        d = json.loads(s.read_text())
+        return f"{d.get('method', Path(run_dir).name)}, seed {d.get('seed')}"
+    return Path(run_dir).name
+
+
 class Run:
     """A run directory, held by one process at a time. It refuses to reuse a directory that
     already holds a run unless `resume` (continue it) or `overwrite` (replace this script's own

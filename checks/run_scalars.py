@@ -12,7 +12,6 @@ step; a step with no logged value or no evaluation shows "-".
 
 from __future__ import annotations
 
-import json
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,14 +56,6 @@ def evaluations(run_dir: Path) -> dict:
     return {r["step"]: r["score"] for r in rows if r["phase"] == rows[0]["phase"]}
 
 
-def label(run_dir: Path) -> str:
-    s = run_dir / "summary.json"
-    if s.is_file():
-        d = json.loads(s.read_text())
-        return f"{d.get('method', run_dir.name)}, seed {d.get('seed')}"
-    return run_dir.name
-
-
 def table(run_dirs, tag: str, steps) -> str:
     fmt = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
     head = "| run | " + " | ".join(f"{s // 1000}k" for s in steps) + " |"
@@ -72,15 +63,13 @@ def table(run_dirs, tag: str, steps) -> str:
     for d in map(Path, run_dirs):
         vals, ev = scalars(d, tag), evaluations(d)
         cells = [f"{fmt(vals.get(s), '.4g')} ({fmt(ev.get(s), '.1f')})" for s in steps]
-        lines.append(f"| {label(d)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {C.run_label(d)} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 
 def main():
     args = C.cli(Args, description=__doc__)
-    missing = [d for d in args.run_dirs if not (Path(d) / "evals.csv").is_file()]
-    if missing:
-        raise C.UserError(f"{missing[0]} is not a run directory (no evals.csv); pass run directories")
+    C.require_evals(args.run_dirs)
     print(table(args.run_dirs, args.tag, list(args.steps)), end="")
 
 

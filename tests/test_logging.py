@@ -136,3 +136,22 @@ def test_run_scalars_reads_each_step_from_the_latest_event_file_beside_the_first
     row = [line for line in p.stdout.splitlines() if line.startswith("| AWAC")]
     assert row == ["| AWAC [batch_size=1024], seed 1 | 1.5 (12.3) | 7 (-) | - (5.0) |"], p.stdout
     assert_user_error(run_script("checks/run_scalars.py", tmp_path), "no evals.csv")
+
+
+def test_eval_spans_sums_up_each_span_of_the_chosen_phase(tmp_path):
+    """checks/eval_spans.py: per span A:B (both ends included) the mean score, how many fall below
+    the threshold and the lowest, over the chosen phase only; the mean of the last N; a bad span
+    and a run without evaluations of that phase are one-line errors."""
+    run = tmp_path / "r__sac_from_cql__1"
+    run.mkdir()
+    online = [(1000, 100.0), (2000, 80.0), (3000, 95.0), (4000, 30.0), (5000, 99.0)]
+    (run / "evals.csv").write_text("phase,step,return_mean,return_std,normalized_score\noffline,1000,1,0,5\n"
+                                   + "".join(f"online,{t},1,0,{v}\n" for t, v in online))
+    (run / "summary.json").write_text(json.dumps({"method": "CQL->SAC", "seed": 1}))
+    p = run_script("checks/eval_spans.py", run, "--spans", "1000:2000", "3000:5000", "--below", 90, "--last", 2)
+    assert p.returncode == 0, p.stderr
+    row = [line for line in p.stdout.splitlines() if line.startswith("| CQL->SAC")]
+    # (100 + 80) / 2 = 90.0, one below 90; (95 + 30 + 99) / 3 = 74.67, one below; the last two: (30 + 99) / 2
+    assert row == ["| CQL->SAC, seed 1 | 90.0 (1 of 2 below 90; min 80.0) | 74.7 (1 of 3 below 90; min 30.0) | 64.5 |"], p.stdout
+    assert_user_error(run_script("checks/eval_spans.py", run, "--spans", "3000-5000"), "two step numbers")
+    assert_user_error(run_script("checks/eval_spans.py", run, "--phase", "aligned"), "no aligned evaluations")

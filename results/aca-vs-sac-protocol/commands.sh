@@ -62,6 +62,9 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 # walker2d-medium: SAC->SAC with the offline Adam states carried (the authors' d3rlpy load_model), 30k online
 #    steps, at commit 6f12d2e with --compile (ENV=walker2d LEVEL=medium; V as above):
 #    python baselines/sac.py --ckpt $OFF/offline.pt --seed 1 --total-steps 30000 --carry-optimizers --run-dir $V/walker2d-medium__sac_from_sac_ml_carried__1 --threads 1 --compile
+# walker2d-medium: the spans of the online evaluations (README):
+#    P=results/aca-vs-sac-protocol; python checks/eval_spans.py $P/runs/walker2d-medium__aca_online__1 \
+#        $P/runs/walker2d-medium__sac_from_sac_ml__1 $P/variants/walker2d-medium__sac_from_sac_ml_carried__1
 #    python report.py results/aca-vs-sac-protocol/variants --offline-dirs results/aca-vs-sac-protocol/runs --out results/aca-vs-sac-protocol/variants/report
 # the committed copy (no replay buffers, no tensorboard events) and the report
 #    for d in $R/*__*; do mkdir -p results/aca-vs-sac-protocol/runs/$(basename $d); \

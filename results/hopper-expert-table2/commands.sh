@@ -38,6 +38,10 @@ python baselines/balanced_replay.py --ckpt $CQL/offline.pt --seed $SEED --run-di
 #    python baselines/balanced_replay.py --ckpt $CQL/offline.pt --seed 1 --total-steps 40000 --init-alpha 1 --run-dir $V/hopper-expert__br_from_cql_alpha1__1 --threads 1
 #    python baselines/balanced_replay.py --ckpt $CQL/offline.pt --seed 1 --total-steps 40000 --carry-optimizers --run-dir $V/hopper-expert__br_from_cql_carried__1 --threads 1
 #    python report.py results/hopper-expert-table2/variants/hopper-expert__*cql* --offline-dirs results/hopper-expert-table2/runs --out results/hopper-expert-table2/variants/report_cql
+#    the spans of the README's variant table:
+#    T=results/hopper-expert-table2; python checks/eval_spans.py $T/runs/hopper-expert__sac_from_cql__1 $T/variants/hopper-expert__sac_from_cql_seed2__2 \
+#        $T/variants/hopper-expert__sac_from_cql_carried__1 $T/runs/hopper-expert__br_from_cql__1 $T/variants/hopper-expert__br_from_cql_alpha1__1 \
+#        $T/variants/hopper-expert__br_from_cql_carried__1 --spans 1000:27000 28000:40000 --last 0
 # 3. AWAC: 500k offline updates, then 100k online steps; evaluations as the other methods: every 5000
 #    offline iterations, every 1000 online steps
 python baselines/awac.py --env hopper --level expert --seed $SEED --offline-steps 500000 --total-steps 100000 \
@@ -69,3 +73,6 @@ python baselines/awac.py --env hopper --level expert --seed 1 --offline-steps 45
 # 4. the committed copy (no replay buffers) and the report, with the ACA study's runs beside them
 #    (hopper-protocol's hopper-expert runs only: its hopper-medium runs are on other data)
 #    python report.py results/hopper-expert-table2/runs results/hopper-protocol/runs/hopper-expert__* --out results/hopper-expert-table2/report
+#    and the spans of CQL->SAC's and CQL->BR's evaluations (README):
+#    python checks/eval_spans.py results/hopper-expert-table2/runs/hopper-expert__{sac,br}_from_cql__1 \
+#        --spans 1000:27000 28000:60000 61000:100000 28000:100000 49000:100000

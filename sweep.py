@@ -103,7 +103,7 @@ class Args:
     force_bf16: bool = False
     """pass --bf16 even where bf16 is not native (an AVX2-only CPU: about 12x slower than fp32)"""
     compile: bool = False
-    """pass --compile to every phase that has it: sac_ml.py, baselines/cql.py, baselines/awac.py, aca_online.py, baselines/sac.py"""
+    """pass --compile to every training phase (sac_ml.py, baselines/cql.py, baselines/awac.py, aca_online.py, baselines/sac.py, baselines/balanced_replay.py)"""
     resume_changed: bool = False
     """continue finished steps that were made with other flags (a longer --online-steps, ...) with this sweep's flags"""
     dry_run: bool = False
@@ -186,7 +186,7 @@ def build_jobs(args: Args) -> list:
                         elif tag == "sac":
                             cmd = py + ["baselines/sac.py", "--ckpt", str(ckpt), *comp]
                         else:
-                            cmd = py + ["baselines/balanced_replay.py", "--ckpt", str(ckpt)]
+                            cmd = py + ["baselines/balanced_replay.py", "--ckpt", str(ckpt), *comp]
                         steps.append((cmd + online + ["--run-dir", str(rd)], rd / "summary.json", rd, "online.pt"))
                     jobs.append((f"{env}-{level}-{off}-{seed}", steps))
     return jobs

@@ -155,11 +155,13 @@ def adam_step(p, g, st, lr, b1, b2, eps, weight_decay=0.0) -> None:
     p.sub_(lr / bias1 * st["exp_avg"] / denom)
 
 
-def compiled(update: Callable, net: Nets, opts: Optimisers, device) -> Callable:
+def compiled(update: Callable, net: Nets, opts: Optimisers, device, cuda_graphs: bool = True) -> Callable:
     """`update` captured whole (`torch.compile(fullgraph=True)`; on CUDA with CUDA graphs on top,
-    mode "reduce-overhead"): gradients by torch.func and Adam as tensor arithmetic (see the module's
-    docstring). Its random draws come from the compiled generator: the same distributions as eager,
-    not the same numbers."""
+    mode "reduce-overhead", unless `cuda_graphs=False`): gradients by torch.func and Adam as tensor
+    arithmetic (see the module's docstring). Its random draws come from the compiled generator: the
+    same distributions as eager, not the same numbers. An update that reads a Python int which
+    changes every call (a growing buffer's size) is compiled once more with that int symbolic; CUDA
+    graphs would record one graph per value, so such an update passes `cuda_graphs=False`."""
     opts.use_functional(net)
-    mode = "reduce-overhead" if torch.device(device).type == "cuda" else None
+    mode = "reduce-overhead" if torch.device(device).type == "cuda" and cuda_graphs else None
     return torch.compile(update, fullgraph=True, mode=mode)

@@ -18,7 +18,10 @@ Adam states, as in every transfer of this project (--carry-optimizers carries th
 critic's and temperature's; Off2OnRL restarts its temperature at 1: --init-alpha 1).
 Balanced replay needs the offline data: --no-offline-data is refused. At each evaluation
 diagnostics.csv gets a row (TD error, temperature, the action-gradient of Q, the minibatch's
-online share, the running max priority, the drift from the offline policy).
+online share, the running max priority, the drift from the offline policy). --compile captures the
+update, density net and priorities included, as one graph (the online FIFO's growing size is read
+as a symbolic int after the first step: one recompilation, and no CUDA graphs, which would record
+one graph per size); the prioritised draw and the priority write-back stay outside it.
 
     python baselines/balanced_replay.py --ckpt runs/hopper-medium__cql__1/offline.pt
 """
@@ -96,6 +99,8 @@ class Args(C.RunFlags):
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
     """run directory (default runs/<env>-<level>__br_from_<algo>__<seed>)"""
+    compile: bool = False
+    """capture the whole update in one graph (torch.compile fullgraph; no CUDA graphs: the online FIFO's size changes every step): same losses, faster"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -398,6 +403,7 @@ def main():
     episodes = C.Episodes(env, run, seed=args.seed + step0)
     timer = C.Timer(device)
     guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf, wnet))
+    step_fn = C.compiled(update, net, opts, device, cuda_graphs=False) if args.compile else update
     for step in run.steps(step0, args.total_steps, save):
         obs = episodes.obs
         action = actor.act(episodes.obs_tensor(device), deterministic=False)[0].cpu().numpy()  # the step's one sync
@@ -408,7 +414,7 @@ def main():
         with timer:
             idx = pb.draw(args.batch_size)
             batch = rb.at(idx)
-            out = update(net, opts, batch, off_fifo, on_fifo, args, target_entropy)
+            out = step_fn(net, opts, batch, off_fifo, on_fifo, args, target_entropy)
             pb.set(idx, out["priorities"])
             n_updates += 1
         guard.update(n_updates, out, {"balanced-replay priority": pb.finite})

@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The GPU check, one script (a few minutes on one GPU): every training script a few hundred steps
 # on CUDA (each must finish with its result line), then the update throughput of SAC+ML, online
-# ACA and CQL on that card, ours against the plain CleanRL / CORL-style reference in the same run,
+# ACA, CQL and CQL->BR on that card, ours against the plain CleanRL / CORL-style reference in the same run,
 # fp32, --bf16 and --compile, the whole online loop, one evaluation, and from them the paper's protocol per
 # dataset and seed. Writes everything under $OUT (default benchmarks/gpu_check_out/):
 #   OUT=/tmp/gpu bash benchmarks/gpu_check.sh
@@ -49,6 +49,8 @@ step cql python baselines/cql.py --dataset "$D/hopper-medium.hdf5" --total-steps
 step cql_compile python baselines/cql.py --dataset "$D/hopper-medium.hdf5" --total-steps $N "${E[@]}" --compile \
     --run-dir "$R/cql_compile"
 step cql_br python baselines/balanced_replay.py --ckpt "$R/cql/offline.pt" --total-steps $N "${E[@]}" --run-dir "$R/br"
+step cql_br_compile python baselines/balanced_replay.py --ckpt "$R/cql/offline.pt" --total-steps $N "${E[@]}" --compile \
+    --run-dir "$R/br_compile"
 step awac python baselines/awac.py --dataset "$D/hopper-medium.hdf5" --offline-steps $N --total-steps $N "${E[@]}" --run-dir "$R/awac"
 step sac_scratch python baselines/sac.py --env hopper --total-steps $N "${E[@]}" --run-dir "$R/scratch"
 
@@ -63,7 +65,7 @@ import json, sys
 r = json.loads(open(sys.argv[1]).read().strip().splitlines()[-1])
 print(f"throughput ({r['machine']}):")
 for k in ("sac_ml", "sac_ml_joint", "sac_ml_bf16", "sac_ml_compile", "aca_online", "aca_online_bf16",
-          "aca_online_compile", "cql", "cql_bf16", "cql_compile"):
+          "aca_online_compile", "cql", "cql_bf16", "cql_compile", "br", "br_compile"):
     if k in r:
         v = r[k]
         print(f"  {k:<16} ours {v['updates_per_s']:8.1f} upd/s   plain {v['plain_updates_per_s']:8.1f} upd/s   "

@@ -45,7 +45,7 @@ import torch.nn.functional as F  # noqa: E402
 @dataclass
 class Args:
     which: Literal["all", "sac_ml", "sac_ml_joint", "sac_ml_bf16", "sac_ml_compile", "aca_online", "aca_online_bf16",
-                   "aca_online_compile", "cql", "cql_bf16", "cql_compile"] = "all"
+                   "aca_online_compile", "cql", "cql_bf16", "cql_compile", "br", "br_compile"] = "all"
     """which update to time"""
     updates: int = 200
     """timed updates per implementation"""
@@ -91,6 +91,45 @@ def polyak_loop(target, online, tau):
         tp.data.copy_(tau * p.data + (1 - tau) * tp.data)
 
 
+def plain_temperature_step(ref, s, te):
+    """SAC's temperature step (11) the plain way; returns its loss and the new alpha."""
+    with torch.no_grad():
+        _, logp = ref.actor.dist(s).sample()
+    alpha_loss = -(ref.log_alpha * (logp + te)).mean()
+    ref.opts["alpha"].zero_grad()
+    alpha_loss.backward()
+    ref.opts["alpha"].step()
+    return alpha_loss, ref.log_alpha.detach().exp()
+
+
+def plain_sac_critic_step(ref, batch, alpha, gamma):
+    """SAC's twin-critic step on the min of the target pair, the plain way; returns its loss."""
+    s, a, r, s2, d = batch
+    with torch.no_grad():
+        a2, logp2 = ref.actor.dist(s2).sample()
+        x2 = torch.cat([s2, a2], -1)
+        y = r + gamma * (1 - d) * (torch.min(ref.q1t(x2), ref.q2t(x2)).squeeze(-1) - alpha * logp2)
+    x = torch.cat([s, a], -1)
+    q_loss = F.mse_loss(ref.q1(x).squeeze(-1), y) + F.mse_loss(ref.q2(x).squeeze(-1), y)
+    ref.opts["qf"].zero_grad()
+    q_loss.backward()
+    ref.opts["qf"].step()
+    return q_loss
+
+
+def plain_sac_actor_step_and_polyak(ref, s, alpha, tau):
+    """SAC's actor step on the min of the twin pair, then Polyak on both targets; returns its loss."""
+    pa, lp = ref.actor.dist(s).sample()
+    xp = torch.cat([s, pa], -1)
+    actor_loss = (alpha * lp - torch.min(ref.q1(xp), ref.q2(xp)).squeeze(-1)).mean()
+    ref.opts["actor"].zero_grad()
+    actor_loss.backward()
+    ref.opts["actor"].step()
+    polyak_loop(ref.q1t, ref.q1, tau)
+    polyak_loop(ref.q2t, ref.q2, tau)
+    return actor_loss
+
+
 def make_plain_sac_ml(fast):
     q1, q2 = plain_pair(fast.qf)
     z1, z2 = plain_pair(fast.zf)
@@ -106,22 +145,8 @@ def make_plain_sac_ml(fast):
 def plain_sac_ml_update(ref, batch, gamma=0.99, tau=0.005, omega=30.0, te=-float(ACT)):
     s, a, r, s2, d = batch
     o = ref.opts
-    with torch.no_grad():
-        _, logp = ref.actor.dist(s).sample()
-    alpha_loss = -(ref.log_alpha * (logp + te)).mean()
-    o["alpha"].zero_grad()
-    alpha_loss.backward()
-    o["alpha"].step()
-    alpha = ref.log_alpha.detach().exp()
-    with torch.no_grad():
-        a2, logp2 = ref.actor.dist(s2).sample()
-        x2 = torch.cat([s2, a2], -1)
-        y = r + gamma * (1 - d) * (torch.min(ref.q1t(x2), ref.q2t(x2)).squeeze(-1) - alpha * logp2)
-    x = torch.cat([s, a], -1)
-    q_loss = F.mse_loss(ref.q1(x).squeeze(-1), y) + F.mse_loss(ref.q2(x).squeeze(-1), y)
-    o["qf"].zero_grad()
-    q_loss.backward()
-    o["qf"].step()
+    alpha_loss, alpha = plain_temperature_step(ref, s, te)
+    q_loss = plain_sac_critic_step(ref, batch, alpha, gamma)
     with torch.no_grad():
         lpd = ref.actor.dist(s).log_prob(a)
         _, lp2 = ref.actor.dist(s2).sample()
@@ -241,14 +266,7 @@ def plain_cql_update(ref, batch, n=10, gamma=0.99, tau=0.005, w=10.0, thr=10.0, 
     o["qf"].zero_grad()
     q_loss.backward()
     o["qf"].step()
-    pa, lp = ref.actor.dist(s).sample()
-    xp = torch.cat([s, pa], -1)
-    actor_loss = (temp * lp - torch.min(ref.q1(xp), ref.q2(xp)).squeeze(-1)).mean()
-    o["actor"].zero_grad()
-    actor_loss.backward()
-    o["actor"].step()
-    polyak_loop(ref.q1t, ref.q1, tau)
-    polyak_loop(ref.q2t, ref.q2, tau)
+    actor_loss = plain_sac_actor_step_and_polyak(ref, s, temp, tau)
     return dict(qf_loss=q_loss, actor_loss=actor_loss)
 
 
@@ -314,6 +332,73 @@ def make_plain_cql(fast):
     return ref
 
 
+def br_fifos():
+    """Balanced replay's two density-net stores on the default device: 100k offline rows, and an
+    online one that starts at 1000 rows and grows by a row before each update, as in the script."""
+    import balanced_replay as br
+
+    g, dev = torch.Generator().manual_seed(2), torch.get_default_device()
+    off, on = br.FIFO(OBS, ACT, 100_000, dev), br.FIFO(OBS, ACT, 250_000, dev)
+    for fifo, n in ((off, 100_000), (on, 1000)):
+        fifo.add(torch.randn(n, OBS, generator=g).to(dev), (torch.rand(n, ACT, generator=g) * 1.9 - 0.95).to(dev))
+    return off, on
+
+
+def fast_br(seed=0, compile=False):
+    """baselines/balanced_replay.py's update, built as its main() builds it."""
+    import balanced_replay as br
+
+    torch.manual_seed(seed)
+    actor, qf, wnet = br.Actor(OBS, ACT), br.Twin(OBS + ACT), br.DensityRatio(OBS + ACT)
+    net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False),
+                 log_alpha=torch.zeros(1, requires_grad=True), wnet=wnet)
+    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
+                        critic=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
+                        temperature=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True),
+                        density=torch.optim.Adam(wnet.parameters(), lr=3e-4, fused=True))
+    args = br.Args(ckpt="")
+    update = C.compiled(br.update, net, opts, torch.get_default_device(), cuda_graphs=False) if compile else br.update
+    off, on = br_fifos()
+
+    def step(batch):
+        on.add(batch[0][:1], batch[1][:1])
+        return update(net, opts, batch, off, on, args, -float(ACT))
+    return net, step
+
+
+def make_plain_br(fast):
+    q1, q2 = plain_pair(fast.qf)
+    ref = SimpleNamespace(actor=copy.deepcopy(fast.actor), q1=q1, q2=q2, q1t=copy.deepcopy(q1), q2t=copy.deepcopy(q2),
+                          log_alpha=fast.log_alpha.detach().clone().requires_grad_(True), w=copy.deepcopy(fast.wnet.net))
+    ref.opts = dict(actor=torch.optim.Adam(ref.actor.parameters(), lr=3e-4),
+                    qf=torch.optim.Adam(list(q1.parameters()) + list(q2.parameters()), lr=3e-4),
+                    alpha=torch.optim.Adam([ref.log_alpha], lr=3e-4), w=torch.optim.Adam(ref.w.parameters(), lr=3e-4))
+    ref.off, ref.on = br_fifos()
+    return ref
+
+
+def plain_br_update(ref, batch, gamma=0.99, tau=0.005, temperature=5.0, te=-float(ACT)):
+    """SAC, then the density-ratio net on offline + online samples, then the batch's priorities."""
+    s, a, r, s2, d = batch
+    ref.on.add(s[:1], a[:1])
+    o = ref.opts
+    alpha_loss, alpha = plain_temperature_step(ref, s, te)
+    q_loss = plain_sac_critic_step(ref, batch, alpha, gamma)
+    actor_loss = plain_sac_actor_step_and_polyak(ref, s, alpha, tau)
+
+    def w(s_, a_):
+        return torch.relu(ref.w(torch.cat([s_, a_], -1))).squeeze(-1)
+    (s_off, a_off), (s_on, a_on) = ref.off.sample(B), ref.on.sample(B)
+    w_off, w_on = w(s_off, a_off), w(s_on, a_on)
+    w_loss = (-torch.log(2.0 / (w_off + 1.0) + 1e-10)).mean() + (-torch.log(2.0 * w_on / (w_on + 1.0) + 1e-10)).mean()
+    o["w"].zero_grad()
+    w_loss.backward()
+    o["w"].step()
+    with torch.no_grad():
+        new_p = (w(s, a).pow(1 / temperature) / (w(s_off, a_off).pow(1 / temperature).mean() + 1e-10)).clamp(1e-3, 1e3)
+    return dict(alpha_loss=alpha_loss, qf_loss=q_loss, actor_loss=actor_loss, density_loss=w_loss, priorities=new_p)
+
+
 CASES = {
     "sac_ml": (fast_sac_ml, make_plain_sac_ml, plain_sac_ml_update),
     # --update-order joint: every loss on one parameter snapshot, one backward (a different algorithm
@@ -330,6 +415,9 @@ CASES = {
     # --bf16: the penalty's sampled actions through bf16 hidden layers (the fastest CQL option)
     "cql_bf16": (lambda seed=0: fast_cql(seed, bf16=True), make_plain_cql, plain_cql_update),
     "cql_compile": (lambda seed=0: fast_cql(seed, compile=True), make_plain_cql, plain_cql_update),
+    # CQL->BR's online update (SAC, density-ratio net, priorities); --compile without CUDA graphs
+    "br": (fast_br, make_plain_br, plain_br_update),
+    "br_compile": (lambda seed=0: fast_br(seed, compile=True), make_plain_br, plain_br_update),
 }
 
 

@@ -21,6 +21,7 @@ from conftest import C, ROOT
 sys.path.insert(0, str(ROOT / "baselines"))
 import aca_online  # noqa: E402
 import awac  # noqa: E402
+import balanced_replay as br  # noqa: E402
 import cql  # noqa: E402
 import sac  # noqa: E402
 import sac_ml  # noqa: E402
@@ -177,6 +178,38 @@ def test_awac_compiled_equals_eager(monkeypatch):
                             critic=adam(qf.parameters()))
         fn = C.compiled(awac.update, net, opts, "cpu") if compiled else awac.update
         runs.append((net, opts, [fn(net, opts, b, args) for b in batches()]))
+    compare(*runs)
+
+
+def test_balanced_replay_compiled_equals_eager(fixed_noise, monkeypatch):
+    """CQL->BR: SAC, then the density net on FIFO samples, then the new priorities, in one graph.
+    The online FIFO grows by a row before each update, as in the script: the graph is compiled
+    twice (the second time with the FIFO's size symbolic) and never again (a third compilation
+    fails under the "fail_on_recompile" stance). FIFO draws are fixed rows that depend on the size."""
+    fixed_noise(br)
+    monkeypatch.setattr(br.FIFO, "sample", lambda self, n: (self.s[torch.arange(n) % self.size],
+                                                            self.a[torch.arange(n) % self.size]))
+    args = br.Args(ckpt="unused", batch_size=B)
+    g = torch.Generator().manual_seed(5)
+    rows = torch.randn(N + 40, OD, generator=g), torch.rand(N + 40, AD, generator=g) * 1.8 - 0.9
+    runs = []
+    for compiled in (False, True):
+        torch.manual_seed(0)
+        actor, qf, wnet = br.Actor(OD, AD), br.Twin(OD + AD), br.DensityRatio(OD + AD)
+        la = torch.tensor([0.0], requires_grad=True)
+        net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), log_alpha=la, wnet=wnet)
+        opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([la]),
+                            density=adam(wnet.parameters()))
+        off, on = br.FIFO(OD, AD, 40, "cpu"), br.FIFO(OD, AD, 40, "cpu")
+        off.add(rows[0][:40], rows[1][:40])
+        fn = C.compiled(br.update, net, opts, "cpu", cuda_graphs=False) if compiled else br.update
+        outs = []
+        for i, b in enumerate(batches()):
+            on.add(rows[0][40 + i:41 + i], rows[1][40 + i:41 + i])
+            with torch.compiler.set_stance("fail_on_recompile" if compiled and i >= 2 else "default"):
+                outs.append(fn(net, opts, b, off, on, args, -float(AD)))
+        runs.append((net, opts, outs))
+    assert not torch.equal(runs[0][2][0]["priorities"], runs[0][2][-1]["priorities"])  # the density net moved them
     compare(*runs)
 
 

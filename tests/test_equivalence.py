@@ -21,17 +21,20 @@ def _twin_vs_pair(twin, pair):
             torch.testing.assert_close(twin.b[j][i, 0], lin.bias, rtol=1e-4, atol=1e-5)
 
 
-@pytest.mark.parametrize("name", ["sac_ml", "aca_online"])
+@pytest.mark.parametrize("name", ["sac_ml", "aca_online", "br"])
 def test_fast_update_equals_plain_reference(name):
     make_fast, make_plain, plain_update = tp.CASES[name]
     net, fast = make_fast(0)
     ref = make_plain(net)
     bs = tp.batches(30, seed=3)
     torch.manual_seed(7)
-    fast_losses = [{k: v.item() for k, v in fast(b).items() if k.endswith("loss")} for b in bs]
+    fast_outs = [fast(b) for b in bs]
+    fast_losses = [{k: v.item() for k, v in o.items() if k.endswith("loss")} for o in fast_outs]
     torch.manual_seed(7)
-    plain_losses = [{k: v.item() for k, v in plain_update(ref, b).items()} for b in bs]
+    plain_outs = [plain_update(ref, b) for b in bs]
+    plain_losses = [{k: v.item() for k, v in o.items() if k.endswith("loss")} for o in plain_outs]
     for f, p in zip(fast_losses, plain_losses):
+        assert p.keys() <= f.keys()
         for k, v in p.items():
             assert f[k] == pytest.approx(v, rel=1e-4, abs=1e-5), k
     for pf, pp in zip(net.actor.parameters(), ref.actor.parameters()):
@@ -40,6 +43,13 @@ def test_fast_update_equals_plain_reference(name):
         _twin_vs_pair(net.qf, (ref.q1, ref.q2))
         _twin_vs_pair(net.qf_target, (ref.q1t, ref.q2t))
         _twin_vs_pair(net.zf, (ref.z1, ref.z2))
+    elif name == "br":  # the critic, the density net and the batch's new priorities
+        _twin_vs_pair(net.qf, (ref.q1, ref.q2))
+        _twin_vs_pair(net.qf_target, (ref.q1t, ref.q2t))
+        for pf, pp in zip(net.wnet.parameters(), ref.w.parameters()):
+            torch.testing.assert_close(pf, pp, rtol=1e-4, atol=1e-5)
+        torch.testing.assert_close(fast_outs[-1]["priorities"], plain_outs[-1]["priorities"], rtol=1e-4, atol=1e-5)
+        assert not torch.equal(plain_outs[0]["priorities"], plain_outs[-1]["priorities"])
     else:
         _twin_vs_pair(net.rf, (ref.r1, ref.r2))
         _twin_vs_pair(net.rf_target, (ref.r1t, ref.r2t))

@@ -92,6 +92,16 @@ def test_sweep_bf16_reaches_every_phase_that_has_it(tmp_path):
     assert all(any(h in ln for ln in lines) for h in has) and any("baselines/sac.py" in ln for ln in lines)
 
 
+def test_sweep_compile_reaches_every_training_phase(tmp_path):
+    """--compile goes to every script that trains (balanced replay too), not to align.py."""
+    p = run_script("sweep.py", "--methods", "SAC", "SAC-ACA", "SAC-SAC", "CQL-SAC", "CQL-BR", "AWAC", "--compile",
+                   "--root", tmp_path, "--dry-run")
+    assert p.returncode == 0, p.stderr[-2000:]
+    lines = [ln for ln in p.stdout.splitlines() if ".py" in ln]
+    assert [("--compile" in ln) for ln in lines] == [("align.py" not in ln) for ln in lines]
+    assert any("baselines/balanced_replay.py" in ln for ln in lines) and any("align.py" in ln for ln in lines)
+
+
 def test_offline_phases_evaluate_on_their_own_interval(tmp_path):
     """--offline-eval-every reaches the offline phases (SAC+ML, CQL, AWAC's offline part) and only
     them; the online phases keep --eval-every."""

@@ -67,6 +67,10 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 # walker2d-medium: SAC->SAC with the offline Adam states carried (the authors' d3rlpy load_model), 30k online
 #    steps, at commit 6f12d2e with --compile (ENV=walker2d LEVEL=medium; V as above):
 #    python baselines/sac.py --ckpt $OFF/offline.pt --seed 1 --total-steps 30000 --carry-optimizers --run-dir $V/walker2d-medium__sac_from_sac_ml_carried__1 --threads 1 --compile
+# halfcheetah-medium: the spans of the online evaluations and of the offline ones (README):
+#    P=results/aca-vs-sac-protocol; python checks/eval_spans.py $P/runs/halfcheetah-medium__aca_online__1 \
+#        $P/runs/halfcheetah-medium__sac_from_sac_ml__1 --below 40
+#    python checks/eval_spans.py $P/runs/halfcheetah-medium__sac_ml__1 --phase offline --spans 30000:130000 100000:500000 --below 40
 # walker2d-medium: the spans of the online evaluations (README):
 #    P=results/aca-vs-sac-protocol; python checks/eval_spans.py $P/runs/walker2d-medium__aca_online__1 \
 #        $P/runs/walker2d-medium__sac_from_sac_ml__1 $P/variants/walker2d-medium__sac_from_sac_ml_carried__1

@@ -72,7 +72,9 @@ class Args(C.RunFlags):
     alpha_lr: float = 3e-4
     """temperature learning rate"""
     init_alpha: float = 1.0
-    """initial temperature (from scratch)"""
+    """initial temperature (from scratch, or with --reset-temperature)"""
+    reset_temperature: bool = False
+    """with --ckpt: start the temperature at --init-alpha instead of the checkpoint's (SAC+ML's can fall to ~0 offline)"""
     carry_optimizers: bool = False
     """with --ckpt: carry the offline Adam states (actor, critic, temperature) as the authors' code did (default: fresh)"""
     snapshot_dir: Optional[str] = None
@@ -235,6 +237,8 @@ def diagnostics(net, batch, out: dict, diag_states, gen) -> dict:
 def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
+    if args.reset_temperature and args.ckpt is None:
+        raise C.UserError("--reset-temperature resets a checkpoint's temperature; add --ckpt, or drop --reset-temperature")
     blob = None
     if args.ckpt is not None:
         blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
@@ -265,7 +269,8 @@ def main():
         actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
         actor0 = Actor.from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)
         qf.load_state_dict(blob["qf"])
-        log_alpha.data.copy_(blob["log_temperature"].to(device))
+        if not args.reset_temperature:
+            log_alpha.data.copy_(blob["log_temperature"].to(device))
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     if blob is not None and "qf_target" in blob:
         qf_target.load_state_dict(blob["qf_target"])

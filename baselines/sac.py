@@ -71,10 +71,8 @@ class Args(C.RunFlags):
     """Q learning rate"""
     alpha_lr: float = 3e-4
     """temperature learning rate"""
-    init_alpha: float = 1.0
-    """initial temperature (from scratch, or with --reset-temperature)"""
-    reset_temperature: bool = False
-    """with --ckpt: start the temperature at --init-alpha instead of the checkpoint's (SAC+ML's can fall to ~0 offline)"""
+    init_alpha: Optional[float] = None
+    """initial temperature (default: 1 from scratch, the checkpoint's with --ckpt; SAC+ML's can fall to ~0 offline)"""
     carry_optimizers: bool = False
     """with --ckpt: carry the offline Adam states (actor, critic, temperature) as the authors' code did (default: fresh)"""
     snapshot_dir: Optional[str] = None
@@ -237,8 +235,6 @@ def diagnostics(net, batch, out: dict, diag_states, gen) -> dict:
 def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
-    if args.reset_temperature and args.ckpt is None:
-        raise C.UserError("--reset-temperature resets a checkpoint's temperature; add --ckpt, or drop --reset-temperature")
     blob = None
     if args.ckpt is not None:
         blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
@@ -263,13 +259,14 @@ def main():
 
     actor = Actor(obs_dim, act_dim).to(device)
     qf = Twin(obs_dim + act_dim).to(device)
-    log_alpha = torch.tensor([float(np.log(args.init_alpha))], device=device, requires_grad=True)
+    log_alpha = torch.tensor([float(np.log(1.0 if args.init_alpha is None else args.init_alpha))], device=device,
+                             requires_grad=True)
     actor0 = None  # the starting policy, for the drift diagnostic
     if blob is not None:
         actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
         actor0 = Actor.from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)
         qf.load_state_dict(blob["qf"])
-        if not args.reset_temperature:
+        if args.init_alpha is None:  # SAC->SAC / CQL->SAC keep the offline temperature (--init-alpha restarts it)
             log_alpha.data.copy_(blob["log_temperature"].to(device))
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     if blob is not None and "qf_target" in blob:
@@ -370,7 +367,9 @@ def main():
     save(args.total_steps)
     offline_evals = blob.get("evals", []) if blob is not None else []
     method = {"sac_scratch": "SAC", "sac_from_sac_ml": "SAC->SAC", "sac_from_cql": "CQL->SAC"}[script]
-    method += " [carried Adam]" if blob is not None and args.carry_optimizers else ""
+    variants = (["carried Adam"] if blob is not None and args.carry_optimizers else []) + (
+        [f"alpha0={args.init_alpha:g}"] if blob is not None and args.init_alpha is not None else [])
+    method += f" [{', '.join(variants)}]" if variants else ""
     run.finish(script=f"baselines/sac.py ({script})", method=method, env=env_name, level=level, env_id=env_id,
                dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
                offline_normalized_score=offline_evals[-1]["normalized_score"] if offline_evals else None,

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import C, ROOT, assert_user_error, run_script
+from conftest import C, ROOT, run_script
 
 sys.path.insert(0, str(ROOT / "baselines"))
 import aca_online  # noqa: E402
@@ -278,17 +278,18 @@ def test_transfer_scripts_say_which_states_they_carry(tiny_data, tmp_path):
     assert [r.split(",")[1] for r in rows[1:]] == ["150", "300"]
 
 
-def test_sac_from_a_checkpoint_keeps_its_temperature_unless_told_to_reset_it(tiny_data, tmp_path):
-    """SAC->SAC starts at the checkpoint's temperature; with --reset-temperature at --init-alpha.
-    After 20 updates at lr 3e-4 Adam has moved log alpha by at most 20 * 3e-4 (plus its epsilon
-    slack), so the first logged alpha pins where it started. Without --ckpt the flag is refused."""
+def test_sac_from_a_checkpoint_keeps_its_temperature_unless_init_alpha_restarts_it(tiny_data, tmp_path):
+    """SAC->SAC starts at the checkpoint's temperature; with --init-alpha at that value, and its
+    method says so. After 20 updates at lr 3e-4 Adam has moved log alpha by at most 20 * 3e-4 (plus
+    its epsilon slack), so the first logged alpha pins where it started."""
     d = tiny_data / "hopper-medium-replay.hdf5"
     off = tmp_path / "off"
     p = run_script("sac_ml.py", "--dataset", d, "--env", "hopper", "--level", "medium-replay", "--total-steps", 20,
                    "--init-alpha", "0.5", "--eval-every", 0, "--eval-episodes", 1, "--run-dir", off)
     assert p.returncode == 0, p.stderr[-2000:]
     log_t0 = float(C.load_checkpoint(off / "offline.pt")["log_temperature"].reshape(-1)[0])
-    for flag, start in (([], log_t0), (["--reset-temperature", "--init-alpha", "0.25"], math.log(0.25))):
+    assert min(abs(log_t0 - math.log(0.25)), abs(log_t0)) > 0.1  # neither start is the other, nor the default alpha 1
+    for flag, start, method in (([], log_t0, "SAC->SAC"), (["--init-alpha", "0.25"], math.log(0.25), "SAC->SAC [alpha0=0.25]")):
         on = tmp_path / f"on{len(flag)}"
         p = run_script("baselines/sac.py", "--ckpt", off / "offline.pt", "--total-steps", 20, "--eval-every", 20,
                        "--eval-episodes", 1, "--run-dir", on, *flag)
@@ -296,10 +297,7 @@ def test_sac_from_a_checkpoint_keeps_its_temperature_unless_told_to_reset_it(tin
         head, row = (on / "diagnostics.csv").read_text().splitlines()[:2]
         alpha = float(row.split(",")[head.split(",").index("alpha")])
         assert abs(math.log(alpha) - start) < 20 * 3e-4 * 1.01, (flag, alpha, start)
-    assert min(abs(log_t0 - math.log(0.25)), abs(log_t0)) > 0.1  # neither start is the other, nor the default alpha 1
-    p = run_script("baselines/sac.py", "--total-steps", 20, "--reset-temperature", "--run-dir", tmp_path / "s")
-    assert_user_error(p, "--reset-temperature")
-    assert not (tmp_path / "s").exists()
+        assert json.loads((on / "summary.json").read_text())["method"] == method
 
 
 def test_align_reports_t0_td_error_mean_and_std(tiny_data, tmp_path):

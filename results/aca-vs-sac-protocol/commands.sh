@@ -27,6 +27,9 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 #   content hash 13ce6ba1f9; build it first: make_dataset.py --env hopper --levels medium --cache), with --resume
 #   from its committed checkpoint where a machine was lost:
 #   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/hopper-medium__sac_ml__2 $R/
+# walker2d-medium seed 2: the offline phase runs at commit 6f12d2e with --compile (SEED=2 ENV=walker2d; the same data as
+#   seed 1, content hash 09645ec6a7), with --resume from its committed checkpoint where a machine was lost:
+#   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/walker2d-medium__sac_ml__2 $R/
 # walker2d-expert seed 1: ran at commit 6fc39dc with --compile (500k, finished, aligned); its online
 # phases start from the committed offline.pt and aligned.pt, after
 #   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/walker2d-expert__sac_ml__1 $R/
@@ -40,6 +43,7 @@ python sac_ml.py --env $ENV --level $LEVEL --seed $SEED --total-steps 500000 --e
 # walker2d-medium seed 1: alignment and both online methods at commit 6f12d2e with --compile (the same
 # arithmetic as f76ffd9's offline phase; later commits changed only diagnostics plumbing and balanced replay)
 # halfcheetah-medium seed 1: alignment and both online methods at commit 6f12d2e with --compile, as its offline phase
+# hopper-medium seed 2: alignment and both online methods at commit 6f12d2e with --compile, as its offline phase
 python align.py --ckpt $OFF/offline.pt --seed $SEED --threads 1
 python aca_online.py --ckpt $OFF/aligned.pt --seed $SEED --run-dir $R/${ENV}-${LEVEL}__aca_online__${SEED} --threads 1 --compile
 python baselines/sac.py --ckpt $OFF/offline.pt --seed $SEED --run-dir $R/${ENV}-${LEVEL}__sac_from_sac_ml__${SEED} --threads 1 --compile

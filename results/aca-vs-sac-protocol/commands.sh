@@ -71,6 +71,11 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 # walker2d-medium: SAC->SAC with the offline Adam states carried (the authors' d3rlpy load_model), 30k online
 #    steps, at commit 6f12d2e with --compile (ENV=walker2d LEVEL=medium; V as above):
 #    python baselines/sac.py --ckpt $OFF/offline.pt --seed 1 --total-steps 30000 --carry-optimizers --run-dir $V/walker2d-medium__sac_from_sac_ml_carried__1 --threads 1 --compile
+# walker2d-medium and hopper-medium: SAC->SAC with the temperature restarted at 1 (the offline one is ~exp(-142)), 30k
+#    online steps, at commit 99b868a with --compile (ENV=walker2d or hopper, LEVEL=medium, SEED=1; V as above):
+#    python baselines/sac.py --ckpt $OFF/offline.pt --seed 1 --total-steps 30000 --init-alpha 1 --run-dir $V/${ENV}-${LEVEL}__sac_from_sac_ml_alpha0_1__1 --threads 1 --compile
+#    python checks/eval_spans.py runs/walker2d-medium__sac_from_sac_ml__1 variants/walker2d-medium__sac_from_sac_ml_carried__1 \
+#        variants/walker2d-medium__sac_from_sac_ml_alpha0_1__1 --spans 1000:10000 1000:27000 28000:30000 --below 14
 # halfcheetah-medium: the spans of the online evaluations and of the offline ones (README):
 #    P=results/aca-vs-sac-protocol; python checks/eval_spans.py $P/runs/halfcheetah-medium__aca_online__1 \
 #        $P/runs/halfcheetah-medium__sac_from_sac_ml__1 --below 40

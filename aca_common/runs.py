@@ -84,13 +84,24 @@ def require_evals(run_dirs) -> None:
         raise UserError(f"{missing[0]} is not a run directory (no evals.csv); pass run directories")
 
 
-def run_label(run_dir: Path) -> str:
-    """A run's name in a table: its summary's method and seed, or the directory's name before it finishes."""
+def run_label(run_dir: Path, with_dataset: bool = False) -> str:
+    """A run's name in a table: its summary's method and seed (with `with_dataset`, after its env and
+    level), or the directory's name before it finishes."""
     s = Path(run_dir) / "summary.json"
     if s.is_file():
         d = json.loads(s.read_text())
-        return f"{d.get('method', Path(run_dir).name)}, seed {d.get('seed')}"
+        where = f"{d['env']}-{d['level']} " if with_dataset and d.get("env") and d.get("level") else ""
+        return f"{where}{d.get('method', Path(run_dir).name)}, seed {d.get('seed')}"
     return Path(run_dir).name
+
+
+def run_labels(run_dirs) -> list:
+    """Every run's label for one table, naming each run's dataset only where the runs come from more than one."""
+    def dataset(d):
+        s = Path(d) / "summary.json"
+        return (lambda j: (j.get("env"), j.get("level")))(json.loads(s.read_text())) if s.is_file() else None
+    several = len({dataset(d) for d in run_dirs}) > 1
+    return [run_label(d, with_dataset=several) for d in run_dirs]
 
 
 class Run:

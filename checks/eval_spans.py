@@ -56,7 +56,7 @@ def summary(scores: list, below: float) -> str:
 def table(run_dirs, spans, below: float, last: int, phase: str) -> str:
     head = "| run | " + " | ".join(f"{a // 1000}k-{b // 1000}k" for a, b in spans) + (f" | last {last} |" if last else " |")
     lines = [head, "|---|" + "---|" * (len(spans) + bool(last))]
-    for d in map(Path, run_dirs):
+    for d, label in zip(map(Path, run_dirs), C.run_labels(run_dirs)):
         rows = [r for r in C.read_evals(d) if r["phase"] == phase]
         if not rows:
             raise C.UserError(f"{d}/evals.csv has no {phase} evaluations; pass --phase offline for an offline run")
@@ -64,7 +64,7 @@ def table(run_dirs, spans, below: float, last: int, phase: str) -> str:
         if last:
             tail = [r["score"] for r in rows[-last:]]
             cells.append(f"{sum(tail) / len(tail):.1f}")
-        lines.append(f"| {C.run_label(d)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

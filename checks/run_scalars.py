@@ -60,10 +60,10 @@ def table(run_dirs, tag: str, steps) -> str:
     fmt = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
     head = "| run | " + " | ".join(f"{s // 1000}k" for s in steps) + " |"
     lines = [f"{tag} (evaluation score in brackets)", "", head, "|---|" + "---|" * len(steps)]
-    for d in map(Path, run_dirs):
+    for d, label in zip(map(Path, run_dirs), C.run_labels(run_dirs)):
         vals, ev = scalars(d, tag), evaluations(d)
         cells = [f"{fmt(vals.get(s), '.4g')} ({fmt(ev.get(s), '.1f')})" for s in steps]
-        lines.append(f"| {C.run_label(d)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
 
 

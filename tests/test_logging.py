@@ -153,5 +153,16 @@ def test_eval_spans_sums_up_each_span_of_the_chosen_phase(tmp_path):
     row = [line for line in p.stdout.splitlines() if line.startswith("| CQL->SAC")]
     # (100 + 80) / 2 = 90.0, one below 90; (95 + 30 + 99) / 3 = 74.67, one below; the last two: (30 + 99) / 2
     assert row == ["| CQL->SAC, seed 1 | 90.0 (1 of 2 below 90; min 80.0) | 74.7 (1 of 3 below 90; min 30.0) | 64.5 |"], p.stdout
+    other = tmp_path / "o__sac_from_sac_ml__1"  # a run of another dataset: each row then names its dataset
+    other.mkdir()
+    (other / "evals.csv").write_text("phase,step,return_mean,return_std,normalized_score\nonline,1000,1,0,50\n")
+    (other / "summary.json").write_text(json.dumps({"method": "SAC->SAC", "seed": 1, "env": "walker2d", "level": "medium"}))
+    (run / "summary.json").write_text(json.dumps({"method": "CQL->SAC", "seed": 1, "env": "hopper", "level": "expert"}))
+    p = run_script("checks/eval_spans.py", run, other, "--spans", "1000:2000", "--last", 0)
+    assert p.returncode == 0, p.stderr
+    assert [ln.split(" | ")[0] for ln in p.stdout.splitlines()[2:]] == ["| hopper-expert CQL->SAC, seed 1",
+                                                                     "| walker2d-medium SAC->SAC, seed 1"], p.stdout
+    p = run_script("checks/eval_spans.py", run, "--spans", "1000:2000", "--last", 0)  # one dataset: not named
+    assert p.stdout.splitlines()[2].startswith("| CQL->SAC, seed 1 | "), p.stdout
     assert_user_error(run_script("checks/eval_spans.py", run, "--spans", "3000-5000"), "two step numbers")
     assert_user_error(run_script("checks/eval_spans.py", run, "--phase", "aligned"), "no aligned evaluations")

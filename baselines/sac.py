@@ -235,6 +235,12 @@ def diagnostics(net, batch, out: dict, diag_states, gen) -> dict:
 def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
+    if args.continue_from is not None and (args.ckpt is not None or args.snapshot_dir is None):
+        raise C.UserError("--continue-from continues a behaviour agent: it needs --snapshot-dir and no --ckpt")
+    if args.init_alpha is not None and args.continue_from is not None:
+        raise C.UserError("--continue-from continues the agent's own temperature; drop --init-alpha")
+    if args.prefill is not None and args.continue_from is None:
+        raise C.UserError("--prefill refills a --continue-from agent's buffer; add --continue-from, or drop --prefill")
     blob = None
     if args.ckpt is not None:
         blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
@@ -284,10 +290,6 @@ def main():
     if ds is not None:
         rb.add_dataset(ds)  # SAC->SAC / CQL->SAC: prefill with ALL dataset transitions
 
-    if args.continue_from is not None and (args.ckpt is not None or args.snapshot_dir is None):
-        raise C.UserError("--continue-from continues a behaviour agent: it needs --snapshot-dir and no --ckpt")
-    if args.prefill is not None and args.continue_from is None:
-        raise C.UserError("--prefill refills a --continue-from agent's buffer; add --continue-from, or drop --prefill")
     snaps = None if args.snapshot_dir is None else C.PolicySnapshots(
         args.snapshot_dir, args.resume or args.continue_from is not None, env_name, env_id, args.seed,
         args.eval_episodes, args.random_steps)

@@ -30,6 +30,17 @@ def test_flags_out_of_range_are_refused_before_a_run_dir_exists(data, tmp_path, 
     assert not run.exists()
 
 
+@pytest.mark.parametrize("flags, needle", [
+    (("--continue-from", "agent_state.pt"), "needs --snapshot-dir"),
+    (("--continue-from", "agent_state.pt", "--snapshot-dir", "s", "--init-alpha", "0.5"), "drop --init-alpha"),
+    (("--prefill", "d.hdf5"), "add --continue-from")])
+def test_sac_flags_that_contradict_each_other_are_refused_before_a_run_dir_exists(tmp_path, flags, needle):
+    run = tmp_path / "r"
+    p = run_script("baselines/sac.py", *flags, "--run-dir", run)
+    assert_user_error(p, needle)
+    assert not run.exists()
+
+
 def test_an_empty_dataset_without_next_observations_is_one_line(tmp_path):
     f = tmp_path / "hopper_medium-v2.hdf5"
     with h5py.File(f, "w") as h:

@@ -317,6 +317,10 @@ def main():
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     C.check_ckpt_env(blob, args.ckpt, env_id, obs_dim, act_dim)
     ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset) if top_n > 0 else None
+    r_init = "rf" if args.ablation == "none" else "qf_offline"  # R_i(s,a) == Z_i(s) (Algorithm 2), or the offline Q_i
+    if r_init not in blob:
+        raise C.UserError(f"--ablation {args.ablation} needs the offline Q, which {args.ckpt} does not keep; "
+                          "align a checkpoint that has one (sac_ml.py or baselines/cql.py)")
     script = "aca_online" if args.ablation == "none" else f"aca_{args.ablation.replace('-', '_')}"
     run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps,
                    data=ds.identity() if ds is not None else C.trained_data(meta), env_id=env_id)
@@ -324,10 +328,6 @@ def main():
     actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
     actor0 = Actor.from_state(blob["actor_config"], blob["actor0"], device).requires_grad_(False)  # theta_0
     rf = Twin(obs_dim + act_dim, bf16=args.bf16).to(device)
-    r_init = "rf" if args.ablation == "none" else "qf_offline"  # R_i(s,a) == Z_i(s) (Algorithm 2), or the offline Q_i
-    if r_init not in blob:
-        raise C.UserError(f"--ablation {args.ablation} needs the offline Q, which {args.ckpt} does not keep; "
-                          "align a checkpoint that has one (sac_ml.py or baselines/cql.py)")
     rf.load_state_dict(blob[r_init])
     rf_target = copy.deepcopy(rf).requires_grad_(False)
     log_alpha = torch.zeros(1, device=device, requires_grad=True)  # alpha reset to 1

@@ -255,13 +255,13 @@ def main():
         info = C.check_env_level(env_name, level)
         env_id, ref_min, ref_max = info.env_id, info.ref_min, info.ref_max
         script = "sac_scratch"
-    run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,) if args.ckpt else (),
-                   total_steps=args.total_steps, data=ds.identity() if ds is not None else None, env_id=env_id)
-
     env = C.make_env(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     if ds is not None and (ds.obs_dim, ds.act_dim) != (obs_dim, act_dim):
         raise C.UserError(f"dataset {ds.source} dims {ds.obs_dim}/{ds.act_dim} do not match {env_id}")
+
+    run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,) if args.ckpt else (),
+                   total_steps=args.total_steps, data=ds.identity() if ds is not None else None, env_id=env_id)
 
     actor = Actor(obs_dim, act_dim).to(device)
     qf = Twin(obs_dim + act_dim).to(device)

@@ -51,7 +51,7 @@ class RunFlags:
 AT_LEAST_1 = {"batch_size", "buffer_size", "eval_episodes", "threads", "total_steps", "steps_per_level", "workers",
               "n_action_samples", "offline_steps", "online_steps", "diag_samples", "ref_episodes", "snapshot_every",
               "n_prior", "offline_cap", "online_cap", "z_steps", "check_every", "first_evals", "slurm_time", "measure_episodes",
-              "slurm_cpus", "runs_per_gpu"}
+              "slurm_cpus", "runs_per_gpu", "episodes", "diag_states"}
 AT_LEAST_0 = {"eval_every", "slurm_max_requeues", "ckpt_every", "refine_steps", "random_steps", "top_n", "slurm_gpus", "omega", "k0",
               "k_min", "conservative_weight", "lagrange_threshold", "loop_steps"}
 LOG_STD_MAX = 2.0  # every script's Actor clamps log_std to [--log-std-min, 2]

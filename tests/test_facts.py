@@ -4,6 +4,7 @@ loop applies it, App. F's beta x 1.5, and report.py's statistics on a synthetic 
 
 import csv
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -444,6 +445,55 @@ def test_policy_fragility_check_shifts_the_mean_by_sigma_times_delta(aligned):
     # two checkpoints of one name in different folders are told apart in the table
     assert pf.labels(["/x/a/r/offline.pt", "/y/b/r/offline.pt", "/y/b/s/offline.pt"]) == [
         "a/r/offline.pt", "b/r/offline.pt", "b/s/offline.pt"]
+
+
+def test_frozen_critic_ascent_takes_sacs_actor_step_and_starts_from_the_offline_policy(aligned):
+    """checks/frozen_critic_ascent.py: one actor step moves every parameter by Adam's first step,
+    -lr * g / (|g| + eps), with g the gradient of mean(alpha log pi(a~|s) - min_i Q_i(s,a~)) written
+    from the Gaussian density and the tanh Jacobian; the critic does not move. Its table starts at
+    the offline policy's own score with drift 0, and the drift grows once the actor steps."""
+    import copy
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("frozen_critic_ascent", ROOT / "checks" / "frozen_critic_ascent.py")
+    fca = importlib.util.module_from_spec(spec)
+    sys.modules["frozen_critic_ascent"] = fca  # its dataclass looks its module up there
+    spec.loader.exec_module(fca)
+    off = aligned.parent / "offline.pt"
+    blob = C.load_checkpoint(off)
+    actor = sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
+    ref = copy.deepcopy(actor)
+    qf = sac_ml.Twin(blob["actor_config"]["obs_dim"] + blob["actor_config"]["act_dim"])
+    qf.load_state_dict(blob["qf"])
+    q_before = [p.detach().clone() for p in qf.parameters()]
+    alpha, lr = torch.tensor(0.3), 1e-3
+    s = torch.randn(32, blob["actor_config"]["obs_dim"])
+    torch.manual_seed(5)
+    fca.actor_step(actor, qf, alpha, s, torch.optim.Adam(actor.parameters(), lr=lr))
+    torch.manual_seed(5)
+    mu, log_std = ref(s)
+    u = mu + log_std.exp() * torch.randn_like(mu)
+    sd = log_std.exp()
+    logp = (-0.5 * ((u - mu) / sd) ** 2 - log_std - 0.5 * math.log(2 * math.pi)).sum(-1) \
+        - torch.log(1 - torch.tanh(u) ** 2).sum(-1)
+    qv = qf(torch.cat([s, torch.tanh(u)], -1))
+    loss = (alpha * logp - torch.minimum(qv[0], qv[1])).mean()
+    grads = torch.autograd.grad(loss, list(ref.parameters()))
+    for p_new, p_old, gr in zip(actor.parameters(), ref.parameters(), grads):
+        step, big = p_new.detach() - p_old.detach(), gr.abs() > 1e-5  # below, g / (|g| + eps) hangs on g's last digits
+        assert torch.allclose(step[big], (-lr * gr / (gr.abs() + 1e-8))[big], atol=1e-7, rtol=0)
+        assert step.abs().max() <= lr * (1 + 1e-4)
+    assert sum(int((g.abs() > 1e-5).sum()) for g in grads) > 0.5 * sum(g.numel() for g in grads)
+    assert all(torch.equal(a, b.detach()) for a, b in zip(q_before, qf.parameters()))
+    p = run_script("checks/frozen_critic_ascent.py", off, "--steps", 0, 20, "--episodes", 2, "--diag-states", 100)
+    assert p.returncode == 0, p.stderr[-2000:]
+    rows = [[c.strip() for c in ln.split("|")[1:-1]] for ln in p.stdout.splitlines() if "offline.pt" in ln]
+    assert [r[1] for r in rows] == ["0", "20"] and float(rows[0][3]) == 0 and float(rows[1][3]) > 0
+    info = C.check_env_level(blob["meta"]["env"], blob["meta"]["level"])
+    rets, _ = C.evaluate(sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], "cpu"), blob["meta"]["env_id"], 2, seed=0)
+    assert float(rows[0][2]) == pytest.approx(C.normalized_score(float(rets.mean()), info.ref_min, info.ref_max), abs=0.06)
+    assert_user_error(run_script("checks/frozen_critic_ascent.py", off, "--steps", 20, 0), "increasing step counts")
+    assert_user_error(run_script("checks/frozen_critic_ascent.py", aligned), "offline.pt")
 
 
 def test_critic_calibration_check_returns_and_values_against_direct_formulas(aligned):

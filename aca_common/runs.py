@@ -100,7 +100,7 @@ def run_labels(run_dirs) -> list:
     def dataset(d):
         s = Path(d) / "summary.json"
         return (lambda j: (j.get("env"), j.get("level")))(json.loads(s.read_text())) if s.is_file() else None
-    several = len({dataset(d) for d in run_dirs}) > 1
+    several = len({dataset(d) for d in run_dirs} - {None}) > 1  # an unfinished run is named by its directory
     return [run_label(d, with_dataset=several) for d in run_dirs]
 
 

@@ -205,6 +205,13 @@ def setup_torch(seed: int, threads: int, device: str) -> torch.device:
     return dev
 
 
+def transfer_variants(args) -> list:
+    """Labels of how an online run departs from the protocol's transfer (the offline Adam states
+    carried, the temperature restarted), for its method name."""
+    return (["carried Adam"] if args.carry_optimizers else []) + (
+        [f"alpha0={args.init_alpha:g}"] if args.init_alpha is not None else [])
+
+
 def changed_flags(args, names) -> list:
     """'name=value' for each flag in `names` whose value differs from its default in `args`'s
     dataclass (to label a run that changed them)."""

@@ -84,24 +84,18 @@ def require_evals(run_dirs) -> None:
         raise UserError(f"{missing[0]} is not a run directory (no evals.csv); pass run directories")
 
 
-def run_label(run_dir: Path, with_dataset: bool = False) -> str:
-    """A run's name in a table: its summary's method and seed (with `with_dataset`, after its env and
-    level), or the directory's name before it finishes."""
-    s = Path(run_dir) / "summary.json"
-    if s.is_file():
-        d = json.loads(s.read_text())
-        where = f"{d['env']}-{d['level']} " if with_dataset and d.get("env") and d.get("level") else ""
-        return f"{where}{d.get('method', Path(run_dir).name)}, seed {d.get('seed')}"
-    return Path(run_dir).name
-
-
 def run_labels(run_dirs) -> list:
-    """Every run's label for one table, naming each run's dataset only where the runs come from more than one."""
-    def dataset(d):
-        s = Path(d) / "summary.json"
-        return (lambda j: (j.get("env"), j.get("level")))(json.loads(s.read_text())) if s.is_file() else None
-    several = len({dataset(d) for d in run_dirs} - {None}) > 1  # an unfinished run is named by its directory
-    return [run_label(d, with_dataset=several) for d in run_dirs]
+    """Each run's name in one table: its summary's method and seed, after its env and level where the
+    finished runs come from more than one dataset; the directory's name for a run not finished yet."""
+    sums = [json.loads(s.read_text()) if s.is_file() else None for s in (Path(d) / "summary.json" for d in run_dirs)]
+    several = len({(j.get("env"), j.get("level")) for j in sums if j is not None}) > 1
+
+    def label(d, j):
+        if j is None:
+            return Path(d).name
+        where = f"{j['env']}-{j['level']} " if several and j.get("env") and j.get("level") else ""
+        return f"{where}{j.get('method', Path(d).name)}, seed {j.get('seed')}"
+    return [label(d, j) for d, j in zip(run_dirs, sums)]
 
 
 class Run:

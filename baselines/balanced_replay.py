@@ -434,8 +434,7 @@ def main():
             save(done)
     guard.check(n_updates)
     save(args.total_steps)
-    variants = (["carried Adam"] if args.carry_optimizers else []) + (
-        [f"alpha0={args.init_alpha:g}"] if args.init_alpha is not None else [])
+    variants = C.transfer_variants(args)
     method = {"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]] + (f" [{', '.join(variants)}]" if variants else "")
     run.finish(script="baselines/balanced_replay.py", method=method, env=env_name, level=level,
                env_id=ds.env_id, dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,

@@ -50,7 +50,7 @@ class Args:
     """torch device of the networks (evaluation runs on a CPU copy)"""
 
 
-def actor_step(actor, qf, alpha, s, opt) -> float:
+def actor_step(actor, qf, alpha, s, opt) -> torch.Tensor:
     """SAC's actor step (Eq. 7 with lambda = 0) on states s, the critic held fixed: minimise
     mean(alpha log pi(a~|s) - min_i Q_i(s,a~)), a~ = tanh(mu + sigma eps) reparameterised."""
     a, logp = actor.dist(s).sample()
@@ -58,7 +58,7 @@ def actor_step(actor, qf, alpha, s, opt) -> float:
     opt.zero_grad(set_to_none=True)
     loss.backward()
     opt.step()
-    return loss.item()
+    return loss.detach()  # no .item(): no device sync per step
 
 
 def main():

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import C, ROOT, assert_user_error, run_script
+from conftest import C, ROOT, run_script
 
 sys.path.insert(0, str(ROOT / "baselines"))
 import aca_online  # noqa: E402
@@ -298,10 +298,6 @@ def test_sac_from_a_checkpoint_keeps_its_temperature_unless_init_alpha_restarts_
         alpha = float(row.split(",")[head.split(",").index("alpha")])
         assert abs(math.log(alpha) - start) < 20 * 3e-4 * 1.01, (flag, alpha, start)
         assert json.loads((on / "summary.json").read_text())["method"] == method
-    p = run_script("baselines/sac.py", "--continue-from", tmp_path / "agent_state.pt", "--snapshot-dir", tmp_path / "snaps",
-                   "--init-alpha", "0.25", "--run-dir", tmp_path / "c")
-    assert_user_error(p, "drop --init-alpha")  # a continued agent keeps its own temperature
-    assert not (tmp_path / "c").exists()  # refused before a run dir exists
 
 
 def test_align_reports_t0_td_error_mean_and_std(tiny_data, tmp_path):

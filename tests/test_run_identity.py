@@ -209,7 +209,10 @@ def test_align_z_fit_stops_on_sigterm_with_a_checkpoint_and_resumes_only_its_own
     proc = subprocess.Popen(cmd + ["--resume"], cwd=str(ROOT), env=BASE_ENV, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        time.sleep(3.0)
+        t0 = time.time()  # wait until the first one holds the lock (its pid in .lock), however slow its start
+        while (out / ".lock").read_text().strip() != str(proc.pid):
+            assert proc.poll() is None and time.time() - t0 < 120, proc.stderr.read()[-2000:]
+            time.sleep(0.05)
         assert_user_error(run_script(*cmd[1:], "--resume"), "in use by process")
     finally:
         proc.send_signal(signal.SIGTERM)

@@ -185,18 +185,19 @@ def test_align_z_fit_stops_on_sigterm_with_a_checkpoint_and_resumes_only_its_own
     out = tmp_path / "aligned"
     cmd = [sys.executable, str(ROOT / "align.py"), "--ckpt", str(a / "offline.pt"), "--refine-steps", "1000000",
            "--ckpt-every", "0", "--diag-samples", "100", "--no-figure", "--run-dir", str(out)]
-    proc = subprocess.Popen(cmd, cwd=str(ROOT), env=BASE_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    periodic = [*cmd[:cmd.index("--ckpt-every") + 1], "200", *cmd[cmd.index("--ckpt-every") + 2:]]
+    proc = subprocess.Popen(periodic, cwd=str(ROOT), env=BASE_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, start_new_session=True)
     t0 = time.time()
-    while not (out / "align.json").exists():
-        assert proc.poll() is None and time.time() - t0 < 120, proc.stderr.read()[-2000:]
+    while not (out / "align_zfit.pt").exists():  # the fit is under way (its step-200 checkpoint), however slow the start
+        assert proc.poll() is None and time.time() - t0 < 300, proc.stderr.read()[-2000:]
         time.sleep(0.05)
-    time.sleep(2.0)
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 128 + signal.SIGTERM and "SIGTERM: stopped at step" in stdout, (stdout, stderr[-2000:])
+    said = int(stdout.split("SIGTERM: stopped at step ")[1].split(";")[0])
     step = C.load_checkpoint(out / "align_zfit.pt", phases=("zfit",))["step"]
-    assert step > 0
+    assert step == said >= 200  # the checkpoint is the one the signal wrote, not the periodic one
     # another offline checkpoint into the same Z fit: refused, the fit kept
     p = run_script("align.py", "--ckpt", b / "offline.pt", "--refine-steps", step + 20, "--diag-samples", 100,
                    "--no-figure", "--run-dir", out, "--resume")

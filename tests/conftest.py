@@ -107,6 +107,18 @@ def run_script(script, *args, env=None, timeout=600):
                           cwd=str(ROOT))
 
 
+def wait_until(done, proc, timeout=300):
+    """Poll `done()` every 50 ms while `proc` (started with stderr piped) is still running; fail with
+    its stderr if it ends first, or if `timeout` seconds pass."""
+    import time
+
+    t0 = time.time()
+    while not done():
+        assert proc.poll() is None, f"ended before the awaited state: {proc.stderr.read()[-2000:]}"
+        assert time.time() - t0 < timeout, f"not reached within {timeout} s"
+        time.sleep(0.05)
+
+
 def assert_user_error(proc, *needles):
     """Exit status 2, one line on stderr starting 'error:', no traceback, naming the problem."""
     assert proc.returncode == 2, (proc.returncode, proc.stdout[-2000:], proc.stderr[-2000:])

@@ -10,7 +10,7 @@ import time
 import h5py
 import pytest
 
-from conftest import C, ROOT, assert_user_error, run_script, write_d4rl
+from conftest import C, ROOT, assert_user_error, run_script, wait_until, write_d4rl
 
 QUICK = ("--eval-episodes", "1")
 
@@ -38,11 +38,7 @@ def kill_when(cmd, path, env, timeout=300):
     """Start cmd; kill -9 it as soon as `path` exists (a periodic checkpoint was written)."""
     proc = subprocess.Popen(cmd, cwd=str(ROOT), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)
-    t0 = time.time()
-    while not path.exists():
-        assert proc.poll() is None, f"finished before it could be killed: {proc.stderr.read()[-2000:]}"
-        assert time.time() - t0 < timeout
-        time.sleep(0.05)
+    wait_until(path.exists, proc, timeout)
     time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
@@ -100,11 +96,7 @@ def kill_when_rows(cmd, run_dir, rows, env, timeout=300):
     """Start cmd; kill -9 it once evals.csv holds `rows` evaluations (before any checkpoint)."""
     proc = subprocess.Popen(cmd, cwd=str(ROOT), env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             start_new_session=True)
-    t0 = time.time()
-    while not ((run_dir / "evals.csv").is_file() and len(evals(run_dir)) >= rows):
-        assert proc.poll() is None, f"finished before it could be killed: {proc.stderr.read()[-2000:]}"
-        assert time.time() - t0 < timeout
-        time.sleep(0.05)
+    wait_until(lambda: (run_dir / "evals.csv").is_file() and len(evals(run_dir)) >= rows, proc, timeout)
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
 

@@ -175,23 +175,20 @@ def test_align_z_fit_stops_on_sigterm_with_a_checkpoint_and_resumes_only_its_own
     import signal
     import subprocess
     import sys
-    import time
-
-    from conftest import BASE_ENV, ROOT
+    from conftest import BASE_ENV, ROOT, wait_until
 
     a, b = tmp_path / "a", tmp_path / "b"
     for d, seed in ((a, 1), (b, 2)):
         assert sac_ml(data, d, "--total-steps", 10, "--seed", seed).returncode == 0
     out = tmp_path / "aligned"
-    cmd = [sys.executable, str(ROOT / "align.py"), "--ckpt", str(a / "offline.pt"), "--refine-steps", "1000000",
-           "--ckpt-every", "0", "--diag-samples", "100", "--no-figure", "--run-dir", str(out)]
-    periodic = [*cmd[:cmd.index("--ckpt-every") + 1], "200", *cmd[cmd.index("--ckpt-every") + 2:]]
-    proc = subprocess.Popen(periodic, cwd=str(ROOT), env=BASE_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+
+    def align(ckpt_every):
+        return [sys.executable, str(ROOT / "align.py"), "--ckpt", str(a / "offline.pt"), "--refine-steps", "1000000",
+                "--ckpt-every", ckpt_every, "--diag-samples", "100", "--no-figure", "--run-dir", str(out)]
+    cmd = align("0")
+    proc = subprocess.Popen(align("200"), cwd=str(ROOT), env=BASE_ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, start_new_session=True)
-    t0 = time.time()
-    while not (out / "align_zfit.pt").exists():  # the fit is under way (its step-200 checkpoint), however slow the start
-        assert proc.poll() is None and time.time() - t0 < 300, proc.stderr.read()[-2000:]
-        time.sleep(0.05)
+    wait_until((out / "align_zfit.pt").exists, proc)  # the fit is under way (its step-200 checkpoint), however slow the start
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 128 + signal.SIGTERM and "SIGTERM: stopped at step" in stdout, (stdout, stderr[-2000:])
@@ -210,10 +207,8 @@ def test_align_z_fit_stops_on_sigterm_with_a_checkpoint_and_resumes_only_its_own
     proc = subprocess.Popen(cmd + ["--resume"], cwd=str(ROOT), env=BASE_ENV, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        t0 = time.time()  # wait until the first one holds the lock (its pid in .lock), however slow its start
-        while (out / ".lock").read_text().strip() != str(proc.pid):
-            assert proc.poll() is None and time.time() - t0 < 120, proc.stderr.read()[-2000:]
-            time.sleep(0.05)
+        # the first one holds the lock (its pid in .lock), however slow its start
+        wait_until(lambda: (out / ".lock").read_text().strip() == str(proc.pid), proc, 120)
         assert_user_error(run_script(*cmd[1:], "--resume"), "in use by process")
     finally:
         proc.send_signal(signal.SIGTERM)

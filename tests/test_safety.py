@@ -13,7 +13,7 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import C, ROOT, assert_user_error, run_script, write_d4rl
+from conftest import C, ROOT, assert_user_error, run_script, wait_until, write_d4rl
 
 QUICK = ("--eval-episodes", "1")
 ENV = dict(os.environ, ACA_NO_PROGRESS="1", PYTHONWARNINGS="ignore")
@@ -22,14 +22,6 @@ ENV = dict(os.environ, ACA_NO_PROGRESS="1", PYTHONWARNINGS="ignore")
 def start(script, *args):
     return subprocess.Popen([sys.executable, str(ROOT / script), *map(str, args)], cwd=str(ROOT), env=ENV,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
-
-
-def wait_for(path, proc, timeout=300):
-    t0 = time.time()
-    while not path.exists():
-        assert proc.poll() is None, proc.stderr.read()[-2000:]
-        assert time.time() - t0 < timeout
-        time.sleep(0.05)
 
 
 def test_overwrite_replaces_only_own_outputs(data, offline, tmp_path):
@@ -57,7 +49,7 @@ def test_one_writer_per_run_dir(data, tmp_path):
     first = start("sac_ml.py", "--dataset", data, "--env", "hopper", "--total-steps", 100_000, "--eval-every", 10,
                   *QUICK, "--run-dir", run)
     try:
-        wait_for(run / "evals.csv", first)
+        wait_until((run / "evals.csv").exists, first)
         p = run_script("sac_ml.py", "--dataset", data, "--env", "hopper", "--total-steps", 10, *QUICK,
                        "--run-dir", run, "--resume")
         assert_user_error(p, f"in use by process {first.pid}")
@@ -75,7 +67,7 @@ def test_signal_writes_a_checkpoint_then_resume_continues(data, tmp_path, sig):
     run = tmp_path / "r"
     proc = start("sac_ml.py", "--dataset", data, "--env", "hopper", "--total-steps", 100_000, "--eval-every", 20,
                  "--ckpt-every", 0, *QUICK, "--run-dir", run)
-    wait_for(run / "evals.csv", proc)
+    wait_until((run / "evals.csv").exists, proc)
     time.sleep(0.5)
     os.kill(proc.pid, sig)
     out, err = proc.communicate(timeout=120)
@@ -239,7 +231,7 @@ def test_stopping_the_sweep_stops_its_training_processes(tiny_data, tmp_path, si
     sweep = start("sweep.py", *args)
     run = root / "hopper-medium" / "sac_ml__1"
     try:
-        wait_for(run / "evals.csv", sweep)
+        wait_until((run / "evals.csv").exists, sweep)
         child = int((run / ".lock").read_text())
         os.kill(sweep.pid, sig)
         sweep.communicate(timeout=120)
@@ -269,7 +261,7 @@ def test_a_slurm_requeue_checkpoints_the_running_step_and_the_requeued_job_resum
     first = subprocess.Popen([sys.executable, "-c", job, json.dumps(step + ["--total-steps", "100000"]),
                               str(run / "summary.json"), str(run), str(logs)], cwd=str(ROOT), env=ENV,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    wait_for(run / "evals.csv", first)
+    wait_until((run / "evals.csv").exists, first)
     time.sleep(0.5)
     first.send_signal(signal.SIGUSR2)
     out, err = first.communicate(timeout=120)

@@ -98,6 +98,8 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 #        >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # seed 2 (the AVX2 machine)
 #    python checks/frozen_critic_ascent.py $P/hopper-protocol/runs/hopper-expert__sac_ml__2/offline.pt | grep '^| hopper' \
 #        >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # seed 2 (the AVX2 machine)
+#    python checks/frozen_critic_ascent.py $P/aca-vs-sac-protocol/runs/walker2d-medium__sac_ml__2/offline.pt | grep '^| walker' \
+#        >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # seed 2 (the AVX2 machine)
 # the committed copy (no replay buffers, no tensorboard events) and the report
 #    for d in $R/*__*; do mkdir -p results/aca-vs-sac-protocol/runs/$(basename $d); \
 #      cp $d/{evals.csv,diagnostics.csv,summary.json,run.json,offline.pt,aligned.pt,align_report.json} \

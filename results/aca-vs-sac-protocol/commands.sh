@@ -47,6 +47,7 @@ python sac_ml.py --env $ENV --level $LEVEL --seed $SEED --total-steps 500000 --e
 # arithmetic as f76ffd9's offline phase; later commits changed only diagnostics plumbing and balanced replay)
 # halfcheetah-medium seed 1: alignment and both online methods at commit 6f12d2e with --compile, as its offline phase
 # hopper-medium seed 2: alignment and both online methods at commit 6f12d2e with --compile, as its offline phase
+# walker2d-medium seed 2: alignment and both online methods at commit 6f12d2e with --compile, as its offline phase
 python align.py --ckpt $OFF/offline.pt --seed $SEED --threads 1
 python aca_online.py --ckpt $OFF/aligned.pt --seed $SEED --run-dir $R/${ENV}-${LEVEL}__aca_online__${SEED} --threads 1 --compile
 python baselines/sac.py --ckpt $OFF/offline.pt --seed $SEED --run-dir $R/${ENV}-${LEVEL}__sac_from_sac_ml__${SEED} --threads 1 --compile
@@ -83,6 +84,11 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 #    P=results/aca-vs-sac-protocol; python checks/eval_spans.py $P/runs/halfcheetah-medium__aca_online__1 \
 #        $P/runs/halfcheetah-medium__sac_from_sac_ml__1 --below 40
 #    python checks/eval_spans.py $P/runs/halfcheetah-medium__sac_ml__1 --phase offline --spans 30000:130000 100000:500000 --below 40
+# walker2d-medium seed 2: the spans of the online evaluations beside seed 1's (README):
+#    P=results/aca-vs-sac-protocol; python checks/eval_spans.py $P/runs/walker2d-medium__aca_online__2 \
+#        $P/runs/walker2d-medium__sac_from_sac_ml__2 $P/runs/walker2d-medium__aca_online__1 $P/runs/walker2d-medium__sac_from_sac_ml__1 --below 30
+#    python checks/eval_spans.py $P/runs/walker2d-medium__sac_ml__2 $P/runs/walker2d-medium__sac_ml__1 --phase offline \
+#        --spans 100000:500000 490000:500000 --below 30
 # walker2d-medium: the spans of the online evaluations (README):
 #    P=results/aca-vs-sac-protocol; python checks/eval_spans.py $P/runs/walker2d-medium__aca_online__1 \
 #        $P/runs/walker2d-medium__sac_from_sac_ml__1 $P/variants/walker2d-medium__sac_from_sac_ml_carried__1

@@ -33,6 +33,9 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 # halfcheetah-medium seed 2: the offline phase runs at commit 6f12d2e with --compile (SEED=2 ENV=halfcheetah; the same
 #   data as seed 1, content hash 16d76cd5bd), with --resume from its committed checkpoint where a machine was lost:
 #   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/halfcheetah-medium__sac_ml__2 $R/
+# walker2d-expert seed 2: the offline phase runs at commit 6f12d2e with --compile (SEED=2 ENV=walker2d LEVEL=expert; the
+#   same data as seed 1, content hash 9a7b2dfdb9), with --resume from its committed checkpoint where a machine was lost:
+#   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/walker2d-expert__sac_ml__2 $R/
 # walker2d-expert seed 1: ran at commit 6fc39dc with --compile (500k, finished, aligned); its online
 # phases start from the committed offline.pt and aligned.pt, after
 #   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/walker2d-expert__sac_ml__1 $R/

@@ -111,6 +111,6 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 #        >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # seed 2 (the AVX2 machine)
 # the committed copy (no replay buffers, no tensorboard events) and the report
 #    for d in $R/*__*; do mkdir -p results/aca-vs-sac-protocol/runs/$(basename $d); \
-#      cp $d/{evals.csv,diagnostics.csv,summary.json,run.json,offline.pt,aligned.pt,align_report.json} \
+#      cp $d/{evals.csv,diagnostics.csv,summary.json,run.json,offline.pt,aligned.pt,align_report.json,align.json,align_figure1.png} \
 #         results/aca-vs-sac-protocol/runs/$(basename $d)/ 2>/dev/null || true; done
 #    python report.py results/aca-vs-sac-protocol/runs --out results/aca-vs-sac-protocol/report

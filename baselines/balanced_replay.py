@@ -434,7 +434,8 @@ def main():
             save(done)
     guard.check(n_updates)
     save(args.total_steps)
-    variants = C.transfer_variants(args)
+    variants = C.transfer_variants(args) + C.changed_flags(  # a changed setting names the run
+        args, ("actor_lr", "critic_lr", "alpha_lr", "density_lr", "batch_size", "gamma", "tau"))
     method = {"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]] + (f" [{', '.join(variants)}]" if variants else "")
     run.finish(script="baselines/balanced_replay.py", method=method, env=env_name, level=level,
                env_id=ds.env_id, dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,

@@ -369,7 +369,8 @@ def main():
     save(args.total_steps)
     offline_evals = blob.get("evals", []) if blob is not None else []
     method = {"sac_scratch": "SAC", "sac_from_sac_ml": "SAC->SAC", "sac_from_cql": "CQL->SAC"}[script]
-    variants = C.transfer_variants(args) if blob is not None else []
+    variants = (C.transfer_variants(args) if blob is not None else []) + C.changed_flags(  # a changed setting names the run
+        args, ("actor_lr", "critic_lr", "alpha_lr", "batch_size", "gamma", "tau"))
     method += f" [{', '.join(variants)}]" if variants else ""
     run.finish(script=f"baselines/sac.py ({script})", method=method, env=env_name, level=level, env_id=env_id,
                dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,

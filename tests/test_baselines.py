@@ -147,7 +147,7 @@ def test_cql_chain(tiny_data, tmp_path):
     row = dict(zip(*[r.split(",") for r in (tmp_path / "br_alpha1" / "diagnostics.csv").read_text().splitlines()]))
     assert float(row["alpha"]) == 1.0 and blob["log_temperature"].exp().item() != pytest.approx(1.0)
     import json
-    assert json.loads((tmp_path / "br_alpha1" / "summary.json").read_text())["method"] == "CQL->BR [alpha0=1]"
+    assert json.loads((tmp_path / "br_alpha1" / "summary.json").read_text())["method"] == "CQL->BR [alpha0=1, alpha_lr=0]"
 
 
 def test_sac_ml_to_sac_and_ablations(tiny_data, tmp_path):

@@ -280,7 +280,7 @@ def test_transfer_scripts_say_which_states_they_carry(tiny_data, tmp_path):
 
 def test_sac_from_a_checkpoint_keeps_its_temperature_unless_init_alpha_restarts_it(tiny_data, tmp_path):
     """SAC->SAC starts at the checkpoint's temperature; with --init-alpha at that value, and its
-    method says so. After 20 updates at lr 3e-4 Adam has moved log alpha by at most 20 * 3e-4 (plus
+    method says so, as it names a changed learning rate. After 20 updates at lr 3e-4 Adam has moved log alpha by at most 20 * 3e-4 (plus
     its epsilon slack), so the first logged alpha pins where it started."""
     d = tiny_data / "hopper-medium-replay.hdf5"
     off = tmp_path / "off"
@@ -289,8 +289,10 @@ def test_sac_from_a_checkpoint_keeps_its_temperature_unless_init_alpha_restarts_
     assert p.returncode == 0, p.stderr[-2000:]
     log_t0 = float(C.load_checkpoint(off / "offline.pt")["log_temperature"].reshape(-1)[0])
     assert min(abs(log_t0 - math.log(0.25)), abs(log_t0)) > 0.1  # neither start is the other, nor the default alpha 1
-    for flag, start, method in (([], log_t0, "SAC->SAC"), (["--init-alpha", "0.25"], math.log(0.25), "SAC->SAC [alpha0=0.25]")):
-        on = tmp_path / f"on{len(flag)}"
+    for i, (flag, start, method) in enumerate((([], log_t0, "SAC->SAC"),
+                                               (["--init-alpha", "0.25"], math.log(0.25), "SAC->SAC [alpha0=0.25]"),
+                                               (["--critic-lr", "0.001"], log_t0, "SAC->SAC [critic_lr=0.001]"))):
+        on = tmp_path / f"on{i}"
         p = run_script("baselines/sac.py", "--ckpt", off / "offline.pt", "--total-steps", 20, "--eval-every", 20,
                        "--eval-episodes", 1, "--run-dir", on, *flag)
         assert p.returncode == 0, p.stderr[-2000:]

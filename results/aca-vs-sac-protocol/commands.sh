@@ -56,6 +56,7 @@ python sac_ml.py --env $ENV --level $LEVEL --seed $SEED --total-steps 500000 --e
 # walker2d-medium seed 2: alignment and both online methods at commit 6f12d2e with --compile, as its offline phase
 # halfcheetah-medium seed 2: alignment and both online methods at commit 6f12d2e with --compile, as its offline phase
 # walker2d-expert seed 2: alignment and both online methods at commit 6f12d2e with --compile, as its offline phase
+# halfcheetah-expert seed 2: alignment and both online methods at commit 6f12d2e with --compile, as its offline phase
 python align.py --ckpt $OFF/offline.pt --seed $SEED --threads 1
 python aca_online.py --ckpt $OFF/aligned.pt --seed $SEED --run-dir $R/${ENV}-${LEVEL}__aca_online__${SEED} --threads 1 --compile
 python baselines/sac.py --ckpt $OFF/offline.pt --seed $SEED --run-dir $R/${ENV}-${LEVEL}__sac_from_sac_ml__${SEED} --threads 1 --compile
@@ -97,6 +98,11 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 #        $P/runs/halfcheetah-medium__sac_from_sac_ml__2 $P/runs/halfcheetah-medium__aca_online__1 $P/runs/halfcheetah-medium__sac_from_sac_ml__1 --below 40
 #    python checks/eval_spans.py $P/runs/halfcheetah-medium__sac_ml__2 $P/runs/halfcheetah-medium__sac_ml__1 --phase offline \
 #        --spans 100000:500000 490000:500000 --below 40
+# halfcheetah-expert seed 2: the spans of the online evaluations beside seed 1's, and of the offline ones (README):
+#    P=results/aca-vs-sac-protocol; python checks/eval_spans.py $P/runs/halfcheetah-expert__aca_online__2 \
+#        $P/runs/halfcheetah-expert__sac_from_sac_ml__2 $P/runs/halfcheetah-expert__aca_online__1 $P/runs/halfcheetah-expert__sac_from_sac_ml__1 --below 80
+#    python checks/eval_spans.py $P/runs/halfcheetah-expert__sac_ml__2 $P/runs/halfcheetah-expert__sac_ml__1 --phase offline \
+#        --spans 100000:500000 490000:500000 --below 80
 # walker2d-expert seed 2: the spans of the online evaluations beside seed 1's, and of the offline ones (README):
 #    P=results/aca-vs-sac-protocol; python checks/eval_spans.py $P/runs/walker2d-expert__aca_online__2 \
 #        $P/runs/walker2d-expert__sac_from_sac_ml__2 $P/runs/walker2d-expert__aca_online__1 $P/runs/walker2d-expert__sac_from_sac_ml__1 --below 90
@@ -127,6 +133,8 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 #    python checks/frozen_critic_ascent.py $P/aca-vs-sac-protocol/runs/halfcheetah-medium__sac_ml__2/offline.pt | grep '^| half' \
 #        >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # seed 2 (the AVX2 machine)
 #    python checks/frozen_critic_ascent.py $P/aca-vs-sac-protocol/runs/walker2d-expert__sac_ml__2/offline.pt | grep '^| walker' \
+#        >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # seed 2 (the AVX2 machine)
+#    python checks/frozen_critic_ascent.py $P/aca-vs-sac-protocol/runs/halfcheetah-expert__sac_ml__2/offline.pt | grep '^| half' \
 #        >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # seed 2 (the AVX2 machine)
 # the committed copy (no replay buffers, no tensorboard events) and the report
 #    for d in $R/*__*; do mkdir -p results/aca-vs-sac-protocol/runs/$(basename $d); \

@@ -29,7 +29,9 @@ offline run each one started from) and writes into --out:
 Rows are datasets by env, level and source (a Minari, a built-in and a D4RL hopper-medium stay
 apart), and by data file where runs of one source name different files (a built-in level
 re-pinned; an online run that read no data is counted on its offline run's file). A cell over one
-seed says n=1 instead of a standard deviation of 0.
+seed says n=1 instead of a standard deviation of 0. Runs of one method on one dataset that ran
+different online lengths (a short variant beside a full run) are not averaged together: there
+each method names its length, e.g. "SAC->ACA (30,000 steps)".
 """
 
 from __future__ import annotations
@@ -173,6 +175,7 @@ def collect(run_dirs, offline_dirs=()) -> list:
             recs.append(dict(method=s["method"], source=s.get("dataset") or "", file=data.get("file"),
                              env=s.get("env", "?"), level=s.get("level", "?"), seed=s["seed"],
                              final=s["final_normalized_score"], offline_score=s.get("offline_normalized_score"),
+                             steps=s.get("steps"),
                              online=online, offline=offline, diag=read_diagnostics(d), run_dir=str(d), key=key))
     # one source built into two different files (a built-in level re-pinned) is two datasets: where
     # the summaries record different files for one source, each run's source names its file
@@ -198,6 +201,14 @@ def collect(run_dirs, offline_dirs=()) -> list:
         rows = [(lv, src) for (env, lv), srcs in sorted(sources.items()) if env == r["env"] for src in sorted(srcs)]
         for lv, src in rows or [(r["level"], "")]:
             recs.append(dict(r, level=lv, source=src, dataset=label(r["env"], lv, src, sources)))
+    # runs of one method on one dataset that ran different online lengths (a short variant beside a
+    # full one) are not averaged together: there each run's method names its length
+    lengths = defaultdict(set)
+    for r in recs:
+        lengths[(r["dataset"], r["method"])].add(r["steps"])
+    for r in recs:
+        if len(lengths[(r["dataset"], r["method"])]) > 1:
+            r["method"] += f" ({r['steps']:,} steps)" if r["steps"] is not None else " (steps not recorded)"
     for d, name in no_curve:
         print(f"no offline curve for {d}: its offline run {name} is neither at its recorded path, nor beside it, nor "
               "in --offline-dirs (which names where to look); its last offline score is the summary's", flush=True)

@@ -199,6 +199,23 @@ def test_report_statistics_on_a_synthetic_grid(tmp_path):
     assert float(rows["SAC->ACA"]["paper_final"]) == 96.54 and float(rows["SAC->SAC"]["paper_delta"]) == 19.08
 
 
+def test_report_keeps_runs_of_different_online_lengths_apart(tmp_path):
+    """A 30k-step variant and a 100k-step run of one method on one dataset get a cell each, their
+    method naming the length; runs of one length stay one cell with a mean over seeds."""
+    runs = tmp_path / "runs"
+    _fake_run(runs, "short", "SAC->ACA", 1, 50.0, [50, 40, 60], steps=30000)
+    _fake_run(runs, "long1", "SAC->ACA", 1, 50.0, [50, 70, 90], steps=100000)
+    _fake_run(runs, "long2", "SAC->ACA", 2, 50.0, [50, 70, 70], steps=100000)
+    _fake_run(runs, "sac", "SAC->SAC", 1, 50.0, [50, 5, 20], steps=100000)
+    p = run_script("report.py", runs, "--out", tmp_path / "rep")
+    assert p.returncode == 0, p.stderr[-2000:]
+    rows = {r["method"]: r for r in csv.DictReader((tmp_path / "rep" / "table2.csv").open())}
+    assert set(rows) == {"SAC->ACA (30,000 steps)", "SAC->ACA (100,000 steps)", "SAC->SAC"}
+    assert float(rows["SAC->ACA (30,000 steps)"]["final_mean"]) == pytest.approx(60.0)
+    assert float(rows["SAC->ACA (100,000 steps)"]["final_mean"]) == pytest.approx(80.0)  # (90 + 70) / 2
+    assert int(rows["SAC->ACA (100,000 steps)"]["seeds"]) == 2
+
+
 def test_report_adds_the_longer_cql_row_only_where_a_cql_method_ran(tmp_path):
     """Table 12 (CQL trained 1M updates longer) stands under hopper-expert once CQL->SAC or CQL->BR is
     in the report: the paper's 94.56 (-13.95) and 79.32 (-29.19); a report of SAC methods alone and a

@@ -89,6 +89,16 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 #    python baselines/sac.py --ckpt $OFF/offline.pt --seed 1 --total-steps 30000 --init-alpha 1 --run-dir $V/${ENV}-${LEVEL}__sac_from_sac_ml_alpha0_1__1 --threads 1 --compile
 #    python checks/eval_spans.py runs/walker2d-medium__sac_from_sac_ml__1 variants/walker2d-medium__sac_from_sac_ml_carried__1 \
 #        variants/walker2d-medium__sac_from_sac_ml_alpha0_1__1 --spans 1000:10000 1000:27000 28000:30000 --below 14
+# halfcheetah-medium: SAC->SAC with one change each, 100k online steps from seed 1's offline checkpoint, at commit
+#    6f12d2e with --compile (ENV=halfcheetah LEVEL=medium SEED=1; V as above), and their spans (README):
+#    python baselines/sac.py --ckpt $OFF/offline.pt --seed 1 --critic-lr 1e-3 --run-dir $V/halfcheetah-medium__sac_from_sac_ml_critic_lr1e-3__1 --threads 1 --compile
+#    python baselines/sac.py --ckpt $OFF/offline.pt --seed 1 --carry-optimizers --run-dir $V/halfcheetah-medium__sac_from_sac_ml_carried__1 --threads 1 --compile
+#    P=results/aca-vs-sac-protocol; python checks/eval_spans.py $P/runs/halfcheetah-medium__sac_from_sac_ml__1 \
+#        $P/variants/halfcheetah-medium__sac_from_sac_ml_critic_lr1e-3__1 $P/variants/halfcheetah-medium__sac_from_sac_ml_carried__1 --below 40
+# walker2d-expert seed 2: ACA with R 10x slower, 100k online steps from seed 2's aligned.pt, at commit 6f12d2e with
+#    --compile (ENV=walker2d LEVEL=expert SEED=2; V as above), and its spans beside the protocol's run (README):
+#    python aca_online.py --ckpt $OFF/aligned.pt --seed 2 --critic-lr 3e-5 --run-dir $V/walker2d-expert__aca_online_critic_lr3e-5__2 --threads 1 --compile
+#    python checks/eval_spans.py $P/runs/walker2d-expert__aca_online__2 $P/variants/walker2d-expert__aca_online_critic_lr3e-5__2 --below 90
 # halfcheetah-medium: the spans of the online evaluations and of the offline ones (README):
 #    P=results/aca-vs-sac-protocol; python checks/eval_spans.py $P/runs/halfcheetah-medium__aca_online__1 \
 #        $P/runs/halfcheetah-medium__sac_from_sac_ml__1 --below 40

@@ -99,6 +99,8 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 #    --compile (ENV=walker2d LEVEL=expert SEED=2; V as above), and its spans beside the protocol's run (README):
 #    python aca_online.py --ckpt $OFF/aligned.pt --seed 2 --critic-lr 3e-5 --run-dir $V/walker2d-expert__aca_online_critic_lr3e-5__2 --threads 1 --compile
 #    python checks/eval_spans.py $P/runs/walker2d-expert__aca_online__2 $P/variants/walker2d-expert__aca_online_critic_lr3e-5__2 --below 90
+#    the same on seed 1 (SEED=1; the run dir walker2d-expert__aca_online_critic_lr3e-5_100k__1, beside the 30k one):
+#    python aca_online.py --ckpt $OFF/aligned.pt --seed 1 --critic-lr 3e-5 --run-dir $V/walker2d-expert__aca_online_critic_lr3e-5_100k__1 --threads 1 --compile
 # halfcheetah-medium: the spans of the online evaluations and of the offline ones (README):
 #    P=results/aca-vs-sac-protocol; python checks/eval_spans.py $P/runs/halfcheetah-medium__aca_online__1 \
 #        $P/runs/halfcheetah-medium__sac_from_sac_ml__1 --below 40

@@ -175,7 +175,7 @@ def collect(run_dirs, offline_dirs=()) -> list:
             recs.append(dict(method=s["method"], source=s.get("dataset") or "", file=data.get("file"),
                              env=s.get("env", "?"), level=s.get("level", "?"), seed=s["seed"],
                              final=s["final_normalized_score"], offline_score=s.get("offline_normalized_score"),
-                             steps=s.get("steps"),
+                             steps=s.get("steps"), scratch=s["method"].split(" [")[0] == "SAC",  # SAC from scratch, a changed flag or not
                              online=online, offline=offline, diag=read_diagnostics(d), run_dir=str(d), key=key))
     # one source built into two different files (a built-in level re-pinned) is two datasets: where
     # the summaries record different files for one source, each run's source names its file
@@ -190,13 +190,13 @@ def collect(run_dirs, offline_dirs=()) -> list:
     # apart, and a row names its source only where its env-level has more than one
     sources = defaultdict(set)
     for r in recs:
-        if r["method"] != "SAC":
+        if not r["scratch"]:
             sources[(r["env"], r["level"])].add(r["source"])
     for r in recs:
         r["dataset"] = label(r["env"], r["level"], r["source"], sources)
     # SAC from scratch uses no dataset: it stands in every row of its env
-    scratch = [r for r in recs if r["method"] == "SAC"]
-    recs = [r for r in recs if r["method"] != "SAC"]
+    scratch = [r for r in recs if r["scratch"]]
+    recs = [r for r in recs if not r["scratch"]]
     for r in scratch:
         rows = [(lv, src) for (env, lv), srcs in sorted(sources.items()) if env == r["env"] for src in sorted(srcs)]
         for lv, src in rows or [(r["level"], "")]:

@@ -216,6 +216,20 @@ def test_report_keeps_runs_of_different_online_lengths_apart(tmp_path):
     assert int(rows["SAC->ACA (100,000 steps)"]["seeds"]) == 2
 
 
+def test_report_puts_scratch_sac_in_every_row_of_its_env_with_a_changed_flag_too(tmp_path):
+    """SAC from scratch reads no dataset, so it stands in each of its env's rows, also where its method
+    names a changed setting ("SAC [critic_lr=0.001]"); its own level label adds no row."""
+    runs = tmp_path / "runs"
+    _fake_run(runs, "am", "SAC->ACA", 1, 50.0, [50, 60], level="medium")
+    _fake_run(runs, "ae", "SAC->ACA", 1, 90.0, [90, 95], level="expert")
+    _fake_run(runs, "sc", "SAC [critic_lr=0.001]", 1, None, [0, 30], level="medium-replay")
+    p = run_script("report.py", runs, "--out", tmp_path / "rep")
+    assert p.returncode == 0, p.stderr[-2000:]
+    got = sorted((r["dataset"], r["method"]) for r in csv.DictReader((tmp_path / "rep" / "runs.csv").open()))
+    assert got == [("hopper-expert", "SAC [critic_lr=0.001]"), ("hopper-expert", "SAC->ACA"),
+                   ("hopper-medium", "SAC [critic_lr=0.001]"), ("hopper-medium", "SAC->ACA")]
+
+
 def test_report_adds_the_longer_cql_row_only_where_a_cql_method_ran(tmp_path):
     """Table 12 (CQL trained 1M updates longer) stands under hopper-expert once CQL->SAC or CQL->BR is
     in the report: the paper's 94.56 (-13.95) and 79.32 (-29.19); a report of SAC methods alone and a

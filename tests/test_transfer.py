@@ -280,8 +280,9 @@ def test_transfer_scripts_say_which_states_they_carry(tiny_data, tmp_path):
 
 def test_sac_from_a_checkpoint_keeps_its_temperature_unless_init_alpha_restarts_it(tiny_data, tmp_path):
     """SAC->SAC starts at the checkpoint's temperature; with --init-alpha at that value, and its
-    method says so, as it names a changed learning rate. After 20 updates at lr 3e-4 Adam has moved log alpha by at most 20 * 3e-4 (plus
-    its epsilon slack), so the first logged alpha pins where it started."""
+    method says so, as it names a changed learning rate. After 20 updates at lr 3e-4 Adam has moved
+    log alpha by at most 20 * 3e-4 (plus its epsilon slack), so the first logged alpha pins where it
+    started."""
     d = tiny_data / "hopper-medium-replay.hdf5"
     off = tmp_path / "off"
     p = run_script("sac_ml.py", "--dataset", d, "--env", "hopper", "--level", "medium-replay", "--total-steps", 20,

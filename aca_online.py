@@ -350,7 +350,9 @@ def main():
     st = run.restore(ckpt_path, "online", script, modules, opts, (obs_dim, act_dim, env_id))
     k, step0, n_updates = (st["k"], st["step"], st["updates"]) if st else (k0, 0, 0)
     settings = dict(beta=beta, k0=k0, K=K, k_min=k_min, top_n=top_n, prefilled=rb.size if step0 == 0 else None)
-    print(f"ACA online on {env_id}: beta {beta}, k {k0} -> {k_min} over {K}k updates, "
+    k_updates = (k0 - k_min) * K * 1000.0 / k0 if k0 > k_min else 0.0  # k falls k0/(K*1000) per update
+    k_text = f"k {k0:g} -> {k_min:g} over {k_updates / 1000:g}k updates" if k_updates else f"k held at {k0:g}"
+    print(f"ACA online on {env_id}: beta {beta}, {k_text}, "
           f"top-{top_n} episodes prefilled ({rb.size} transitions)", flush=True)
     meta.update(env=env_name, level=level, env_id=env_id, seed=args.seed, script="aca_online.py",
                 aligned_ckpt=str(args.ckpt), settings=settings, ablation=args.ablation)

@@ -45,6 +45,7 @@ from pathlib import Path
 from typing import Optional
 
 import aca_common as C
+from aca_common import plots
 
 import numpy as np
 from tyro.conf import Positional
@@ -82,6 +83,9 @@ METHOD_ORDER = ("SAC->SAC", "CQL->SAC", "AWAC", "CQL->BR", "SAC->ACA", "CQL->ACA
                 "SAC->ACA (R init by Q)", "SAC", "SAC->BR")
 
 
+README_METHODS = ("SAC->ACA", "SAC->SAC")  # results_table.md's methods: the paper's central comparison
+
+
 @dataclass
 class Args:
     run_dirs: Positional[tuple[str, ...]] = ()
@@ -96,6 +100,10 @@ class Args:
     """online steps at which diagnostics.md shows each run's diagnostics"""
     overwrite: bool = False
     """replace report files in --out that report.py did not write"""
+    table_methods: tuple[str, ...] = README_METHODS
+    """the methods of results_table.md (the front page's table)"""
+    into: Optional[str] = None
+    """also write results_table.md into this Markdown file, between its report.py results_table markers"""
 
 
 def read_diagnostics(run_dir: Path) -> dict:
@@ -128,11 +136,13 @@ def read_summary(f: Path) -> dict:
 
 def collect(run_dirs, offline_dirs=()) -> list:
     """One record per finished online run: method, dataset, seed, scores and curves."""
-    recs, seen, unfinished, no_curve = [], set(), [], []
+    recs, seen, unfinished, no_curve, offline_runs, found = [], set(), [], [], [], []
+    used_offline, twins = set(), []
     for root in run_dirs:
         root = Path(root)
         if not root.exists():
             raise C.UserError(f"{root} does not exist")
+        found += [f.parent.resolve() for m in RUN_FILES for f in root.rglob(m)]  # every run dir, to list what is left out
         for ckpt in sorted(root.rglob("online.pt")):  # an online run without a summary has not finished
             if not (ckpt.parent / "summary.json").is_file():
                 unfinished.append(ckpt.parent.resolve())
@@ -143,7 +153,8 @@ def collect(run_dirs, offline_dirs=()) -> list:
             seen.add(d.resolve())
             s = read_summary(summ)
             if "method" not in s or s.get("offline_normalized_score", "absent") == "absent":
-                continue  # an offline run: reached through its online runs
+                offline_runs.append(d.resolve())  # an offline run: reached through its online runs
+                continue
             missing = [k for k in ("seed", "final_normalized_score") if k not in s]
             if missing:
                 raise C.UserError(f"{summ} lacks {', '.join(missing)}; re-run or --resume that run, or move it out of "
@@ -171,8 +182,13 @@ def collect(run_dirs, offline_dirs=()) -> list:
             if twin is not None:  # the same run in two places (a copy under results/ and its run dir)
                 print(f"counted once: {d} is the same run as {twin['run_dir']} ({key[0]}, {key[2]}-{key[3]}, seed "
                       f"{key[4]})", flush=True)
+                twins.append(d.resolve())
                 continue
-            recs.append(dict(method=s["method"], source=s.get("dataset") or "", file=data.get("file"),
+            if od is not None:
+                used_offline.add(od.resolve())
+            source = s.get("dataset") or ""
+            source = source[len("file:"):] if source.startswith("file:") else source  # one file, named two ways
+            recs.append(dict(method=s["method"], source=source, file=data.get("file"),
                              env=s.get("env", "?"), level=s.get("level", "?"), seed=s["seed"],
                              final=s["final_normalized_score"], offline_score=s.get("offline_normalized_score"),
                              steps=s.get("steps"), scratch=s["method"].split(" [")[0] == "SAC",  # SAC from scratch, a changed flag or not
@@ -212,8 +228,20 @@ def collect(run_dirs, offline_dirs=()) -> list:
     for d, name in no_curve:
         print(f"no offline curve for {d}: its offline run {name} is neither at its recorded path, nor beside it, nor "
               "in --offline-dirs (which names where to look); its last offline score is the summary's", flush=True)
-    for d in dict.fromkeys(unfinished):
-        print(f"left out (not finished: online.pt, no summary.json): {d}", flush=True)
+    counted = {Path(r["run_dir"]).resolve() for r in recs} | set(twins)  # a twin was named above
+    for d in dict.fromkeys(found):  # every run dir found and not counted, with the reason
+        if d in counted:
+            continue
+        if d in unfinished:
+            why = "not finished: online.pt, no summary.json"
+        elif d in offline_runs:
+            why = ("an offline run: its curve and score stand in its online runs' rows" if d in used_offline
+                   else "an offline run that no online run here names")
+        elif (d / "summary.json").is_file():
+            why = "its summary.json names no method and offline score"
+        else:
+            why = "not finished: no summary.json"
+        print(f"left out ({why}): {d}", flush=True)
     if not recs:
         raise C.UserError(f"no finished online runs (summary.json with a method) under {', '.join(map(str, run_dirs))}")
     return recs
@@ -330,7 +358,8 @@ def table2(recs, out: Path) -> str:
                 continue
             final = np.array([r["final"] for r in rs])
             deltas = np.array([r["final"] - r["offline_score"] for r in rs if r["offline_score"] is not None])
-            d_txt = f" ({deltas.mean():+.2f})" if len(deltas) else ""
+            d10 = np.array([r["final"] - last10(r) for r in rs if last10(r) is not None])
+            d_txt = f" ({deltas.mean():+.2f}" + (f" / {d10.mean():+.2f})" if len(d10) == len(rs) else ")") if len(deltas) else ""
             row.append(f"{final.mean():.2f}{spread(final)}{d_txt}")
             totals[m][0] += final.mean()
             totals[m][1] += deltas.mean() if len(deltas) else 0.0
@@ -339,24 +368,36 @@ def table2(recs, out: Path) -> str:
             p_final, p_delta = paper.get(m, ("", ""))
             rows_csv.append(dict(dataset=ds, method=m, seeds=len(rs), final_mean=final.mean(), final_std=final.std(),
                                  delta_mean=deltas.mean() if len(deltas) else "", delta_std=deltas.std() if len(deltas) else "",
+                                 delta10_mean=d10.mean() if len(d10) == len(rs) else "",
+                                 delta10_std=d10.std() if len(d10) == len(rs) else "",
                                  paper_final=p_final, paper_delta=p_delta))
         lines.append("| " + " | ".join(row) + " |")
         if paper:
             lines.append(f"| *paper ({env_level[ds][0]}-{env_level[ds][1]}, D4RL)* | " + " | ".join(
                 f"*{paper[m][0]:.2f} ({paper[m][1]:+.2f})*" if m in paper else "-" for m in methods) + " |")
         longer = PAPER_TABLE12.get(env_level[ds], {})
-        if any(m.startswith("CQL->") for m in methods if m in longer):  # only where a CQL method ran
+        if any(m.startswith("CQL->") and (ds, m) in cells for m in longer):  # only where a CQL method ran on it
             lines.append("| *paper, CQL 1.5M updates (Table 12)* | " + " | ".join(
                 f"*{longer[m][0]:.2f} ({longer[m][1]:+.2f})*" if m in longer else "-" for m in methods) + " |")
     lines.append("| **total** | " + " | ".join(
         (f"{t[0]:.2f}" + (f" ({t[1]:+.2f})" if t[3] else "")) if t[2] else "-" for t in totals.values()) + " |")
-    md = "\n".join(lines) + "\n"
+    md = TABLE2_CAPTION + "\n\n" + "\n".join(lines) + "\n"
     (out / "table2.md").write_text(md)
     with (out / "table2.csv").open("w", newline="") as fh:
         w = csv.DictWriter(fh, fieldnames=list(rows_csv[0]))
         w.writeheader()
         w.writerows(rows_csv)
     return md
+
+
+TABLE2_CAPTION = ("The score at the end of the online phase, mean±std over seeds, and in parentheses its change from "
+                  "the last offline evaluation (Table 2's measure) / from the mean of the last 10 offline evaluations.")
+
+
+def last10(r: dict, n: int = 10) -> Optional[float]:
+    """The mean of a run's last `n` offline evaluations (None where its offline curve is not at hand)."""
+    off = [e["score"] for e in r["offline"][-n:]]
+    return float(np.mean(off)) if off else None
 
 
 def spread(v) -> str:
@@ -367,28 +408,33 @@ def spread(v) -> str:
 def per_run(recs, out: Path, first: int) -> str:
     """One row per run: last offline, min and mean over the first `first` online evaluations, final, delta."""
     fields = ["dataset", "method", "seed", "last_offline", f"min_first_{first}", f"mean_first_{first}", "final",
-              "delta", "drop"]
+              "delta", "drop", "last_10_offline", "delta_10", "transfer"]
     rows = []
     for r in recs:
         off = r["offline_score"]
         first_scores = [e["score"] for e in r["online"][:first]]
         mn = min(first_scores) if first_scores else None
         mean = float(np.mean(first_scores)) if first_scores else None
+        off10 = last10(r)
         rows.append(dict(dataset=r["dataset"], method=r["method"], seed=r["seed"], last_offline=off,
                          **{f"min_first_{first}": mn, f"mean_first_{first}": mean}, final=r["final"],
                          delta=None if off is None else r["final"] - off,
-                         drop=None if off is None or mn is None else mn - off))
+                         drop=None if off is None or mn is None else mn - off,
+                         last_10_offline=off10, delta_10=None if off10 is None else r["final"] - off10,
+                         transfer=transfer_verdict(r, first)))
     rows.sort(key=lambda x: (x["dataset"], *method_rank(x["method"]), x["seed"]))
 
     def fmt(v, sign=False):
         return "-" if v is None else (f"{v:+.2f}" if sign else f"{v:.2f}")
 
     lines = [f"| dataset | method | seed | last offline | min of first {first} online | mean of first {first} online | "
-             "final | delta | drop |", "|---|---|---|---|---|---|---|---|---|"]
+             "final | delta | drop | last-10 offline mean | delta from it | transfer |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for x in rows:
         lines.append(f"| {x['dataset']} | {x['method']} | {x['seed']} | {fmt(x['last_offline'])} | "
                      f"{fmt(x[f'min_first_{first}'])} | {fmt(x[f'mean_first_{first}'])} | {fmt(x['final'])} | "
-                     f"{fmt(x['delta'], True)} | {fmt(x['drop'], True)} |")
+                     f"{fmt(x['delta'], True)} | {fmt(x['drop'], True)} | {fmt(x['last_10_offline'])} | "
+                     f"{fmt(x['delta_10'], True)} | {x['transfer'] or '-'} |")
     md = "\n".join(lines) + "\n"
     (out / "runs.md").write_text(md)
     with (out / "runs.csv").open("w", newline="") as fh:
@@ -462,18 +508,23 @@ def transfer_drop(recs, out: Path, first: int, last_offline: int = 10) -> str:
 
 
 def figure2(recs, out: Path) -> Path:
-    """Figure 2's layout: a grid of panels, levels by rows and envs (with their dataset source
-    where it varies) by columns, where the datasets fill that grid; otherwise the panels side by
-    side, three to a row, in the same order. Each panel the offline phase left of the transfer
-    (x < 0: offline updates before it) and the online phase right of it (x > 0: online steps),
-    thousands of steps, mean with a std band over seeds; one legend below the panels."""
+    """Figure 2 as the paper draws it: a grid of panels, levels by rows and envs (with their dataset
+    source where it varies) by columns, where the datasets fill that grid; otherwise the panels side
+    by side, three to a row, in the same order. Each panel has the offline phase in its left half
+    (offline updates) and the online phase in its right half (online steps), each on its own scale,
+    the transfer between them. Every seed is a thin line and the mean of the seeds a bold one, so a
+    collapse of one seed shows; no band is drawn. Each method has one colour in every figure
+    (aca_common.plots.METHOD_COLORS: SAC->ACA green, SAC->SAC blue, CQL->BR purple, CQL->SAC pink,
+    AWAC orange), its variants that colour in other line styles. One legend below the panels, with
+    the seeds each method has."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.gridspec import GridSpecFromSubplotSpec
 
     methods = ordered({r["method"] for r in recs})
-    colors = {m: plt.cm.tab10(i % 10) for i, m in enumerate(methods)}
+    styles = plots.method_styles(methods)
     level_rank = {lv: i for i, lv in enumerate(C.LEVELS)}
     panels = {}  # (level, env column: the dataset less its level) -> its runs
     for r in recs:
@@ -488,43 +539,57 @@ def figure2(recs, out: Path) -> Path:
         npcol = min(3, len(panels))
         where = {key: divmod(n, npcol) for n, key in enumerate(panels)}
         nrow = -(-len(panels) // npcol)
-    ncol = max(1, min(len(methods), 3 * npcol))  # legend entries per row, about 1.5 inches each
-    legend_in = 0.22 * -(-len(methods) // ncol) + 0.15  # inches below the panels for the legend
-    height = 3.0 * nrow + legend_in
-    fig, axes = plt.subplots(nrow, npcol, figsize=(4.6 * npcol, height), squeeze=False)
+    ncol = max(1, min(len(methods) + 1, 2 * npcol))  # legend entries per row, about 2.6 inches each
+    legend_in = 0.22 * -(-(len(methods) + 1) // ncol) + 0.15  # inches below the panels for the legend
+    height = 3.1 * nrow + legend_in
+    fig = plt.figure(figsize=(5.2 * npcol, height))
+    grid = fig.add_gridspec(nrow, npcol)
     used = set(where.values())
-    for i in range(nrow):
-        for j in range(npcol):
-            if (i, j) not in used:
-                axes[i, j].axis("off")
+    seeds = defaultdict(set)  # method -> the numbers of seeds its panels have
     rows = []  # the numbers behind the figure, in curves.csv
     for key, panel in panels.items():
         i, j = where[key]
-        ax = axes[i, j]
+        halves = GridSpecFromSubplotSpec(1, 2, subplot_spec=grid[i, j], wspace=0.04)
+        ax_off = fig.add_subplot(halves[0, 0])
+        ax_on = fig.add_subplot(halves[0, 1], sharey=ax_off)
         ds = panel[0]["dataset"]
         for m in methods:
             rs = [r for r in panel if r["method"] == m]
-            for phase in ("offline", "online"):
+            colour, ls = styles[m]
+            for phase, ax in (("offline", ax_off), ("online", ax_on)):
                 curves = [r[phase] for r in rs if r[phase]]
                 if not curves:
                     continue
                 n = min(len(c) for c in curves)
                 steps = np.array([e["step"] for e in curves[0][:n]], dtype=float)
                 ys = np.array([[e["score"] for e in c[:n]] for c in curves])
-                x = (steps - steps.max() if phase == "offline" else steps) / 1000.0
                 mu, sd = ys.mean(0), ys.std(0)
                 rows += [dict(dataset=ds, method=m, phase=phase, step=int(st), seeds=len(ys), mean=a, std=b)
                          for st, a, b in zip(steps, mu, sd)]
-                ax.plot(x, mu, color=colors[m], lw=1.2)
-                ax.fill_between(x, mu - sd, mu + sd, color=colors[m], alpha=0.15, lw=0)
-        ax.axvline(0.0, color="k", lw=0.8, ls="--")
-        ax.set_title(ds, fontsize=10)
+                for c in curves:  # each seed, its whole curve
+                    ax.plot([e["step"] / 1000.0 for e in c], [e["score"] for e in c], color=colour, ls=ls, lw=0.6,
+                            alpha=0.45)
+                ax.plot(steps / 1000.0, mu, color=colour, ls=ls, lw=1.8)
+                if phase == "online":
+                    seeds[m].add(len(ys))
+        ax_off.set_xlim(left=0)
+        ax_on.set_xlim(left=0)
+        ax_on.tick_params(labelleft=False)
+        ax_on.axvline(0.0, color="k", lw=0.8, ls="--")  # the transfer
+        ax_off.set_title(ds, fontsize=10, loc="left")
         if j == 0:
-            ax.set_ylabel("normalised score")
+            ax_off.set_ylabel("normalised score")
         if (i + 1, j) not in used:  # the lowest panel of its column
-            ax.set_xlabel("thousand steps (offline < 0 < online)")
-    handles = [plt.Line2D([], [], color=colors[m], lw=2) for m in methods]
-    fig.legend(handles, methods, loc="lower center", ncol=ncol, fontsize=9, frameon=False)
+            ax_off.set_xlabel("offline updates (k)")
+            ax_on.set_xlabel("online steps (k)")
+    def n_text(m):
+        ns = sorted(seeds.get(m, ()))
+        return "" if not ns else f" (n={ns[0]})" if len(ns) == 1 else f" (n={ns[0]}-{ns[-1]})"
+
+    handles = [plt.Line2D([], [], color=styles[m][0], ls=styles[m][1], lw=1.8) for m in methods]
+    handles.append(plt.Line2D([], [], color="k", lw=0.6, alpha=0.6))
+    labels = [m + n_text(m) for m in methods] + ["bold: mean of n seeds; thin: each seed"]
+    fig.legend(handles, labels, loc="lower center", ncol=ncol, fontsize=9, frameon=False)
     fig.tight_layout(rect=(0, legend_in / height, 1, 1))
     path = out / "figure2.png"
     fig.savefig(path, dpi=110)
@@ -536,9 +601,109 @@ def figure2(recs, out: Path) -> Path:
     return path
 
 
-OUTPUTS = ("table2.md", "table2.csv", "transfer_drop.md", "transfer_drop.csv", "runs.md", "runs.csv", "figure2.png",
+# The rules the verdicts follow (docs/results.md states them for readers).
+TRANSFER_BAR = 0.8   # the transfer: the first 20 online evaluations against the mean of the last 10 offline ones
+CHANGE_BAND = 5.0    # the final score: a change within +-5 normalised points of the offline score is "level"
+
+
+def transfer_verdict(r: dict, first: int = 20, bar: float = TRANSFER_BAR) -> Optional[str]:
+    """One run's transfer by one rule, against the mean m of its last 10 offline evaluations: "kept"
+    when the lowest of its first `first` online evaluations is at least bar * m; "dips" when it is
+    lower but their mean is at least bar * m; "collapses" when their mean is lower. None where the
+    run has no offline curve or online evaluations."""
+    off, first_scores = last10(r), [e["score"] for e in r["online"][:first]]
+    if off is None or not first_scores:
+        return None
+    if min(first_scores) >= bar * off:
+        return "kept"
+    return "dips" if np.mean(first_scores) >= bar * off else "collapses"
+
+
+def change_class(delta: float, band: float = CHANGE_BAND) -> str:
+    """Table 2's measure, the change of the final score from the last offline evaluation, in three
+    classes: "gain" above +band, "drop" below -band, "level" within."""
+    return "gain" if delta > band else "drop" if delta < -band else "level"
+
+
+def study_of(run_dir: str) -> Optional[Path]:
+    """The study a run belongs to: the README.md of the nearest folder above its run dir that has one."""
+    for p in Path(run_dir).resolve().parents:
+        if (p / "README.md").is_file():
+            return p / "README.md"
+    return None
+
+
+def results_table(recs, out: Path, methods=README_METHODS, first: int = 20) -> str:
+    """The front page's table, CORL's way: per dataset the paper's score and change beside ours
+    (mean±std over seeds, the change from the last offline evaluation), n seeds, the transfer of
+    each method by `transfer_verdict`, a verdict by `change_class` and a link to the study.
+    The verdict: "as the paper" where each method's change falls in the paper's class; otherwise
+    what differs ("SAC->ACA stays level, paper gains"; "both differ from the paper")."""
+    cells = defaultdict(list)
+    for r in recs:
+        cells[(r["dataset"], r["method"])].append(r)
+    env_level = {r["dataset"]: (r["env"], r["level"]) for r in recs}
+    level_rank = {lv: i for i, lv in enumerate(C.LEVELS)}
+    datasets = sorted({r["dataset"] for r in recs if r["method"] in methods},
+                      key=lambda d: (level_rank.get(env_level[d][1], 9), d))
+    head = (["dataset", "seeds"] + [f"{m} {w}" for m in methods for w in ("paper", "ours")]
+            + [f"{m} transfer" for m in methods] + ["verdict (final score)", "study"])
+    lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
+    verb = dict(gain="gains", level="stays level", drop="drops")
+    for ds in datasets:
+        paper = PAPER_TABLE2.get(env_level[ds], {})
+        row, seeds, transfers, differs = [ds], [], [], []
+        for m in methods:
+            rs = cells.get((ds, m), [])
+            p = paper.get(m)
+            row.append(f"{p[0]:.2f} ({p[1]:+.2f})" if p else "-")
+            if not rs:
+                row.append("-")
+                transfers.append("-")
+                continue
+            seeds.append(len(rs))
+            final = np.array([r["final"] for r in rs])
+            deltas = [r["final"] - r["offline_score"] for r in rs if r["offline_score"] is not None]
+            row.append(f"{final.mean():.2f}{spread(final)}" + (f" ({np.mean(deltas):+.2f})" if deltas else ""))
+            kinds = [transfer_verdict(r, first) for r in rs]
+            counts = {k: kinds.count(k) for k in ("kept", "dips", "collapses") if k in kinds}
+            transfers.append(", ".join(f"{k} {n}/{len(rs)}" for k, n in counts.items()) or "-")
+            if p and deltas and change_class(np.mean(deltas)) != change_class(p[1]):
+                differs.append(f"{m} {verb[change_class(np.mean(deltas))]}, paper {verb[change_class(p[1])]}")
+        verdict = ("as the paper" if not differs else differs[0] if len(differs) == 1
+                   else "both differ from the paper")
+        row.insert(1, "/".join(map(str, sorted(set(seeds)))))
+        study = next((study_of(r["run_dir"]) for m in methods for r in cells.get((ds, m), [])), None)
+        link = "-"
+        if study is not None:
+            try:
+                link = f"[{study.parent.name}]({study.relative_to(Path.cwd().resolve())})"
+            except ValueError:
+                link = f"[{study.parent.name}]({study})"
+        lines.append("| " + " | ".join(row + transfers + [verdict, link]) + " |")
+    md = "\n".join(lines) + "\n"
+    (out / "results_table.md").write_text(md)
+    return md
+
+
+BEGIN, END = "<!-- report.py results_table: begin -->", "<!-- report.py results_table: end -->"
+
+
+def write_into(path: Path, table: str) -> None:
+    """Put `table` between the BEGIN and END markers of the Markdown file `path` (the README)."""
+    text = path.read_text() if path.is_file() else ""
+    if BEGIN not in text or END not in text or text.index(BEGIN) > text.index(END):
+        raise C.UserError(f"--into {path}: the file has no '{BEGIN}' ... '{END}' block to write the table into; "
+                          "add the two marker lines where the table goes")
+    head, rest = text.split(BEGIN, 1)
+    tail = rest.split(END, 1)[1]
+    path.write_text(head + BEGIN + "\n" + table + END + tail)
+
+
+OUTPUTS = ("table2.md", "table2.csv", "results_table.md", "transfer_drop.md", "transfer_drop.csv", "runs.md", "runs.csv", "figure2.png",
            "curves.csv", "aggregate.md", "aggregate.csv", "diagnostics.md", "diagnostics.csv")
-MARKER = ".written-by-report"  # lists what report.py wrote here, so that a re-run may replace it
+MARKER = ".written-by-report"
+RUN_FILES = ("run.json", "evals.csv", "summary.json", "offline.pt", "online.pt")  # a directory with one is a run dir  # lists what report.py wrote here, so that a re-run may replace it
 
 
 def main():
@@ -563,8 +728,15 @@ def main():
     print(f"Diagnostics at online steps {', '.join(map(str, args.diag_steps))}:\n"
           + diagnostics(recs, out, args.diag_steps))
     print("Across datasets and seeds (IQM with 95% stratified-bootstrap intervals):\n" + aggregate(recs, out))
-    print(f"wrote {figure2(recs, out)}, curves.csv, table2.md/csv, transfer_drop.md/csv, runs.md/csv, "
-          f"diagnostics.md/csv in {out}")
+    table = results_table(recs, out, args.table_methods, args.first_evals)
+    print(f"Results ({', '.join(args.table_methods)}; transfer: the first {args.first_evals} online evaluations against "
+          f"{TRANSFER_BAR:g} x the last-10 offline mean; verdict: the change's class, +-{CHANGE_BAND:g} points, "
+          "against the paper's):\n" + table)
+    if args.into is not None:
+        write_into(Path(args.into), table)
+        print(f"wrote the results table into {args.into}")
+    print(f"wrote {figure2(recs, out)}, curves.csv, table2.md/csv, results_table.md, transfer_drop.md/csv, "
+          f"runs.md/csv, diagnostics.md/csv in {out}")
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""Figures: align.py's Q-vs-action plot (the paper's Figure 1 layout)."""
+"""Figures: align.py's Q-vs-action plot (the paper's Figure 1 layout), and the one colour each method has
+in every figure (report.py's Figure 2)."""
 
 from __future__ import annotations
 
@@ -38,3 +39,35 @@ def plot_q_vs_action(path, x: np.ndarray, rows) -> None:
     fig.tight_layout(rect=(0, 0.06, 1, 0.95))
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+# One colour per method in every figure the project draws: the paper's scheme (Figure 2) for its
+# methods, AWAC orange; a variant of a method ("SAC->ACA [critic_lr=3e-05]", "... (30,000 steps)")
+# keeps its method's colour and is told apart by its line style.
+METHOD_COLORS = {"SAC->ACA": "#2ca02c", "SAC->SAC": "#1f77b4", "CQL->BR": "#9467bd", "CQL->SAC": "#e377c2",
+                 "AWAC": "#ff7f0e", "CQL->ACA": "#17becf", "SAC->ACA (BC only)": "#bcbd22",
+                 "SAC->ACA (R init by Q)": "#8c564b", "SAC": "#7f7f7f", "SAC->BR": "#d62728"}
+VARIANT_STYLES = ("--", ":", "-.", (0, (5, 1, 1, 1)), (0, (1, 3)))
+
+
+def method_base(method: str) -> str:
+    """The method a label names, less its variant's flags and length: "SAC->ACA [k0=0.5] (30,000 steps)"
+    -> "SAC->ACA"."""
+    m = method.split(" [")[0]
+    return m if m in METHOD_COLORS else m.split(" (")[0]
+
+
+def method_styles(methods) -> dict:
+    """method -> (colour, line style): the method's fixed colour (grey for one the table lacks), a solid
+    line for the method itself and the next of VARIANT_STYLES for each of its variants, in order."""
+    out, used = {}, {}
+    for m in methods:
+        base = method_base(m)
+        colour = METHOD_COLORS.get(base, "#444444")
+        if m == base:
+            out[m] = (colour, "-")
+        else:
+            i = used.get(base, 0)
+            used[base] = i + 1
+            out[m] = (colour, VARIANT_STYLES[i % len(VARIANT_STYLES)])
+    return out

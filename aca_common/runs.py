@@ -47,6 +47,43 @@ def file_sha256(path) -> str:
     return h.hexdigest()
 
 
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def provenance(device: Optional[str] = None) -> dict:
+    """What made a run, for its run.json and summary.json: the git commit of this code (and whether
+    tracked files differ from it), the versions of the packages that decide the arithmetic, the
+    device and torch's CPU capability (which decides the CPU kernels, and so the last bits)."""
+    import importlib.metadata as md
+    import platform
+    import subprocess
+
+    def git(*cmd):
+        try:
+            return subprocess.run(["git", "-C", str(REPO_ROOT), *cmd], capture_output=True, text=True,
+                                  timeout=10).stdout.strip()
+        except (OSError, subprocess.SubprocessError):
+            return ""
+
+    commit = git("rev-parse", "HEAD") or None
+    dirty = bool(git("status", "--porcelain", "--untracked-files=no")) if commit else None
+
+    def version(name):
+        try:
+            return md.version(name)
+        except md.PackageNotFoundError:
+            return None
+
+    dev = str(device) if device is not None else "cpu"
+    out = dict(git_commit=commit, git_dirty=dirty,
+               versions=dict(python=platform.python_version(), torch=torch.__version__,
+                             **{n: version(n) for n in ("numpy", "gymnasium", "mujoco")}),
+               device=dev, cpu_capability=torch.backends.cpu.get_cpu_capability(), cpu=platform.processor() or None)
+    if dev.startswith("cuda") and torch.cuda.is_available():
+        out["gpu"] = torch.cuda.get_device_name(torch.device(dev))
+    return out
+
+
 def _jsonable(v):
     return json.loads(json.dumps(v, default=str))
 
@@ -140,7 +177,7 @@ class Run:
         self.args = cfg
         self.record = dict(script=script, checkpoints=list(self.ckpts),
                            inputs=[dict(path=str(p), sha256=file_sha256(p)) for p in inputs if Path(p).is_file()],
-                           data=_jsonable(data), flags=_jsonable(cfg))
+                           data=_jsonable(data), flags=_jsonable(cfg), provenance=provenance(cfg.get("device")))
         where = next(p for p in (self.dir, *self.dir.resolve().parents) if p.exists())
         free = shutil.disk_usage(where).free
         if free < MIN_FREE_BYTES:
@@ -182,6 +219,9 @@ class Run:
             for f in ("evals.csv", "diagnostics.csv"):
                 if f in own:
                     (self.dir / f).unlink(missing_ok=True)
+        if self.resuming and old is not None:  # a resumed run keeps where it started; each resume is added
+            self.record["provenance"] = old.get("provenance")
+            self.record["resumed"] = list(old.get("resumed") or []) + [provenance(cfg.get("device"))]
         if not self.resuming:  # a new run's record (a resumed one's is rewritten once it continues)
             self.write_record()
         if track:  # before the SummaryWriter: wandb's sync_tensorboard patches it when it is made
@@ -213,6 +253,12 @@ class Run:
         tmp = self.dir / f".{self.record_name}.tmp"
         tmp.write_text(json.dumps(self.record, indent=2))
         os.replace(tmp, self.dir / self.record_name)
+
+    def ran(self, **values) -> None:
+        """Record flags whose value the code replaced, as they ran (a temperature carried from the
+        checkpoint where `--init-alpha` was left unset): run.json's and summary.json's `ran`."""
+        self.record.setdefault("ran", {}).update(_jsonable(values))
+        self.write_record()
 
     def _check_resume(self, old: Optional[dict], held: list) -> None:
         """--resume continues only the run the directory's record names: the same script, the same
@@ -491,6 +537,11 @@ class Run:
 
     def write_summary(self, **summary) -> None:
         summary.setdefault("args", self.args)  # every flag of the run, as parsed
+        summary.setdefault("provenance", self.record.get("provenance"))  # the commit, versions and device
+        if self.record.get("resumed"):
+            summary.setdefault("resumed", self.record["resumed"])
+        if self.record.get("ran"):  # flags whose value the code replaced, as they ran
+            summary.setdefault("ran", self.record["ran"])
         if self.record.get("data"):  # the dataset (for built-in data: the behaviour snapshots it came from)
             summary.setdefault("data", self.record["data"])
         tmp = self.dir / ".summary.json.tmp"

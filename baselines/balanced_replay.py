@@ -352,6 +352,8 @@ def main():
     log_alpha = blob["log_temperature"].clone().to(device)
     if args.init_alpha is not None:  # Off2OnRL's restart of the temperature (theirs: 1)
         log_alpha.fill_(math.log(args.init_alpha))
+    else:  # the record says what ran, not the unset flag
+        run.ran(init_alpha=log_alpha.exp().item())
     log_alpha.requires_grad_(True)
     wnet = DensityRatio(obs_dim + act_dim).to(device)
     opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them

@@ -274,6 +274,7 @@ def main():
         qf.load_state_dict(blob["qf"])
         if args.init_alpha is None:  # SAC->SAC / CQL->SAC keep the offline temperature (--init-alpha restarts it)
             log_alpha.data.copy_(blob["log_temperature"].to(device))
+            run.ran(init_alpha=log_alpha.exp().item())  # the record says what ran, not the unset flag
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     if blob is not None and "qf_target" in blob:
         qf_target.load_state_dict(blob["qf_target"])

@@ -1,6 +1,7 @@
 """Each baseline's loss against a direct computation of its formula; the scripts chained."""
 
 import csv
+import json
 import math
 import sys
 
@@ -134,6 +135,12 @@ def test_cql_chain(tiny_data, tmp_path):
     C.load_checkpoint(tmp_path / "cqlsac" / "online.pt", phases=("online",), algos=("sac_from_cql",))
     _ok(run_script("baselines/balanced_replay.py", "--ckpt", off / "offline.pt", "--total-steps", 30, *STEPS,
                    "--run-dir", tmp_path / "br"))
+    # with --init-alpha unset both keep the offline temperature, and their records say so, not the flag's None
+    carried = C.load_checkpoint(off / "offline.pt")["log_temperature"].exp().item()
+    for d in ("cqlsac", "br"):
+        for name in ("run.json", "summary.json"):
+            rec = json.loads((tmp_path / d / name).read_text())
+            assert rec["ran"]["init_alpha"] == pytest.approx(carried, rel=1e-6), (d, name)
     diag = (tmp_path / "br" / "diagnostics.csv").read_text().splitlines()  # one row, at the one evaluation (the end)
     assert len(diag) == 2 and diag[0].split(",")[:2] == ["phase", "step"] and "drift" in diag[0] and "online_frac" in diag[0]
     st = C.load_checkpoint(tmp_path / "br" / "online.pt", phases=("online",), algos=("br_from_cql",))
@@ -146,7 +153,6 @@ def test_cql_chain(tiny_data, tmp_path):
                    "--init-alpha", 1, "--alpha-lr", 0, "--run-dir", tmp_path / "br_alpha1"))
     row = dict(zip(*[r.split(",") for r in (tmp_path / "br_alpha1" / "diagnostics.csv").read_text().splitlines()]))
     assert float(row["alpha"]) == 1.0 and blob["log_temperature"].exp().item() != pytest.approx(1.0)
-    import json
     assert json.loads((tmp_path / "br_alpha1" / "summary.json").read_text())["method"] == "CQL->BR [alpha0=1, alpha_lr=0]"
 
 
@@ -160,7 +166,6 @@ def test_sac_ml_to_sac_and_ablations(tiny_data, tmp_path):
     assert all(v.dtype == torch.float32 for k in ("qf", "zf", "actor") for v in blob[k].values())
     _ok(run_script("baselines/sac.py", "--ckpt", off / "offline.pt", "--total-steps", 30, *STEPS,
                    "--run-dir", tmp_path / "sacsac"))
-    import json
     summ = json.loads((tmp_path / "sacsac" / "summary.json").read_text())
     assert summ["method"] == "SAC->SAC" and summ["offline_normalized_score"] is not None
     st = C.load_checkpoint(tmp_path / "sacsac" / "online.pt", phases=("online",))

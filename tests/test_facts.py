@@ -199,6 +199,62 @@ def test_report_statistics_on_a_synthetic_grid(tmp_path):
     assert float(rows["SAC->ACA"]["paper_final"]) == 96.54 and float(rows["SAC->SAC"]["paper_delta"]) == 19.08
 
 
+def test_results_table_gives_the_transfer_and_the_verdict_by_the_stated_rules(tmp_path):
+    """The front page's table, from known numbers (first 3 online evaluations, bar 0.8 x the last-10
+    offline mean, a change within +-5 points is level):
+      hopper-expert SAC->ACA: last-10 offline mean (80 x 9 + 90) / 10 = 81; first three 90, 80, 85:
+        the lowest 80 >= 64.8, kept; final 85, change -5 from the last offline 90: level, as the
+        paper's -0.67; against the last-10 mean +4.
+      hopper-expert SAC->SAC: first three 90, 10, 80, mean 60 < 64.8: collapses; final 60, -30: a
+        drop, as the paper's -82.68. So the row's verdict is "as the paper".
+      hopper-medium SAC->ACA: last-10 mean 50; first three 50, 30, 60: the lowest 30 < 40, the mean
+        46.67 >= 40: dips; final 52, +2: level, where the paper's +42.24 is a gain."""
+    runs = tmp_path / "study" / "runs"
+    (tmp_path / "study").mkdir()
+    (tmp_path / "study" / "README.md").write_text("# a study\n")
+    curve = [80] * 9 + [90]
+    _fake_run(runs, "ae", "SAC->ACA", 1, 90.0, [90, 80, 85], level="expert", offline_curve=curve)
+    _fake_run(runs, "se", "SAC->SAC", 1, 90.0, [90, 10, 80, 60], level="expert", offline_curve=curve)
+    _fake_run(runs, "am", "SAC->ACA", 1, 50.0, [50, 30, 60, 52], level="medium", offline_curve=[50] * 10)
+    readme = tmp_path / "README.md"
+    readme.write_text("# front\n\n<!-- report.py results_table: begin -->\nold\n<!-- report.py results_table: end -->\nrest\n")
+    p = run_script("report.py", runs, "--out", tmp_path / "rep", "--first-evals", 3, "--into", readme)
+    assert p.returncode == 0, p.stderr[-2000:]
+    table = (tmp_path / "rep" / "results_table.md").read_text()
+    rows = {ln.split(" | ")[0].lstrip("| "): ln.split(" | ") for ln in table.splitlines()[2:]}
+    expert, medium = rows["hopper-expert"], rows["hopper-medium"]
+    assert expert[1:6] == ["1", "110.21 (-0.67)", "85.00 (n=1) (-5.00)", "28.20 (-82.68)", "60.00 (n=1) (-30.00)"]
+    assert expert[6:9] == ["kept 1/1", "collapses 1/1", "as the paper"]
+    assert medium[3] == "52.00 (n=1) (+2.00)" and medium[6] == "dips 1/1" and medium[7] == "-"
+    assert medium[8] == "SAC->ACA stays level, paper gains" and "study/README.md" in medium[9]
+    # the README's block is the table, the rest of the file as it was
+    assert readme.read_text() == ("# front\n\n<!-- report.py results_table: begin -->\n" + table
+                                  + "<!-- report.py results_table: end -->\nrest\n")
+    # table2 gives both changes: from the last offline evaluation and from the last-10 mean
+    assert "85.00 (n=1) (-5.00 / +4.00)" in (tmp_path / "rep" / "table2.md").read_text()
+    per_run = {r["method"] + r["dataset"]: r for r in csv.DictReader((tmp_path / "rep" / "runs.csv").open())}
+    assert per_run["SAC->ACAhopper-expert"]["transfer"] == "kept" and float(per_run["SAC->ACAhopper-expert"]["delta_10"]) == 4.0
+    # a file without the markers is refused, and left as it was
+    readme.write_text("no block\n")
+    assert_user_error(run_script("report.py", runs, "--out", tmp_path / "rep", "--into", readme), "--into", "marker")
+    assert readme.read_text() == "no block\n"
+
+
+def test_report_names_every_run_dir_it_leaves_out_and_why(tmp_path):
+    runs = tmp_path / "runs"
+    _fake_run(runs, "a1", "SAC->ACA", 1, 50.0, [50, 60])
+    (runs / "half").mkdir()
+    (runs / "half" / "evals.csv").write_text("phase,step,return_mean,return_std,normalized_score\nonline,0,1,0,10\n")
+    (runs / "off").mkdir()
+    (runs / "off" / "summary.json").write_text(json.dumps(dict(script="sac_ml.py", final_normalized_score=3.0)))
+    p = run_script("report.py", runs, "--out", tmp_path / "rep")
+    assert p.returncode == 0, p.stderr[-2000:]
+    left = [ln for ln in p.stdout.splitlines() if ln.startswith("left out")]
+    assert len(left) == 2
+    assert any("not finished: no summary.json" in ln and ln.endswith("half") for ln in left)
+    assert any("an offline run that no online run here names" in ln and ln.endswith("off") for ln in left)
+
+
 def test_report_keeps_runs_of_different_online_lengths_apart(tmp_path):
     """A 30k-step variant and a 100k-step run of one method on one dataset get a cell each, their
     method naming the length; runs of one length stay one cell with a mean over seeds."""
@@ -416,9 +472,9 @@ def test_figure_is_the_level_by_env_grid_only_where_the_datasets_fill_it(tmp_pat
     p = run_script("report.py", runs, "--out", tmp_path / "rep")
     assert p.returncode == 0, p.stderr[-2000:]
     rows, cols = panels
-    legend_in = 0.22 + 0.15  # one method: one legend row
+    legend_in = 0.22 + 0.15  # one method and the seeds' key: one legend row
     w, h = _png_size(tmp_path / "rep" / "figure2.png")
-    assert w == pytest.approx(4.6 * cols * 110, abs=1) and h == pytest.approx((3.0 * rows + legend_in) * 110, abs=1)
+    assert w == pytest.approx(5.2 * cols * 110, abs=1) and h == pytest.approx((3.1 * rows + legend_in) * 110, abs=1)
 
 
 def test_track_syncs_tensorboard_to_wandb_offline(tmp_path):
@@ -581,3 +637,20 @@ def test_an_aligned_checkpoint_of_unknown_level_asks_for_level(aligned, tmp_path
     p = run_script("aca_online.py", "--ckpt", bad, "--level", "medium", "--total-steps", 5, "--eval-every", 0,
                    "--eval-episodes", 1, "--run-dir", tmp_path / "b")
     assert p.returncode == 0, p.stderr[-2000:]
+
+
+def test_the_readmes_results_table_is_the_one_report_py_makes_from_the_committed_runs(tmp_path):
+    """The front page's table is generated: regenerating it from the committed run directories (as
+    results/regenerate.sh does) gives the README's block and results/report/results_table.md byte for byte."""
+    dirs = [*sorted((ROOT / "results/hopper-protocol/runs").glob("hopper-expert__*")),
+            ROOT / "results/aca-vs-sac-protocol/runs", ROOT / "results/hopper-expert-table2/runs"]
+    readme = tmp_path / "README.md"
+    readme.write_text("<!-- report.py results_table: begin -->\n<!-- report.py results_table: end -->\n")
+    p = run_script("report.py", *dirs, "--out", tmp_path / "rep", "--into", readme)
+    assert p.returncode == 0, p.stderr[-2000:]
+    table = (tmp_path / "rep" / "results_table.md").read_text()
+    assert table == (ROOT / "results/report/results_table.md").read_text()
+    front = (ROOT / "README.md").read_text()
+    begin, end = "<!-- report.py results_table: begin -->\n", "<!-- report.py results_table: end -->"
+    assert front.split(begin, 1)[1].split(end, 1)[0] == table
+    assert (tmp_path / "rep" / "table2.md").read_text() == (ROOT / "results/report/table2.md").read_text()

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from conftest import C, assert_user_error, run_script
+from conftest import C, ROOT, assert_user_error, run_script
 
 QUICK = ("--eval-episodes", "1")
 
@@ -155,6 +155,25 @@ def test_record_names_script_inputs_data_and_flags(data, aligned_offline):
     assert rec["data"]["file"] == data.name and rec["data"]["transitions"] == 600
     assert rec["flags"]["total_steps"] == 20 and rec["flags"]["seed"] == 1
     assert set(C.SAFE_ON_RESUME) >= {"total_steps", "eval_episodes", "threads", "device"}
+
+
+def test_record_and_summary_name_the_commit_versions_and_device(data, aligned_offline):
+    """run.json and summary.json say what made the run: this checkout's git commit (and whether its
+    tracked files differ), the package versions, the device and torch's CPU capability."""
+    import subprocess
+
+    import gymnasium
+    import mujoco
+    import numpy
+    import torch
+
+    head = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "HEAD"], capture_output=True, text=True).stdout.strip()
+    for name in ("run.json", "summary.json"):
+        prov = json.loads((aligned_offline / name).read_text())["provenance"]
+        assert prov["git_commit"] == (head or None) and isinstance(prov["git_dirty"], (bool, type(None)))
+        assert prov["versions"]["torch"] == torch.__version__ and prov["versions"]["numpy"] == numpy.__version__
+        assert prov["versions"]["gymnasium"] == gymnasium.__version__ and prov["versions"]["mujoco"] == mujoco.__version__
+        assert prov["device"] == "cpu" and prov["cpu_capability"] == torch.backends.cpu.get_cpu_capability()
 
 
 def test_align_refuses_an_unfinished_offline_checkpoint_unless_told(data, tmp_path):

@@ -636,7 +636,8 @@ def study_of(run_dir: str) -> Optional[Path]:
 def results_table(recs, out: Path, methods=README_METHODS, first: int = 20) -> str:
     """The front page's table, CORL's way: per dataset the paper's score and change beside ours
     (mean±std over seeds, the change from the last offline evaluation), n seeds, the transfer of
-    each method by `transfer_verdict`, a verdict by `change_class` and a link to the study.
+    each method by `transfer_verdict`, a verdict by `change_class` and a link to the study (where
+    the rows come from more than one).
     The verdict: "as the paper" where each method's change falls in the paper's class; otherwise
     what differs ("SAC->ACA stays level, paper gains"; "both differ from the paper")."""
     cells = defaultdict(list)
@@ -650,6 +651,7 @@ def results_table(recs, out: Path, methods=README_METHODS, first: int = 20) -> s
             + [f"{m} transfer" for m in methods] + ["verdict (final score)", "study"])
     lines = ["| " + " | ".join(head) + " |", "|---" * len(head) + "|"]
     verb = dict(gain="gains", level="stays level", drop="drops")
+    links = set()
     for ds in datasets:
         paper = PAPER_TABLE2.get(env_level[ds], {})
         row, seeds, transfers, differs = [ds], [], [], []
@@ -681,6 +683,10 @@ def results_table(recs, out: Path, methods=README_METHODS, first: int = 20) -> s
             except ValueError:
                 link = f"[{study.parent.name}]({study})"
         lines.append("| " + " | ".join(row + transfers + [verdict, link]) + " |")
+        links.add(link)
+    if len(links) == 1:  # one study: the table stands in it, without a column that names it on every row
+        lines = [lines[0].rsplit(" | ", 1)[0] + " |", "|---" * (len(head) - 1) + "|"] + [
+            ln.rsplit(" | ", 1)[0] + " |" for ln in lines[2:]]
     md = "\n".join(lines) + "\n"
     (out / "results_table.md").write_text(md)
     return md

@@ -209,16 +209,17 @@ def test_results_table_gives_the_transfer_and_the_verdict_by_the_stated_rules(tm
         drop, as the paper's -82.68. So the row's verdict is "as the paper".
       hopper-medium SAC->ACA: last-10 mean 50; first three 50, 30, 60: the lowest 30 < 40, the mean
         46.67 >= 40: dips; final 52, +2: level, where the paper's +42.24 is a gain."""
-    runs = tmp_path / "study" / "runs"
-    (tmp_path / "study").mkdir()
-    (tmp_path / "study" / "README.md").write_text("# a study\n")
+    runs, runs2 = tmp_path / "study" / "runs", tmp_path / "study2" / "runs"
+    for st in ("study", "study2"):
+        (tmp_path / st).mkdir()
+        (tmp_path / st / "README.md").write_text("# a study\n")
     curve = [80] * 9 + [90]
     _fake_run(runs, "ae", "SAC->ACA", 1, 90.0, [90, 80, 85], level="expert", offline_curve=curve)
     _fake_run(runs, "se", "SAC->SAC", 1, 90.0, [90, 10, 80, 60], level="expert", offline_curve=curve)
-    _fake_run(runs, "am", "SAC->ACA", 1, 50.0, [50, 30, 60, 52], level="medium", offline_curve=[50] * 10)
+    _fake_run(runs2, "am", "SAC->ACA", 1, 50.0, [50, 30, 60, 52], level="medium", offline_curve=[50] * 10)
     readme = tmp_path / "README.md"
     readme.write_text("# front\n\n<!-- report.py results_table: begin -->\nold\n<!-- report.py results_table: end -->\nrest\n")
-    p = run_script("report.py", runs, "--out", tmp_path / "rep", "--first-evals", 3, "--into", readme)
+    p = run_script("report.py", runs, runs2, "--out", tmp_path / "rep", "--first-evals", 3, "--into", readme)
     assert p.returncode == 0, p.stderr[-2000:]
     table = (tmp_path / "rep" / "results_table.md").read_text()
     rows = {ln.split(" | ")[0].lstrip("| "): ln.split(" | ") for ln in table.splitlines()[2:]}
@@ -226,7 +227,8 @@ def test_results_table_gives_the_transfer_and_the_verdict_by_the_stated_rules(tm
     assert expert[1:6] == ["1", "110.21 (-0.67)", "85.00 (n=1) (-5.00)", "28.20 (-82.68)", "60.00 (n=1) (-30.00)"]
     assert expert[6:9] == ["kept 1/1", "collapses 1/1", "as the paper"]
     assert medium[3] == "52.00 (n=1) (+2.00)" and medium[6] == "dips 1/1" and medium[7] == "-"
-    assert medium[8] == "SAC->ACA stays level, paper gains" and "study/README.md" in medium[9]
+    assert medium[8] == "SAC->ACA stays level, paper gains" and "study2/README.md" in medium[9]
+    assert "study/README.md" in expert[9]
     # the README's block is the table, the rest of the file as it was
     assert readme.read_text() == ("# front\n\n<!-- report.py results_table: begin -->\n" + table
                                   + "<!-- report.py results_table: end -->\nrest\n")
@@ -235,6 +237,11 @@ def test_results_table_gives_the_transfer_and_the_verdict_by_the_stated_rules(tm
     per_run = {r["method"] + r["dataset"]: r for r in csv.DictReader((tmp_path / "rep" / "runs.csv").open())}
     assert per_run["SAC->ACAhopper-expert"]["transfer"] == "kept" and float(per_run["SAC->ACAhopper-expert"]["delta_10"]) == 4.0
     # a file without the markers is refused, and left as it was
+    # rows of one study: no column naming it on every row
+    p = run_script("report.py", runs, "--out", tmp_path / "rep1", "--first-evals", 3)
+    assert p.returncode == 0, p.stderr[-2000:]
+    one = (tmp_path / "rep1" / "results_table.md").read_text().splitlines()
+    assert one[0].endswith("| verdict (final score) |") and one[1] == "|---" * 9 + "|" and "README" not in one[2]
     readme.write_text("no block\n")
     assert_user_error(run_script("report.py", runs, "--out", tmp_path / "rep", "--into", readme), "--into", "marker")
     assert readme.read_text() == "no block\n"
@@ -654,3 +661,9 @@ def test_the_readmes_results_table_is_the_one_report_py_makes_from_the_committed
     begin, end = "<!-- report.py results_table: begin -->\n", "<!-- report.py results_table: end -->"
     assert front.split(begin, 1)[1].split(end, 1)[0] == table
     assert (tmp_path / "rep" / "table2.md").read_text() == (ROOT / "results/report/table2.md").read_text()
+    # the study's README carries its own report's table the same way
+    study = ROOT / "results/aca-vs-sac-protocol"
+    p = run_script("report.py", study / "runs", "--out", tmp_path / "study")
+    assert p.returncode == 0, p.stderr[-2000:]
+    table = (tmp_path / "study" / "results_table.md").read_text()
+    assert (study / "README.md").read_text().split(begin, 1)[1].split(end, 1)[0] == table

@@ -10,9 +10,10 @@ r results/hopper-protocol/runs/hopper-expert__* results/aca-vs-sac-protocol/runs
     --out results/report --into README.md
 r results/aca-vs-sac-protocol/runs --out results/aca-vs-sac-protocol/report --into results/aca-vs-sac-protocol/README.md
 r results/aca-vs-sac-protocol/variants --offline-dirs results/aca-vs-sac-protocol/runs --out results/aca-vs-sac-protocol/variants/report
-r results/hopper-protocol/runs --out results/hopper-protocol/report
+r results/hopper-protocol/runs --out results/hopper-protocol/report --into results/hopper-protocol/README.md
 r results/hopper-protocol/variants --offline-dirs results/hopper-protocol/runs --out results/hopper-protocol/variants/report
-r results/hopper-expert-table2/runs results/hopper-protocol/runs/hopper-expert__* --out results/hopper-expert-table2/report
+r results/hopper-expert-table2/runs results/hopper-protocol/runs/hopper-expert__* --out results/hopper-expert-table2/report \
+    --table-methods 'CQL->SAC' 'CQL->BR' AWAC --into results/hopper-expert-table2/README.md
 r results/hopper-expert-table2/variants/hopper-expert__*cql* --offline-dirs results/hopper-expert-table2/runs \
     --out results/hopper-expert-table2/variants/report_cql
 r results/hopper-study/runs --out results/hopper-study/report

@@ -325,6 +325,10 @@ def main():
     run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps,
                    data=ds.identity() if ds is not None else C.trained_data(meta), env_id=env_id)
 
+    stale = C.source_changed(args.ckpt, blob)
+    if stale:  # the aligned checkpoint holds all it needs; the run says what it started from
+        print(f"note: {stale}", flush=True)
+        run.note(offline_changed_since_alignment=stale)
     actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
     actor0 = Actor.from_state(blob["actor_config"], blob["actor0"], device).requires_grad_(False)  # theta_0
     rf = Twin(obs_dim + act_dim, bf16=args.bf16).to(device)

@@ -215,6 +215,11 @@ def main():
     env, level = args.env or meta["env"], args.level or meta["level"]
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
     out_dir = Path(args.run_dir) if args.run_dir else Path(args.ckpt).resolve().parent
+    if out_dir.resolve() != Path(args.ckpt).resolve().parent:  # a directory of its own, or its offline run's
+        foreign = [f for f in ("run.json", "offline.pt", "online.pt", "summary.json", "evals.csv") if (out_dir / f).exists()]
+        if foreign:
+            raise C.UserError(f"--run-dir {out_dir} holds another run ({', '.join(foreign)}); align.py writes beside "
+                              "its own offline.pt or into a directory of its own: choose another --run-dir")
     if (out_dir / "aligned.pt").exists() and not args.overwrite:  # --resume continues a Z fit, never replaces
         raise C.UserError(f"{out_dir / 'aligned.pt'} already exists; pass --overwrite to align again, or --run-dir "
                           "elsewhere")
@@ -250,10 +255,7 @@ def load_offline(args):
     """The offline checkpoint and its dataset; an unfinished offline run only with --allow-partial."""
     blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
                              instead="align.py takes an offline.pt from sac_ml.py or baselines/cql.py")
-    total = blob.get("total_steps") or (blob["meta"].get("args") or {}).get("total_steps")
-    if total and blob.get("step", total) < total and not args.allow_partial:
-        raise C.UserError(f"{args.ckpt} stopped at step {blob['step']} of {total} (an unfinished offline run); "
-                          "--resume that run to its end, or pass --allow-partial to align it as it is")
+    C.require_finished(blob, args.ckpt, args.allow_partial, "align")
     return blob, C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
 
 
@@ -394,6 +396,7 @@ def write_aligned(out, args, blob, meta, env, level, ds, zf, rf, report) -> None
     if "qf" in blob:  # kept aside for the ablations (R init by Q, BC only) and Figure 1
         payload.update(qf_offline=blob["qf"], qf_offline_target=blob.get("qf_target", blob["qf"]))
     meta.update(env=env, level=level, dataset=ds.source, offline_ckpt=str(args.ckpt),
+                offline_sha256=C.file_sha256(args.ckpt),  # which offline.pt this was made from, by content
                 offline_algo=blob["algo"], offline_run_dir=str(Path(args.ckpt).resolve().parent))
     C.save_checkpoint(out, "aligned", "align", meta, **payload)
 

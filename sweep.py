@@ -270,25 +270,53 @@ def flags_changed_since(cmd: list, marker) -> list:
     return out
 
 
+def recorded_input(marker) -> Optional[str]:
+    """The content hash of the checkpoint a finished step was made from, as its record names it
+    (align.json beside an aligned.pt, run.json beside a summary.json); None where it names none."""
+    marker = Path(marker)
+    try:
+        rec = json.loads((marker.parent / ("align.json" if marker.name == "aligned.pt" else "run.json")).read_text())
+    except (OSError, ValueError):
+        return None
+    ins = rec.get("inputs") if isinstance(rec, dict) else None
+    return ins[0].get("sha256") if ins else None
+
+
+def input_changed(cmd: list, marker) -> Optional[str]:
+    """Where a step's input checkpoint (its --ckpt) is no longer the one its finished run was made
+    from (an offline run continued or replaced since), a line saying so; else None."""
+    src = Path(cmd[cmd.index("--ckpt") + 1]) if "--ckpt" in cmd else None
+    was = recorded_input(marker) if marker is not None and Path(marker).exists() else None
+    if src is None or was is None or not src.is_file() or C.file_sha256(src) == was:
+        return None
+    return f"{src} has changed since {Path(marker).parent} was made from it"
+
+
 def run_job(name: str, steps: list, log_dir: str) -> str:
     """Run a job's steps in order, skipping finished ones and resuming interrupted ones."""
     log = Path(log_dir) / f"{name}.log"
     log.parent.mkdir(parents=True, exist_ok=True)
     repo = Path(__file__).resolve().parent
     for cmd, marker, run_dir, ckpt_name in steps:
-        if marker is not None and Path(marker).exists():  # None: made with other flags, continued (--resume-changed)
+        # a step is done when its result exists and was made from its input as it is now: a step
+        # after one that ran again (a longer offline phase, --resume-changed) is made again from it
+        stale = input_changed(cmd, marker or (Path(run_dir) / "summary.json" if run_dir else None))
+        if marker is not None and Path(marker).exists() and stale is None:  # None: made with other flags (--resume-changed)
             continue
         if STOPPING:
             raise RuntimeError(f"job {name}: not started (the sweep was stopped)")
         cmd = list(cmd)
         # an interrupted step continues from its last checkpoint (or, with none yet, starts over:
         # the scripts' --resume does either); align.py continues an interrupted Z fit the same way,
-        # and an alignment made with other flags (--resume-changed) is made again
-        if marker is None and run_dir is None:
+        # and an alignment made with other flags (--resume-changed) is made again; a step whose
+        # input has changed since is made afresh
+        if stale is not None or (marker is None and run_dir is None):
             cmd.append("--overwrite")
         elif run_dir is None or Path(run_dir).exists():
             cmd.append("--resume")
         with log.open("a") as fh:
+            if stale is not None:
+                fh.write(f"# {stale}: made again\n")
             fh.write(f"$ {shlex.join(cmd)}\n")
             fh.flush()
             proc = subprocess.Popen(cmd, cwd=str(repo), stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
@@ -482,10 +510,14 @@ def main():
              for d in [flags_changed_since(cmd, m)] if d]
     for n, cmd, m, d in stale:
         print(f"{n}: {Path(m).parent} was made with other flags ({'; '.join(d)})", flush=True)
-    if stale and not args.resume_changed:
-        raise C.UserError(f"{len(stale)} finished step(s) under {args.root} were made with other flags than this sweep's "
-                          "(listed above); pass --resume-changed to continue them with these flags, or use a new --root")
-    redo = {str(m) for _, _, m, _ in stale}
+    moved = [(n, m, why) for n, st in jobs for cmd, m, _, _ in st for why in [input_changed(cmd, m)] if why]
+    for n, _, why in moved:
+        print(f"{n}: {why}", flush=True)
+    if (stale or moved) and not args.resume_changed:
+        raise C.UserError(f"{len(stale) + len(moved)} finished step(s) under {args.root} were made with other flags "
+                          "or from another input than this sweep's (listed above); pass --resume-changed to continue "
+                          "them with these flags and make the later steps again from their inputs, or use a new --root")
+    redo = {str(m) for _, _, m, _ in stale} | {str(m) for _, m, _ in moved}
     jobs = [(n, [(cmd, None if str(m) in redo else m, d, c) for cmd, m, d, c in st]) for n, st in jobs]
     todo = [(n, st) for n, st in jobs if not all(m is not None and Path(m).exists() for _, m, _, _ in st)]
     # longest first: a CQL job (its offline phase is several times slower) started last would leave

@@ -45,11 +45,18 @@ def load_checkpoint(path, phases=None, algos=None, instead: str = "") -> dict:
     `phases`/`algos`: what the caller accepts; `instead`: what to run when the phase is wrong.
     """
     path = Path(path)
+    if path.is_dir():
+        names = sorted(p.name for p in path.glob("*.pt"))
+        raise UserError(f"checkpoint {path} is a directory; pass the checkpoint file in it"
+                        + (f" ({', '.join(names)})" if names else " (it holds no .pt file)"))
     if not path.is_file():
         raise UserError(f"checkpoint {path} does not exist; check the path (runs/<env>-<level>__<script>__<seed>/...)")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:
+        if "weights only" in str(e).lower() or "weights_only" in str(e):
+            raise UserError(f"checkpoint {path} holds pickled objects other than tensors and plain data, which are "
+                            "unsafe to load and which this project never writes; use a checkpoint this code wrote") from None
         raise UserError(f"checkpoint {path} is truncated or corrupt ({type(e).__name__}); "
                         "re-run the phase that wrote it, or --resume it") from None
     if not isinstance(blob, dict) or blob.get("format") != CKPT_FORMAT:
@@ -71,11 +78,29 @@ def load_checkpoint(path, phases=None, algos=None, instead: str = "") -> dict:
             raise UserError(f"checkpoint {path} lacks {key!r}; re-run the phase that wrote it")
     if not isinstance(blob["actor"], dict) or not isinstance(blob["actor_config"], dict):
         raise UserError(f"checkpoint {path}: its actor is not a network's state; re-run the phase that wrote it")
-    bad = [k for k, v in blob["actor"].items() if torch.is_tensor(v) and v.is_floating_point() and not torch.isfinite(v).all()]
+    bad = non_finite(blob)
     if bad:
-        raise UserError(f"checkpoint {path}: the policy's {bad[0]} holds non-finite values (a diverged run); use an "
-                        "earlier checkpoint of that run")
+        raise UserError(f"checkpoint {path}: {bad} holds non-finite values (NaN or inf: a diverged or damaged run); "
+                        "use an earlier checkpoint of that run, or re-run the phase that wrote it")
     return blob
+
+
+NOT_NETWORKS = ("meta", "optimizers", "rng", "buffer", "evals", "offline_evals", "report", "priorities")
+
+
+def non_finite(blob: dict) -> Optional[str]:
+    """The name of the first network tensor of a checkpoint that holds NaN or inf ("the policy's
+    mu.weight", "rf.w.0", "log_temperature"), or None: every network and learned scalar is checked,
+    not the replay buffer, the optimiser states or the records."""
+    for key, value in blob.items():
+        if key in NOT_NETWORKS:
+            continue
+        tensors = value.items() if isinstance(value, dict) else [("", value)]
+        for name, t in tensors:
+            if torch.is_tensor(t) and t.is_floating_point() and not torch.isfinite(t).all():
+                where = f"{key}.{name}" if name else key
+                return f"the policy's {name}" if key == "actor" else where
+    return None
 
 
 OPTIMIZER_ROLES = ("actor", "critic", "temperature")  # what a transfer may carry, by role
@@ -153,3 +178,57 @@ def aligned_variants(blob: dict) -> list:
         ("consistent Z", rep.get("z_target") == "consistent"),
         (f"Z refined {rep.get('z_fit_steps')}", rep.get("z_source") == "offline checkpoint" and bool(rep.get("z_fit_steps"))),
         ("carried Adam", bool(blob.get("optimizers")))) if on]
+
+
+def source_changed(aligned_path, blob) -> Optional[str]:
+    """Where the offline.pt an aligned checkpoint was made from has changed since (continued or
+    replaced), one line naming both files and the command that aligns again; None where it has not,
+    or where it is not at its recorded path. The content hash is aligned.pt's own record, else that
+    of align.json beside it (aligned checkpoints made before they recorded it)."""
+    import json
+    from pathlib import Path
+
+    meta = blob.get("meta") or {}
+    src, was = meta.get("offline_ckpt"), meta.get("offline_sha256")
+    if was is None:
+        try:
+            rec = json.loads((Path(aligned_path).parent / "align.json").read_text())
+            was = next((i.get("sha256") for i in rec.get("inputs") or [] if Path(i.get("path", "")) == Path(src or "")), None)
+        except (OSError, ValueError, AttributeError, TypeError):
+            was = None
+    if not src or not was or not Path(src).is_file():
+        return None
+    from .runs import file_sha256
+
+    if file_sha256(src) == was:
+        return None
+    return (f"{src} has changed since {aligned_path} was made from it (continued or replaced); this run starts from "
+            f"the aligned checkpoint as it is; to align the new one: python align.py --ckpt {src} --overwrite")
+
+
+def unfinished(blob) -> Optional[tuple]:
+    """(step, total) of an offline checkpoint that stopped before its --total-steps; None where it
+    finished (or does not say)."""
+    total = blob.get("total_steps") or ((blob.get("meta") or {}).get("args") or {}).get("total_steps")
+    step = blob.get("step", total)
+    return (step, total) if total and step is not None and step < total else None
+
+
+def require_finished(blob, path, allow_partial: bool, what: str) -> Optional[tuple]:
+    """Refuse an unfinished offline checkpoint (one line, exit 2) unless `allow_partial`; returns
+    (step, total) where an unfinished one is taken, for the run's method and record."""
+    part = unfinished(blob)
+    if part and not allow_partial:
+        raise UserError(f"{path} stopped at step {part[0]} of {part[1]} (an unfinished offline run); --resume that run "
+                        f"to its end, or pass --allow-partial to {what} from it as it is")
+    return part
+
+
+def say_if_unfinished(blob, path) -> None:
+    """For the checks/ tools, which read any checkpoint: one line where it is an unfinished one."""
+    part = unfinished(blob)
+    if part:  # on stderr: the tools' stdout is their Markdown table
+        import sys
+
+        print(f"note: {path} is an unfinished offline checkpoint (step {part[0]} of {part[1]})", file=sys.stderr, flush=True)
+

@@ -205,11 +205,13 @@ def setup_torch(seed: int, threads: int, device: str) -> torch.device:
     return dev
 
 
-def transfer_variants(args) -> list:
+def transfer_variants(args, partial=None) -> list:
     """Labels of how an online run departs from the protocol's transfer (the offline Adam states
-    carried, the temperature restarted), for its method name."""
+    carried, the temperature restarted, an unfinished offline checkpoint: `partial` = (step, total)),
+    for its method name."""
     return (["carried Adam"] if args.carry_optimizers else []) + (
-        [f"alpha0={args.init_alpha:g}"] if args.init_alpha is not None else [])
+        [f"alpha0={args.init_alpha:g}"] if args.init_alpha is not None else []) + (
+        [f"offline {partial[0]} of {partial[1]} steps"] if partial else [])
 
 
 def changed_flags(args, names) -> list:

@@ -27,6 +27,7 @@ from .replay import Staging
 
 EVAL_FIELDS = ("phase", "step", "return_mean", "return_std", "normalized_score")
 RUN_MARKERS = ("summary.json", "evals.csv", "offline.pt", "aligned.pt", "online.pt")
+ALIGN_OUTPUTS = ("aligned.pt", "align.json", "align_report.json", "align_figure1.png", "align_zfit.pt", "align")
 RUN_RECORD = "run.json"  # which script, input checkpoints, dataset and flags made the run in a directory
 # Flags a --resume may change: none of them changes what the run computes.
 SAFE_ON_RESUME = ("resume", "overwrite", "total_steps", "eval_episodes", "eval_every", "offline_eval_every", "threads",
@@ -144,7 +145,7 @@ class Run:
                  track: bool = False, extra_markers=(), ckpts=(), inputs=(), total_steps: Optional[int] = None,
                  data: Optional[dict] = None, record: str = RUN_RECORD, markers: Optional[tuple] = None,
                  own: Optional[tuple] = None, beside_input: bool = False, tb_dir: Optional[str] = None,
-                 env_id: Optional[str] = None):
+                 env_id: Optional[str] = None, later: tuple = ()):
         """`ckpts`: the checkpoint file names this script writes and resumes from; with `resume` and
         none of them written yet (a run stopped before its first checkpoint) the run starts again
         from step 0 and says so (`resuming` tells the script which happened). `inputs`: checkpoint
@@ -156,7 +157,9 @@ class Run:
         names its own `record` file, the `markers` that say its run is there, the files it `own`s
         (what --overwrite replaces), `beside_input` (its input lives there by design) and `tb_dir`
         (a subdirectory for its tensorboard events). `env_id`: with --capture-video, the env whose
-        rendering and video writing are checked before any training.
+        rendering and video writing are checked before any training. `later`: the files a later
+        phase writes into this directory from this run's output (align.py's, beside offline.pt);
+        --overwrite moves them into superseded/<time>/, so none is left beside the new output.
 
         The directory's record (run.json) names the script, its input checkpoints (path and content
         hash), the dataset and every flag; `--resume` continues only the run it names, with flags
@@ -210,6 +213,13 @@ class Run:
                   + f" in {self.dir} (other files are kept)", flush=True)
             for f in [self.dir / f for f in own] + events:
                 f.unlink()
+            made_from = [f for f in later if (self.dir / f).exists()]
+            if made_from:  # what a later phase made from the replaced output is not left beside the new one
+                aside = self.dir / "superseded" / time.strftime("%Y%m%d-%H%M%S", time.gmtime())
+                aside.mkdir(parents=True, exist_ok=True)
+                for f in made_from:
+                    os.replace(self.dir / f, aside / f)
+                print(f"--overwrite: moved {', '.join(made_from)} (made from the replaced run) to {aside}", flush=True)
         self.resuming = bool(resume and any((self.dir / c).is_file() for c in self.ckpts))
         if resume:
             self._check_resume(old, held)
@@ -258,6 +268,13 @@ class Run:
         """Record flags whose value the code replaced, as they ran (a temperature carried from the
         checkpoint where `--init-alpha` was left unset): run.json's and summary.json's `ran`."""
         self.record.setdefault("ran", {}).update(_jsonable(values))
+        self.write_record()
+
+    def note(self, **values) -> None:
+        """Record a fact about the run's inputs (an aligned checkpoint whose offline.pt has changed
+        since, an unfinished offline checkpoint taken with --allow-partial): run.json's and
+        summary.json's `notes`."""
+        self.record.setdefault("notes", {}).update(_jsonable(values))
         self.write_record()
 
     def _check_resume(self, old: Optional[dict], held: list) -> None:
@@ -540,8 +557,9 @@ class Run:
         summary.setdefault("provenance", self.record.get("provenance"))  # the commit, versions and device
         if self.record.get("resumed"):
             summary.setdefault("resumed", self.record["resumed"])
-        if self.record.get("ran"):  # flags whose value the code replaced, as they ran
-            summary.setdefault("ran", self.record["ran"])
+        for key in ("ran", "notes"):  # flags whose value the code replaced, as they ran; facts about the inputs
+            if self.record.get(key):
+                summary.setdefault(key, self.record[key])
         if self.record.get("data"):  # the dataset (for built-in data: the behaviour snapshots it came from)
             summary.setdefault("data", self.record["data"])
         tmp = self.dir / ".summary.json.tmp"

@@ -49,6 +49,8 @@ class Args(C.RunFlags):
 
     ckpt: str
     """offline checkpoint (baselines/cql.py's offline.pt; sac_ml.py's for the paper's Figure 3)"""
+    allow_partial: bool = False
+    """start from an unfinished offline checkpoint as it is (its method and record then say so)"""
     env: Optional[str] = None
     """override the checkpoint's env"""
     level: Optional[str] = None
@@ -333,6 +335,7 @@ def main():
     device = C.setup_torch(args.seed, args.threads, args.device)
     blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("cql", "sac_ml"),
                              instead="CQL->BR needs baselines/cql.py's offline.pt")
+    partial = C.require_finished(blob, args.ckpt, args.allow_partial, "train")
     meta = dict(blob["meta"])
     env_name, level = args.env or meta["env"], args.level or meta["level"]
     ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
@@ -342,6 +345,8 @@ def main():
     script = f"br_from_{blob['algo']}"
     run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps,
                    data=ds.identity(), env_id=ds.env_id)
+    if partial:
+        run.note(unfinished_offline=dict(step=partial[0], total_steps=partial[1]))
 
     actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
     actor0 = Actor.from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)  # for the drift
@@ -436,7 +441,7 @@ def main():
             save(done)
     guard.check(n_updates)
     save(args.total_steps)
-    variants = C.transfer_variants(args) + C.changed_flags(  # a changed setting names the run
+    variants = C.transfer_variants(args, partial) + C.changed_flags(  # a changed setting names the run
         args, ("actor_lr", "critic_lr", "alpha_lr", "density_lr", "batch_size", "gamma", "tau"))
     method = {"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]] + (f" [{', '.join(variants)}]" if variants else "")
     run.finish(script="baselines/balanced_replay.py", method=method, env=env_name, level=level,

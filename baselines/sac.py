@@ -45,6 +45,8 @@ class Args(C.RunFlags):
     """explicit dataset (.hdf5 path, d4rl:..., minari:..., builtin:...); default from the checkpoint"""
     ckpt: Optional[str] = None
     """offline checkpoint to start from (SAC->SAC / CQL->SAC); none = SAC from scratch"""
+    allow_partial: bool = False
+    """start from an unfinished offline checkpoint as it is (its method and record then say so)"""
     seed: int = 1
     """random seed"""
     total_steps: int = 100_000
@@ -241,10 +243,13 @@ def main():
         raise C.UserError("--continue-from continues the agent's own temperature; drop --init-alpha")
     if args.prefill is not None and args.continue_from is None:
         raise C.UserError("--prefill refills a --continue-from agent's buffer; add --continue-from, or drop --prefill")
-    blob = None
+    blob, partial = None, None
+    if args.allow_partial and args.ckpt is None:
+        raise C.UserError("--allow-partial takes an unfinished --ckpt; SAC from scratch has none: drop it")
     if args.ckpt is not None:
         blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
                                  instead="SAC->SAC needs sac_ml.py's offline.pt, CQL->SAC baselines/cql.py's")
+        partial = C.require_finished(blob, args.ckpt, args.allow_partial, "train")
         meta = blob["meta"]
         env_name, level = args.env or meta["env"], args.level or meta["level"]
         ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
@@ -262,6 +267,8 @@ def main():
 
     run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,) if args.ckpt else (),
                    total_steps=args.total_steps, data=ds.identity() if ds is not None else None, env_id=env_id)
+    if partial:
+        run.note(unfinished_offline=dict(step=partial[0], total_steps=partial[1]))
 
     actor = Actor(obs_dim, act_dim).to(device)
     qf = Twin(obs_dim + act_dim).to(device)
@@ -370,7 +377,7 @@ def main():
     save(args.total_steps)
     offline_evals = blob.get("evals", []) if blob is not None else []
     method = {"sac_scratch": "SAC", "sac_from_sac_ml": "SAC->SAC", "sac_from_cql": "CQL->SAC"}[script]
-    variants = (C.transfer_variants(args) if blob is not None else []) + C.changed_flags(  # a changed setting names the run
+    variants = (C.transfer_variants(args, partial) if blob is not None else []) + C.changed_flags(  # a changed setting names the run
         args, ("actor_lr", "critic_lr", "alpha_lr", "batch_size", "gamma", "tau"))
     method += f" [{', '.join(variants)}]" if variants else ""
     run.finish(script=f"baselines/sac.py ({script})", method=method, env=env_name, level=level, env_id=env_id,

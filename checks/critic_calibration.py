@@ -157,6 +157,7 @@ def main():
         torch.manual_seed(args.seed)  # each checkpoint's rollouts alike, wherever it stands in the list
         blob = C.load_checkpoint(path, phases=("offline",), algos=("sac_ml", "cql"),
                                  instead="the check reads an offline critic: sac_ml.py's or baselines/cql.py's offline.pt")
+        C.say_if_unfinished(blob, path)
         actor = sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
         cfg = blob["actor_config"]
         qf = sac_ml.Twin(cfg["obs_dim"] + cfg["act_dim"])

@@ -71,6 +71,7 @@ def main():
     for path in args.ckpts:
         blob = C.load_checkpoint(path, phases=("offline",), algos=("sac_ml", "cql"),
                                  instead="pass an offline.pt of sac_ml.py or baselines/cql.py")
+        C.say_if_unfinished(blob, path)
         meta = blob["meta"]
         info = C.check_env_level(meta["env"], meta["level"])
         ds = C.checkpoint_dataset(blob, path, None, None, None)

@@ -68,6 +68,7 @@ def main():
     print("| checkpoint | d | mean score | min | max |\n|---|---|---|---|---|")
     for path, name in zip(args.ckpts, labels(args.ckpts)):
         blob = C.load_checkpoint(path)
+        C.say_if_unfinished(blob, path)
         meta = blob["meta"]
         info = C.check_env_level(meta["env"], meta["level"])
         actor = sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")

@@ -223,3 +223,46 @@ def test_d3rlpy_comparison_without_d3rlpy_says_how_to_install_it(tmp_path):
     p = run_script("checks/d3rlpy_awac.py", "--out", out)
     assert_user_error(p, "d3rlpy 1.1", "docstring")
     assert not out.exists()
+
+
+def test_a_non_finite_critic_is_refused_at_load_naming_the_tensor(offline, tmp_path):
+    """Every network of a checkpoint is checked at load, not only the policy: a NaN in R stops
+    aca_online.py before any training, with a line naming the tensor."""
+    p = run_script("align.py", "--ckpt", offline / "offline.pt", "--run-dir", tmp_path / "al", "--diag-samples", 100,
+                   "--no-figure")
+    assert p.returncode == 0, p.stderr[-2000:]
+    blob = torch.load(tmp_path / "al" / "aligned.pt", weights_only=True)
+    name = next(iter(blob["rf"]))
+    blob["rf"][name] = torch.full_like(blob["rf"][name], float("nan"))
+    bad = tmp_path / "bad" / "aligned.pt"
+    bad.parent.mkdir()
+    torch.save(blob, bad)
+    p = run_script("aca_online.py", "--ckpt", bad, "--total-steps", 5, "--run-dir", tmp_path / "on")
+    assert_user_error(p, f"rf.{name}", "non-finite")
+    assert not (tmp_path / "on" / "evals.csv").exists()
+
+
+def test_a_directory_or_a_pickled_payload_as_ckpt_is_named_for_what_it_is(offline, tmp_path):
+    assert_user_error(run_script("align.py", "--ckpt", offline), "is a directory", "offline.pt")
+    evil = tmp_path / "evil.pt"
+    torch.save({"format": "x", "payload": SimpleNamespace(a=1)}, evil)  # an object, pickled
+    assert_user_error(run_script("align.py", "--ckpt", evil), "unsafe")
+
+
+@pytest.mark.parametrize("script", ["baselines/sac.py", "baselines/balanced_replay.py"])
+def test_online_baselines_refuse_an_unfinished_offline_checkpoint_unless_told(offline, tmp_path, script):
+    blob = torch.load(offline / "offline.pt", weights_only=True)
+    blob["step"], blob["total_steps"] = 10, 20  # as a run stopped at its step-10 checkpoint
+    part = tmp_path / "off" / "offline.pt"
+    part.parent.mkdir()
+    torch.save(blob, part)
+    assert_user_error(run_script(script, "--ckpt", part, "--total-steps", 5, "--run-dir", tmp_path / "a"),
+                      "step 10 of 20", "--allow-partial")
+    p = run_script(script, "--ckpt", part, "--total-steps", 5, "--eval-every", 0, "--eval-episodes", 1,
+                   "--run-dir", tmp_path / "b", "--allow-partial")
+    assert p.returncode == 0, p.stderr[-2000:]
+    s = json.loads((tmp_path / "b" / "summary.json").read_text())
+    assert "offline 10 of 20 steps" in s["method"] and s["notes"]["unfinished_offline"] == dict(step=10, total_steps=20)
+    if script == "baselines/sac.py":  # the checks/ tools read it, and say what it is
+        p = run_script("checks/policy_fragility.py", part, "--drifts", 0, "--directions", 1, "--episodes", 1)
+        assert p.returncode == 0 and "unfinished offline checkpoint (step 10 of 20)" in p.stderr, p.stderr[-2000:]

@@ -245,3 +245,54 @@ def test_a_run_on_built_data_names_the_behaviour_snapshots_it_came_from(tiny_dat
     assert p.returncode == 0, p.stderr[-2000:]
     summary = json.loads((tmp_path / "r" / "summary.json").read_text())
     assert summary["data"]["snapshots"] == expect and expect and all(s.startswith("policy_") for s in expect)
+
+
+def test_overwriting_an_offline_run_moves_its_alignment_aside_and_online_names_a_changed_offline_pt(data, tmp_path):
+    """sac_ml.py --overwrite never leaves the old aligned.pt beside the new offline.pt: it moves
+    align.py's outputs into superseded/<time>/ and says so. An aligned.pt whose offline.pt has been
+    continued since still runs, with one line naming both files and the command that aligns again,
+    and the online run's record keeps the fact."""
+    run = tmp_path / "off"
+    assert sac_ml(data, run, "--total-steps", 20).returncode == 0
+    al = run_script("align.py", "--ckpt", run / "offline.pt", "--diag-samples", 100, "--no-figure")
+    assert al.returncode == 0, al.stderr[-2000:]
+    import shutil
+
+    kept = tmp_path / "kept.pt"
+    shutil.copy(run / "aligned.pt", kept)
+    p = sac_ml(data, run, "--total-steps", 30, "--resume")  # offline.pt moves on; aligned.pt stays
+    assert p.returncode == 0, p.stderr[-2000:]
+    online = tmp_path / "online"
+    p = run_script("aca_online.py", "--ckpt", run / "aligned.pt", "--run-dir", online, "--total-steps", 5,
+                   "--eval-every", 0, *QUICK)
+    assert p.returncode == 0, p.stderr[-2000:]
+    line = next(ln for ln in p.stdout.splitlines() if "has changed since" in ln)
+    assert str(run / "offline.pt") in line and str(run / "aligned.pt") in line and "align.py --ckpt" in line
+    for name in ("run.json", "summary.json"):
+        assert "offline_changed_since_alignment" in json.loads((online / name).read_text())["notes"]
+    p = sac_ml(data, run, "--total-steps", 20, "--overwrite")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert not (run / "aligned.pt").exists() and not (run / "align.json").exists()
+    aside = next((run / "superseded").iterdir())
+    assert (aside / "aligned.pt").read_bytes() == kept.read_bytes() and (aside / "align.json").is_file()
+    assert "superseded" in p.stdout
+
+
+def test_align_run_dir_follows_the_ownership_rules(data, aligned_offline, tmp_path):
+    """align.py --run-dir writes beside its own offline.pt or into a directory of its own, never into
+    another run's directory (an online run's, another offline run's), with or without --overwrite."""
+    other = tmp_path / "other_offline"
+    assert sac_ml(data, other, "--total-steps", 10).returncode == 0
+    online = tmp_path / "online"
+    p = run_script("aca_online.py", "--ckpt", aligned_offline / "aligned.pt", "--run-dir", online, "--total-steps", 5,
+                   "--eval-every", 0, *QUICK)
+    assert p.returncode == 0, p.stderr[-2000:]
+    for d in (other, online):
+        before = snapshot(d)
+        for extra in ((), ("--overwrite",)):
+            assert_user_error(run_script("align.py", "--ckpt", aligned_offline / "offline.pt", "--run-dir", d,
+                                         "--diag-samples", 100, "--no-figure", *extra), "holds another run", "--run-dir")
+        assert snapshot(d) == before
+    p = run_script("align.py", "--ckpt", aligned_offline / "offline.pt", "--run-dir", tmp_path / "own",
+                   "--diag-samples", 100, "--no-figure")
+    assert p.returncode == 0 and (tmp_path / "own" / "aligned.pt").is_file(), p.stderr[-2000:]

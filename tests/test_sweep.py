@@ -235,3 +235,35 @@ def test_runs_per_gpu_packs_jobs_into_one_task(tiny_data, tmp_path):
         assert (root / "hopper-medium" / f"awac__{seed}" / "summary.json").is_file()
     queued = json.loads((root / "submitit" / "queued.json").read_text())
     assert len(queued) == 2 and len(set(queued.values())) == 1  # one task holds both
+
+
+def test_a_longer_offline_phase_remakes_the_alignment_and_the_online_runs_from_it(tiny_data, tmp_path):
+    """--resume-changed with a longer --offline-steps continues the offline run; the alignment and
+    both online runs made from the shorter one are then made again, each from its input as it is
+    now: their records name the new offline.pt and aligned.pt by content."""
+    root = tmp_path / "sweep"
+    base = ("--envs", "hopper", "--levels", "medium", "--seeds", "1", "--methods", "SAC-ACA", "SAC-SAC",
+            "--dataset-template", str(tiny_data / "hopper-{level}.hdf5"), "--root", root, "--online-steps", 30,
+            "--eval-every", 30, "--eval-episodes", 1, "--offline-eval-every", 20)
+    p = run_script("sweep.py", *base, "--offline-steps", 20)
+    assert p.returncode == 0, p.stderr[-3000:] + p.stdout[-3000:]
+    d = root / "hopper-medium"
+    p = run_script("sweep.py", *base, "--offline-steps", 40, "--resume-changed")
+    assert p.returncode == 0, p.stderr[-3000:] + p.stdout[-3000:]
+    assert C.load_checkpoint(d / "sac_ml__1" / "offline.pt")["step"] == 40
+    offline, aligned = C.file_sha256(d / "sac_ml__1" / "offline.pt"), C.file_sha256(d / "sac_ml__1" / "aligned.pt")
+    assert json.loads((d / "sac_ml__1" / "align.json").read_text())["inputs"][0]["sha256"] == offline
+    assert json.loads((d / "sac_ml_aca__1" / "run.json").read_text())["inputs"][0]["sha256"] == aligned
+    assert json.loads((d / "sac_ml_sac__1" / "run.json").read_text())["inputs"][0]["sha256"] == offline
+    last_offline = [e for e in C.read_evals(d / "sac_ml__1") if e["phase"] == "offline"][-1]["score"]
+    for run in ("sac_ml_aca__1", "sac_ml_sac__1"):  # the online runs start from the 40-step policy
+        assert json.loads((d / run / "summary.json").read_text())["offline_normalized_score"] == last_offline
+    # an offline.pt replaced behind the sweep's back is named, and nothing is redone without --resume-changed
+    blob = C.load_checkpoint(d / "sac_ml__1" / "offline.pt")
+    blob["meta"]["note"] = "changed"
+    import torch
+
+    torch.save(blob, d / "sac_ml__1" / "offline.pt")
+    p = run_script("sweep.py", *base, "--offline-steps", 40)
+    assert_user_error(p, "--resume-changed")
+    assert "has changed since" in p.stdout

@@ -169,6 +169,7 @@ class Run:
         self.stop_signal, self._sps0 = None, (0, time.time())
         self.bar, self.t_loop = None, time.time()
         self._writer, self._purge_step = None, None
+        self.episodes, self.restored = None, None  # the online env's episodes; the checkpoint resumed from
         self.record_name, self.tb_dir = record, self.dir / tb_dir if tb_dir else self.dir
         markers = RUN_MARKERS + tuple(extra_markers) if markers is None else tuple(markers)
         own = ("evals.csv", "diagnostics.csv", "summary.json", *self.ckpts) if own is None else tuple(own)
@@ -458,9 +459,13 @@ class Run:
     def save(self, path, phase: str, algo: str, meta: dict, modules: dict, opts: dict, **extra) -> None:
         """A resumable checkpoint: every module's state_dict (a tensor: its value), the optimisers'
         states by role, the RNG states, the evaluations so far, and `extra` (step counters etc.)."""
-        rng = dict(torch=torch.get_rng_state())
+        _, keys, pos, has_gauss, cached = np.random.get_state()  # numpy's global stream (uniform random steps)
+        rng = dict(torch=torch.get_rng_state(), numpy=dict(keys=torch.from_numpy(keys.astype(np.int64)), pos=int(pos),
+                                                              has_gauss=int(has_gauss), cached=float(cached)))
         if torch.cuda.is_initialized():  # only a run that uses CUDA has a CUDA RNG state to keep
             rng["cuda"] = torch.cuda.get_rng_state_all()
+        if self.episodes is not None and phase == "online" and "episodes" not in extra:
+            extra["episodes"] = self.episodes.state()  # the episode it stopped in, continued on resume
         states = {k: m.detach().cpu() if torch.is_tensor(m) else m.state_dict() for k, m in modules.items()}
         save_checkpoint(path, phase, algo, meta, **states, optimizers={k: o.state_dict() for k, o in opts.items()},
                         rng=rng, evals=self.evals, **extra)
@@ -495,6 +500,10 @@ class Run:
         for k, o in opts.items():
             o.load_state_dict(st["optimizers"][k])
         torch.set_rng_state(st["rng"]["torch"])
+        if "numpy" in st["rng"]:
+            n = st["rng"]["numpy"]
+            np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached"]))
+        self.restored = st  # what Episodes continues from
         if "cuda" in st["rng"] and torch.cuda.is_available():  # as many GPUs as both machines have
             for i, state in enumerate(st["rng"]["cuda"][:torch.cuda.device_count()]):
                 torch.cuda.set_rng_state(state, i)
@@ -674,13 +683,52 @@ class LineProgress:
 
 class Episodes:
     """The online environment, one transition at a time: `obs` is the current observation, a
-    finished episode resets the env and logs charts/episodic_return and charts/episodic_length."""
+    finished episode resets the env and logs charts/episodic_return and charts/episodic_length.
+
+    Its state goes into the run's checkpoints (`Run.save`), and a resumed run continues the episode
+    it stopped in (`Run.restore`): the simulator's integration state (MuJoCo's mjSTATE_INTEGRATION:
+    time, qpos, qvel, actuators, warm start), the env's random generator, the time limit's elapsed
+    steps and the episode's return and length, so that a resumed run takes the same steps as an
+    uninterrupted one. A checkpoint without it (written before) starts a new episode."""
 
     def __init__(self, env, run: "Run", seed: int, log_offset: int = 0):
         self.env, self.run, self.log_offset = env, run, log_offset
         self.obs, _ = env.reset(seed=seed)
         self.ret, self.len = 0.0, 0
         self._stage = None
+        run.episodes = self
+        restored = run.restored or {}
+        if restored.get("phase") == "online" and restored.get("episodes"):
+            self.load(restored["episodes"])
+
+    def _time_limit(self):
+        e = self.env
+        while e is not None and not hasattr(e, "_elapsed_steps"):
+            e = getattr(e, "env", None)
+        return e
+
+    def state(self) -> dict:
+        """What continues this episode exactly: see the class's docstring."""
+        import mujoco
+
+        u = self.env.unwrapped
+        sim = np.empty(mujoco.mj_stateSize(u.model, mujoco.mjtState.mjSTATE_INTEGRATION), dtype=np.float64)
+        mujoco.mj_getState(u.model, u.data, sim, mujoco.mjtState.mjSTATE_INTEGRATION)
+        tl = self._time_limit()
+        return dict(obs=torch.from_numpy(np.array(self.obs, dtype=np.float64)), ret=float(self.ret), len=int(self.len),
+                    elapsed=int(tl._elapsed_steps) if tl is not None else None,
+                    np_random=u.np_random.bit_generator.state, sim=torch.from_numpy(sim))
+
+    def load(self, st: dict) -> None:
+        import mujoco
+
+        u = self.env.unwrapped
+        u.np_random.bit_generator.state = st["np_random"]
+        mujoco.mj_setState(u.model, u.data, st["sim"].numpy(), mujoco.mjtState.mjSTATE_INTEGRATION)
+        tl = self._time_limit()
+        if tl is not None and st.get("elapsed") is not None:
+            tl._elapsed_steps = st["elapsed"]
+        self.obs, self.ret, self.len = st["obs"].numpy().astype(np.float64), st["ret"], st["len"]
 
     def obs_tensor(self, device) -> torch.Tensor:
         """`obs` as a (1, obs_dim) float32 tensor on `device` (the policy's input), through staging

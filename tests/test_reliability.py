@@ -72,6 +72,10 @@ def test_kill9_then_resume(phase, tiny_data, offline_ckpts, tmp_path):
     cmd = [sys.executable, str(ROOT / script), *map(str, args), *QUICK, "--run-dir", str(run)]
     kill_when(cmd, run / ckpt_name, env)
     killed_at = C.load_checkpoint(run / ckpt_name)["step"]
+    if ckpt_phase == "online":  # the checkpoint the resume starts from, kept to look into below
+        import shutil
+
+        shutil.copy(run / ckpt_name, run / "resume_point.pt")
     p = subprocess.run(cmd + ["--resume"], cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     import re
@@ -90,6 +94,14 @@ def test_kill9_then_resume(phase, tiny_data, offline_ckpts, tmp_path):
         steps = [r[1] for r in rows if r[0] == ph]
         n = total if ph == ckpt_phase or phase != "awac" else int(args[args.index("--offline-steps") + 1])
         assert steps == list(range(0, n + 1, every)), (ph, steps)  # no duplicates, no gaps
+    if ckpt_phase == "online":  # exact online resume: the same evaluations, row for row, as a run never stopped
+        killed = C.load_checkpoint(run / "resume_point.pt") if (run / "resume_point.pt").is_file() else None
+        ref = tmp_path / "uninterrupted"
+        ref_cmd = [sys.executable, str(ROOT / script), *map(str, args), *QUICK, "--run-dir", str(ref)]
+        p = subprocess.run(ref_cmd, cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=600)
+        assert p.returncode == 0, p.stderr[-3000:]
+        assert evals(run) == evals(ref)
+        assert killed is None or killed["episodes"]["len"] > 0  # the stop fell inside an episode
 
 
 def kill_when_rows(cmd, run_dir, rows, env, timeout=300):

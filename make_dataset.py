@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -297,6 +298,7 @@ def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level:
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_name(f".{out_path.name}.tmp{os.getpid()}")
+    UNFINISHED.append(tmp)
     with h5py.File(tmp, "w") as f:
         kw = dict(compression="gzip")
         f.create_dataset("observations", data=data["observations"].astype(np.float32), **kw)
@@ -328,6 +330,7 @@ def concat_levels(parts: list, out_path) -> Path:
 
     out_path = Path(out_path)
     tmp = out_path.with_name(f".{out_path.name}.tmp{os.getpid()}")
+    UNFINISHED.append(tmp)
     with h5py.File(tmp, "w") as f:
         srcs = [h5py.File(p.path, "r") for p in parts]
         try:
@@ -343,6 +346,17 @@ def concat_levels(parts: list, out_path) -> Path:
                 g.close()
     install(tmp, out_path, parts[0].env_name, "medium-expert")
     return out_path
+
+
+UNFINISHED: list = []  # files being written, removed if a signal stops the build
+
+
+def stop_build(signum, frame) -> None:
+    """SIGINT / SIGTERM: remove the unfinished file and stop with one line (exit 128 + the signal)."""
+    for f in UNFINISHED:
+        Path(f).unlink(missing_ok=True)
+    raise C.Interrupted(f"{signal.Signals(signum).name} stopped the build; no unfinished file is left; run the same "
+                        "command again to build", signum)
 
 
 def install(tmp: Path, out_path: Path, env: str, level: str) -> None:
@@ -408,6 +422,8 @@ def measure_snapshots(env: str, snaps: Path, episodes: int, seed: int) -> None:
 
 def main():
     args = C.cli(Args, description=__doc__)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, stop_build)
     C.setup_torch(args.seed, args.threads, "cpu")
     C.check_env_level(args.env, "medium")
     for level in args.levels:

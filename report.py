@@ -1,6 +1,6 @@
 """Turn run directories into the paper's Table 2, Figure 2 and the transfer drop.
 
-    python report.py runs/sweep --out results/
+    python report.py runs/sweep --out runs/sweep-report
 
 Reads every online run under the given directories (their summary.json and evals.csv, and the
 offline run each one started from) and writes into --out:
@@ -39,6 +39,7 @@ from __future__ import annotations
 import csv
 import functools
 import json
+import os
 from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
@@ -90,8 +91,8 @@ README_METHODS = ("SAC->ACA", "SAC->SAC")  # results_table.md's methods: the pap
 class Args:
     run_dirs: Positional[tuple[str, ...]] = ()
     """run directories, or folders holding them (searched recursively)"""
-    out: str = "results"
-    """output directory"""
+    out: str = "report"
+    """output directory (refused where it holds a report of other run directories, unless --overwrite)"""
     first_evals: int = 20
     """online evaluations the transfer drop looks at"""
     offline_dirs: tuple[str, ...] = ()
@@ -713,20 +714,36 @@ MARKER = ".written-by-report"
 RUN_FILES = ("run.json", "evals.csv", "summary.json", "offline.pt", "online.pt")  # a directory with one is a run dir  # lists what report.py wrote here, so that a re-run may replace it
 
 
+def report_sources(marker: Path) -> Optional[list]:
+    """The run directories (relative to the report) a report was made of, from its marker; None
+    where there is no marker, or an older one that does not say."""
+    try:
+        rec = json.loads(marker.read_text())
+    except (OSError, ValueError):
+        return None
+    return rec.get("run_dirs") if isinstance(rec, dict) else None
+
+
 def main():
     args = C.cli(Args, description=__doc__)
     if not args.run_dirs:
-        raise C.UserError("name the run directories to report on: python report.py runs/sweep --out results/")
+        raise C.UserError("name the run directories to report on: python report.py runs/sweep --out runs/sweep-report")
     recs = collect(args.run_dirs, args.offline_dirs)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
         raise C.UserError(f"--out {out} is a file; pass a directory")
+    sources = sorted(os.path.relpath(Path(d).resolve(), out.resolve()) for d in args.run_dirs)
     foreign = [f for f in OUTPUTS if (out / f).exists()] if not (out / MARKER).is_file() else []
     if foreign and not args.overwrite:
         raise C.UserError(f"{out} already holds {', '.join(foreign)} that report.py did not write; pass --overwrite "
                           "or another --out")
+    before = report_sources(out / MARKER)
+    if before is not None and before != sources and not args.overwrite:
+        raise C.UserError(f"{out} holds the report of {', '.join(before)}, not of {', '.join(sources)}; pass --overwrite "
+                          "to replace it, or another --out")
     out.mkdir(parents=True, exist_ok=True)
-    (out / MARKER).write_text("\n".join(OUTPUTS) + "\n")
+    (out / MARKER).write_text(json.dumps(dict(written_by="report.py", outputs=list(OUTPUTS), run_dirs=sources),
+                                         indent=1) + "\n")
     print("Table 2 (final online score, change against the last offline score):\n" + table2(recs, out))
     print(f"Transfer drop (min over the first {args.first_evals} online evaluations - last offline; their mean as a "
           "share of the last 10 offline):\n"

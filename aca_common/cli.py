@@ -14,6 +14,15 @@ class UserError(Exception):
     """Bad input from the user: printed as one line, exit status 2, no traceback."""
 
 
+class Interrupted(Exception):
+    """A signal stopped work that leaves nothing to resume (a first-use dataset build): one line, and
+    exit status 128 + the signal."""
+
+    def __init__(self, message: str, signum: int):
+        super().__init__(message)
+        self.signum = signum
+
+
 class AlreadyDone(Exception):
     """Nothing to do (e.g. --resume on a finished run): one line, exit status 0."""
 
@@ -165,6 +174,9 @@ def run_main(main: Callable[[], None]) -> None:
     except AlreadyDone as e:
         print(str(e), flush=True)
         sys.exit(0)
+    except Interrupted as e:
+        print(f"error: {one_line(e)}", file=sys.stderr)
+        sys.exit(128 + e.signum)
     except NonFiniteError as e:
         print(f"error: {one_line(e)}", file=sys.stderr)
         sys.exit(3)

@@ -8,6 +8,7 @@ import fcntl
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 from dataclasses import dataclass
@@ -18,7 +19,7 @@ import numpy as np
 
 from .agents import REPO_ROOT, agent_manifest, agents_dir, pick_snapshots
 from .checkpoints import check_ckpt_dims, check_ckpt_env
-from .cli import UserError
+from .cli import Interrupted, UserError
 from .envs import ENVS, LEVELS, EnvInfo, check_env_level, normalized_score
 
 D4RL_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
@@ -442,12 +443,39 @@ def load_builtin(env: str, level: str) -> Dataset:
                     fcntl.flock(lock, fcntl.LOCK_EX)
             if not path.is_file():
                 print(f"building builtin:{env}-{level} into {path} (first use; later runs reuse it)", flush=True)
-                p = subprocess.run([sys.executable, str(REPO_ROOT / "make_dataset.py"), "--env", env, "--levels",
-                                    level, "--cache"])
-                if p.returncode != 0 or not path.is_file():
+                cmd = [sys.executable, str(REPO_ROOT / "make_dataset.py"), "--env", env, "--levels", level, "--cache"]
+                rc, stopped = build_in_child(cmd)
+                if stopped:
+                    raise Interrupted(f"{signal.Signals(stopped).name} stopped the first-use build of builtin:{env}-{level}; "
+                                      f"nothing was cached; run the same command again to build it (or `{' '.join(cmd[1:])}`)",
+                                      stopped)
+                if rc != 0 or not path.is_file():
                     raise UserError(f"building builtin:{env}-{level} failed (see above); run `python make_dataset.py "
                                     f"--env {env} --levels {level} --cache` to see why")
     return read_d4rl_hdf5(path, env, level, source=f"builtin:{env}-{level}")
+
+
+def build_in_child(cmd: list) -> tuple:
+    """Run a build as a child process that SIGINT and SIGTERM reach too: a signal to this process is
+    passed on, and the child (which removes its unfinished file) is waited for, so that none is left
+    running on its own. Returns (exit status, the signal that stopped it or 0)."""
+    import threading
+
+    proc = subprocess.Popen(cmd)
+    stopped = []
+
+    def forward(signum, frame):
+        stopped.append(signum)
+        proc.send_signal(signum)
+
+    main = threading.current_thread() is threading.main_thread()
+    old = {s: signal.signal(s, forward) for s in (signal.SIGINT, signal.SIGTERM)} if main else {}
+    try:
+        rc = proc.wait()
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    return rc, stopped[0] if stopped else 0
 
 
 D4RL_SIZES = {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000,

@@ -5,7 +5,12 @@ evals.csv, summary.json), a level that contradicts the dataset, a sweep's datase
 
 import importlib.util
 import json
+import os
+import signal
+import subprocess
 import sys
+import time
+from pathlib import Path
 from types import SimpleNamespace
 
 import h5py
@@ -13,7 +18,7 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import C, assert_user_error, run_script
+from conftest import C, ROOT, assert_user_error, run_script
 
 QUICK = ("--eval-episodes", "1")
 
@@ -266,3 +271,33 @@ def test_online_baselines_refuse_an_unfinished_offline_checkpoint_unless_told(of
     if script == "baselines/sac.py":  # the checks/ tools read it, and say what it is
         p = run_script("checks/policy_fragility.py", part, "--drifts", 0, "--directions", 1, "--episodes", 1)
         assert p.returncode == 0 and "unfinished offline checkpoint (step 10 of 20)" in p.stderr, p.stderr[-2000:]
+
+
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_during_a_first_use_build_stops_the_build_too(tmp_path, sig):
+    """SIGTERM or SIGINT to a script building builtin:<env>-<level> on first use reaches the build:
+    no make_dataset process is left running, no unfinished file is left in the cache, and one line
+    says how to start again (exit 128 + the signal)."""
+    cache = tmp_path / "cache"
+    env = dict(os.environ, ACA_DATA_DIR=str(cache), ACA_BUILTIN_STEPS="300000", ACA_NO_PROGRESS="1")
+    proc = subprocess.Popen([sys.executable, str(ROOT / "sac_ml.py"), "--env", "hopper", "--level", "medium",
+                             "--total-steps", "10", "--run-dir", str(tmp_path / "run")], cwd=str(ROOT), env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in proc.stdout:
+        if "building builtin:hopper-medium" in line:
+            break
+    children = []
+    deadline = time.time() + 60
+    while not children and time.time() < deadline:  # the build's process, once it has started
+        children = [int(c) for t in Path(f"/proc/{proc.pid}/task").iterdir()
+                    for c in (t / "children").read_text().split()]
+        time.sleep(0.2)
+    assert children
+    time.sleep(2)  # inside the build
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 128 + sig, err[-2000:]
+    assert "run the same command again" in err and "Traceback" not in err
+    for pid in children:  # reaped by the script: gone
+        assert not Path(f"/proc/{pid}").exists()
+    assert not [f.name for f in cache.rglob("*") if f.is_file() and not f.name.endswith(".lock")]

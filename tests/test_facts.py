@@ -243,7 +243,8 @@ def test_results_table_gives_the_transfer_and_the_verdict_by_the_stated_rules(tm
     one = (tmp_path / "rep1" / "results_table.md").read_text().splitlines()
     assert one[0].endswith("| verdict (final score) |") and one[1] == "|---" * 9 + "|" and "README" not in one[2]
     readme.write_text("no block\n")
-    assert_user_error(run_script("report.py", runs, "--out", tmp_path / "rep", "--into", readme), "--into", "marker")
+    assert_user_error(run_script("report.py", runs, runs2, "--out", tmp_path / "rep", "--into", readme), "--into",
+                      "marker")
     assert readme.read_text() == "no block\n"
 
 
@@ -667,3 +668,22 @@ def test_the_readmes_results_table_is_the_one_report_py_makes_from_the_committed
     assert p.returncode == 0, p.stderr[-2000:]
     table = (tmp_path / "study" / "results_table.md").read_text()
     assert (study / "README.md").read_text().split(begin, 1)[1].split(end, 1)[0] == table
+
+
+def test_report_never_replaces_a_report_of_other_runs_and_writes_nowhere_in_results_by_default(tmp_path):
+    """--out holding another report (of other run directories) is refused unless --overwrite, and
+    left as it was; the same report again is rewritten; the default --out is ./report, not results/."""
+    a, b = tmp_path / "a", tmp_path / "b"
+    _fake_run(a, "r1", "SAC->ACA", 1, 50.0, [50, 60])
+    _fake_run(b, "r1", "SAC->ACA", 1, 50.0, [50, 70])
+    out = tmp_path / "rep"
+    assert run_script("report.py", a, "--out", out).returncode == 0
+    before = (out / "table2.md").read_text()
+    assert_user_error(run_script("report.py", b, "--out", out), "holds the report of", "--overwrite")
+    assert (out / "table2.md").read_text() == before
+    assert run_script("report.py", a, "--out", out).returncode == 0  # the same report: rewritten
+    p = run_script("report.py", b, "--out", out, "--overwrite")
+    assert p.returncode == 0 and (out / "table2.md").read_text() != before
+    import report
+
+    assert report.Args().out == "report"

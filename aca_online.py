@@ -313,10 +313,17 @@ def main():
                                                       defaults) if v != d] + C.changed_flags(args, (
         "rho", "actor_lr", "critic_lr", "alpha_lr", "actor_grad_clip", "batch_size", "gamma", "tau"))
 
+    if K <= 0 or k_min > k0:  # A.2.2: k falls from k0 to k_min
+        raise C.UserError(f"the k schedule k0 {k0:g} -> k_min {k_min:g} over K {K:g} cannot run: k falls from k0 to "
+                          "k_min (k_min <= k0) at k0/(K*1000) per update (K > 0); fix --k0, --k-min or --k-decay-k")
     env = C.make_env(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     C.check_ckpt_env(blob, args.ckpt, env_id, obs_dim, act_dim)
     ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset) if top_n > 0 else None
+    prefill = ds.top_episodes(top_n) if ds is not None else []  # Algorithm 3: the top-N dataset episodes
+    if len(prefill) > args.buffer_size:
+        raise C.UserError(f"the top-{top_n} episodes hold {len(prefill):,} transitions, more than --buffer-size "
+                          f"{args.buffer_size:,}: the prefill would be cut; raise --buffer-size or lower --top-n")
     r_init = "rf" if args.ablation == "none" else "qf_offline"  # R_i(s,a) == Z_i(s) (Algorithm 2), or the offline Q_i
     if r_init not in blob:
         raise C.UserError(f"--ablation {args.ablation} needs the offline Q, which {args.ckpt} does not keep; "
@@ -344,7 +351,7 @@ def main():
     net = C.Nets(actor=actor, actor0=actor0, rf=rf, rf_target=rf_target, log_alpha=log_alpha)
     rb = C.ReplayBuffer(obs_dim, act_dim, args.buffer_size, device)
     if ds is not None:
-        rb.add_dataset(ds, ds.top_episodes(top_n))
+        rb.add_dataset(ds, prefill)
 
     own_refs = tuple((meta.get("dataset_info") or {}).get(k) for k in ("own_ref_min", "own_ref_max"))  # if any
     offline_evals = blob.get("offline_evals", [])
@@ -353,11 +360,12 @@ def main():
     modules = dict(actor=actor, rf=rf, rf_target=rf_target, log_temperature=log_alpha, buffer=rb)
     st = run.restore(ckpt_path, "online", script, modules, opts, (obs_dim, act_dim, env_id))
     k, step0, n_updates = (st["k"], st["step"], st["updates"]) if st else (k0, 0, 0)
-    settings = dict(beta=beta, k0=k0, K=K, k_min=k_min, top_n=top_n, prefilled=rb.size if step0 == 0 else None)
+    settings = dict(beta=beta, k0=k0, K=K, k_min=k_min, top_n=top_n, prefilled=len(prefill))
     k_updates = (k0 - k_min) * K * 1000.0 / k0 if k0 > k_min else 0.0  # k falls k0/(K*1000) per update
     k_text = f"k {k0:g} -> {k_min:g} over {k_updates / 1000:g}k updates" if k_updates else f"k held at {k0:g}"
     print(f"ACA online on {env_id}: beta {beta}, {k_text}, "
-          f"top-{top_n} episodes prefilled ({rb.size} transitions)", flush=True)
+          f"top-{top_n} episodes prefilled ({len(prefill)} transitions)"
+          + (f"; resumed at step {step0}, the buffer holds {rb.size}" if step0 else ""), flush=True)
     meta.update(env=env_name, level=level, env_id=env_id, seed=args.seed, script="aca_online.py",
                 aligned_ckpt=str(args.ckpt), settings=settings, ablation=args.ablation)
 

@@ -211,6 +211,7 @@ def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
     blob, ds = load_offline(args)
+    C.check_batch(ds, args.batch_size)
     meta = dict(blob["meta"])
     env, level = args.env or meta["env"], args.level or meta["level"]
     obs_dim, act_dim = ds.obs_dim, ds.act_dim

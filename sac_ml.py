@@ -309,6 +309,7 @@ def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
+    C.check_batch(ds, args.batch_size)
     run = C.Run.of(args, "sac_ml", args.env, ds.level, args.dataset, ckpts=("offline.pt",), total_steps=args.total_steps,
                    data=ds.identity(), env_id=ds.env_id, later=C.ALIGN_OUTPUTS)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim

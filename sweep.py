@@ -114,6 +114,18 @@ class Args:
 
 def build_jobs(args: Args) -> list:
     """[(name, [(command, done_marker, run_dir, ckpt_name), ...]), ...]: one job per offline run."""
+    if not args.methods:
+        raise C.UserError(f"--methods names no method; choose from {', '.join(METHODS)}")
+    for flag, values in (("--envs", args.envs), ("--levels", args.levels), ("--seeds", args.seeds),
+                         ("--methods", args.methods)):
+        if not values:
+            raise C.UserError(f"{flag} names nothing; give at least one")
+        twice = sorted({v for v in values if values.count(v) > 1}, key=str)
+        if twice:  # two jobs would race for one run directory
+            raise C.UserError(f"{flag} names {', '.join(map(str, twice))} twice; give each once")
+    for seed in args.seeds:
+        if not 0 <= seed < 2 ** 32:
+            raise C.UserError(f"--seeds must be in [0, 2^32), got {seed}")
     for m in args.methods:
         if m not in METHODS:
             raise C.UserError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
@@ -331,11 +343,27 @@ def run_job(name: str, steps: list, log_dir: str) -> str:
     return name
 
 
-# Measured on one CPU core of this project's machine (benchmarks/RESULTS.md, run 5), for --dry-run's
-# estimate: updates (offline) or environment steps (online, one update each) per second.
+# Measured on one CPU core of this project's machine, for --dry-run's estimate: updates (offline) or
+# environment steps (online, one update each) per second, eager, on an AVX-512 core (benchmarks/RESULTS.md,
+# run 5); on an AVX2 core scaled by run 8's rates against run 6's (AVX2 against AVX-512, eager), and with
+# --compile by the compiled update's rate against the eager one (run 8; balanced replay: run 9).
 RATES = {"sac_ml.py": 80.0, "baselines/cql.py": 12.0, "baselines/awac.py": 90.0, "aca_online.py": 95.0,
          "baselines/sac.py": 95.0, "baselines/balanced_replay.py": 60.0, "align.py": None}
+AVX2_FACTOR = {"sac_ml.py": 29.5 / 52.3, "baselines/cql.py": 3.5 / 9.5, "baselines/awac.py": 29.5 / 52.3,
+               "aca_online.py": 34.4 / 70.9, "baselines/sac.py": 34.4 / 70.9, "baselines/balanced_replay.py": 34.4 / 70.9}
+COMPILE_FACTOR = {"sac_ml.py": 1.42, "baselines/cql.py": 1.66, "baselines/awac.py": 1.42, "aca_online.py": 1.42,
+                  "baselines/sac.py": 1.42, "baselines/balanced_replay.py": 1.78}
 EVAL_S = 1.5  # one 10-episode evaluation
+
+
+def rate(script: str, args: Args) -> float:
+    """RATES for this machine's CPU capability (torch's: AVX512 or AVX2) and --compile."""
+    import torch
+
+    r = RATES[script]
+    if not torch.backends.cpu.get_cpu_capability().startswith("AVX512"):
+        r *= AVX2_FACTOR[script]
+    return r * (COMPILE_FACTOR[script] if args.compile else 1.0)
 
 
 def offline_eval_every(args: Args) -> int:
@@ -343,13 +371,32 @@ def offline_eval_every(args: Args) -> int:
     return args.eval_every if args.offline_eval_every is None else args.offline_eval_every
 
 
+def check_phase_flags(jobs: list) -> None:
+    """--dry-run: each phase's script parses and range-checks its command's flags (and exits, running
+    nothing: ACA_CHECK_ONLY), once per script and set of flags, so that a bad flag is found now and
+    not in the real run; the first refusal is this sweep's, one line."""
+    seen = set()
+    for _, steps in jobs:
+        for cmd, _, _, _ in steps:
+            key = (cmd[1], tuple(t for t in cmd[2:] if t.startswith("--")))
+            if key in seen:
+                continue
+            seen.add(key)
+            p = subprocess.run(cmd, cwd=str(Path(__file__).resolve().parent), capture_output=True, text=True,
+                               env={**os.environ, "ACA_CHECK_ONLY": "1"})
+            if p.returncode != 0:
+                why = (p.stderr.strip().splitlines() or [f"exit {p.returncode}"])[-1].removeprefix("error: ")
+                raise C.UserError(f"{cmd[1]} refuses this sweep's flags: {why}")
+
+
 def estimate_hours(steps: list, args: Args) -> float:
     """Hours of one job from the measured rates (CPU; a GPU is faster), evaluations included."""
     total = 0.0
     for cmd, _, _, _ in steps:
         script = cmd[1]
-        if script == "align.py":
-            total += 60.0 + (args.z_steps / 300.0 if "--z-steps" in cmd else 0.0)
+        if script == "align.py":  # Z is fitted only for a CQL checkpoint (SAC+ML's has its own)
+            from_cql = Path(cmd[cmd.index("--ckpt") + 1]).parent.name.startswith("cql__")
+            total += 60.0 + (args.z_steps / 300.0 if from_cql else 0.0)
             continue
         off, on = offline_eval_every(args), args.eval_every
         n_off = args.offline_steps if script in ("sac_ml.py", "baselines/cql.py", "baselines/awac.py") else 0
@@ -360,7 +407,7 @@ def estimate_hours(steps: list, args: Args) -> float:
             evals += n_off / off if off else 1
         if n_on:
             evals += n_on / on if on else 1
-        total += n / RATES[script] + evals * EVAL_S * args.eval_episodes / 10
+        total += n / rate(script, args) + evals * EVAL_S * args.eval_episodes / 10
     return total / 3600.0
 
 
@@ -525,6 +572,7 @@ def main():
     todo.sort(key=lambda job: "-cql-" not in job[0])
     print(f"{len(jobs)} jobs, {len(jobs) - len(todo)} already done, {len(todo)} to run", flush=True)
     if args.dry_run:
+        check_phase_flags(jobs)
         hours = [estimate_hours(st, args) for _, st in todo]
         for (name, steps), h in zip(todo, hours):
             where = ("one CPU core's measured rates; no GPU rates are measured yet (benchmarks/gpu_check.sh prints "

@@ -104,6 +104,11 @@ def cli(args_cls, description: Optional[str] = None):
     args = tyro.cli(args_cls, description=description)
     check_flags(args)
     check_bf16(args)
+    import os
+
+    if os.environ.get("ACA_CHECK_ONLY") == "1":  # sweep.py --dry-run: the flags parse and are in range; nothing runs
+        print("flags ok", flush=True)
+        sys.exit(0)
     if getattr(args, "capture_video", False):  # headless rendering, chosen before MuJoCo loads
         import os
 

@@ -491,3 +491,12 @@ def level_size(env: str, level: str, steps_per_level: Optional[int]) -> int:
         return int(os.environ["ACA_BUILTIN_STEPS"])
     size = D4RL_SIZES[level]
     return size[env] if isinstance(size, dict) else size
+
+
+def check_batch(ds: Dataset, batch_size: int) -> None:
+    """A dataset smaller than one minibatch is refused (one line): every update would draw each row
+    several times over."""
+    if len(ds) < batch_size:
+        raise UserError(f"dataset {ds.path or ds.source} holds {len(ds)} transitions, fewer than --batch-size {batch_size}; "
+                        "use a larger dataset or a smaller --batch-size")
+

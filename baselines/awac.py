@@ -169,6 +169,7 @@ def main():
     args = C.cli(Args, description=__doc__)
     device = C.setup_torch(args.seed, args.threads, args.device)
     ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
+    C.check_batch(ds, args.batch_size)
     run = C.Run.of(args, "awac", args.env, ds.level, args.dataset, ckpts=("offline.pt", "online.pt"),
                    data=ds.identity(), env_id=ds.env_id)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim

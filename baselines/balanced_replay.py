@@ -339,6 +339,7 @@ def main():
     meta = dict(blob["meta"])
     env_name, level = args.env or meta["env"], args.level or meta["level"]
     ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
+    C.check_batch(ds, args.batch_size)
     info = C.check_env_level(env_name, level)
     env = C.make_env(ds.env_id)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim

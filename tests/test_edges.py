@@ -301,3 +301,25 @@ def test_a_signal_during_a_first_use_build_stops_the_build_too(tmp_path, sig):
     for pid in children:  # reaped by the script: gone
         assert not Path(f"/proc/{pid}").exists()
     assert not [f.name for f in cache.rglob("*") if f.is_file() and not f.name.endswith(".lock")]
+
+
+@pytest.mark.parametrize("flags, needle", [
+    (("--k0", "0.5", "--k-min", "2"), "k schedule"),
+    (("--top-n", "3", "--buffer-size", "50"), "prefill would be cut"),
+])
+def test_an_online_run_that_cannot_follow_its_settings_is_refused(offline, tmp_path, flags, needle):
+    p = run_script("align.py", "--ckpt", offline / "offline.pt", "--run-dir", tmp_path / "al", "--diag-samples", 100,
+                   "--no-figure")
+    assert p.returncode == 0, p.stderr[-2000:]
+    assert_user_error(run_script("aca_online.py", "--ckpt", tmp_path / "al" / "aligned.pt", "--total-steps", 5,
+                                 "--run-dir", tmp_path / "on", *flags), needle)
+    assert not (tmp_path / "on").exists()
+
+
+@pytest.mark.parametrize("script", ["sac_ml.py", "baselines/cql.py", "baselines/awac.py"])
+def test_a_dataset_smaller_than_a_batch_is_refused(tmp_path, script):
+    from conftest import write_d4rl
+
+    small = write_d4rl(tmp_path / "hopper_medium-v2.hdf5", n=100)
+    assert_user_error(run_script(script, "--dataset", small, "--env", "hopper", "--total-steps", 5,
+                                 "--run-dir", tmp_path / "r"), "100 transitions", "--batch-size 256")

@@ -267,3 +267,36 @@ def test_a_longer_offline_phase_remakes_the_alignment_and_the_online_runs_from_i
     p = run_script("sweep.py", *base, "--offline-steps", 40)
     assert_user_error(p, "--resume-changed")
     assert "has changed since" in p.stdout
+
+
+@pytest.mark.parametrize("flags, needle", [
+    (("--seeds", "1", "1", "--workers", "2"), "--seeds names 1 twice"),
+    (("--methods",), "--methods names no method"),
+    (("--envs", "hopper", "hopper"), "--envs names hopper twice"),
+    (("--seeds", "-1", "--dry-run"), "--seeds must be in"),
+    (("--dry-run", "--extra=--tau=2"), "sac_ml.py refuses this sweep's flags: --tau"),
+])
+def test_a_sweep_that_cannot_run_as_asked_is_refused_before_any_job(tmp_path, flags, needle):
+    p = run_script("sweep.py", "--root", tmp_path / "sweep", "--methods", "SAC-ACA", *flags)
+    assert_user_error(p, needle)
+    assert not (tmp_path / "sweep").exists()
+
+
+def test_the_dry_run_prices_the_z_fit_only_where_one_runs_and_at_this_cpus_rates(tmp_path):
+    """align.py fits Z only for a CQL checkpoint: a SAC+ML job's estimate has no Z fit in it; the
+    rates follow torch's CPU capability and --compile."""
+    import sweep
+    import torch
+
+    args = sweep.Args(methods=("SAC-ACA",), root=str(tmp_path), offline_steps=0, online_steps=0, eval_every=0)
+    (name, steps), = sweep.build_jobs(args)
+    align = [st for st in steps if st[0][1] == "align.py"]
+    assert sweep.estimate_hours(align, args) == pytest.approx(60.0 / 3600)  # no Z fit
+    cql = sweep.Args(methods=("CQL-ACA",), root=str(tmp_path), offline_steps=0, online_steps=0, eval_every=0)
+    (_, steps), = sweep.build_jobs(cql)
+    align = [st for st in steps if st[0][1] == "align.py"]
+    assert sweep.estimate_hours(align, cql) == pytest.approx((60.0 + cql.z_steps / 300.0) / 3600)
+    avx512 = torch.backends.cpu.get_cpu_capability().startswith("AVX512")
+    expect = 80.0 * (1.0 if avx512 else 29.5 / 52.3)
+    assert sweep.rate("sac_ml.py", args) == pytest.approx(expect)
+    assert sweep.rate("sac_ml.py", sweep.Args(compile=True)) == pytest.approx(expect * 1.42)

@@ -8,13 +8,16 @@ Plain SAC on the critic Q^{k,beta}(s,a) = k CLIP_beta(log pi0(a|s)) + R(s,a)    
   actor:  mean(alpha log pi(a|s) - Q^{k,beta}(s,a)), a ~ pi(s), gradient through log pi0(a|s)  (Eq. 29)
           with grad-norm clip 0.25 (B.3)
   k <- max(k - k0/(K*1000), k_min) after every update (critic interpolation, A.2.2)
+
 One update per environment step; the buffer is prefilled with the top-N dataset episodes.
 
     python aca_online.py --ckpt runs/hopper-medium__sac_ml__1/aligned.pt
 
 The env, dataset and level come from the checkpoint; flags override. The per-level defaults of
 beta, k and the prefill are C.ACA_LEVEL_SETTINGS (Table 8, the authors' configs; --help lists them).
+
 --no-offline-data: no prefill, beta x 1.5 for medium-replay, medium-expert and expert (App. F).
+
 --ablation bc-only | r-init-by-q: the paper's section 6.5 ablations (R initialised from the offline
 Q; bc-only also trains R with a plain SAC critic, Eqs. 32-33; r-init-by-q keeps Eqs. 34-35).
 """
@@ -30,6 +33,7 @@ import aca_common as C
 
 import torch
 import torch.nn as nn
+import tyro
 import torch.nn.functional as F
 
 @dataclass
@@ -53,16 +57,16 @@ class Args(C.RunFlags):
     eval_episodes: int = 10
     """evaluation episodes"""
     beta: Optional[float] = None
-    """beta of CLIP_beta (default: the level's, x1.5 with --no-offline-data where App. F says)"""
+    """beta of CLIP_beta (unset: the level's, x1.5 with --no-offline-data where App. F says)"""
     k0: Optional[float] = None
-    """initial k (default: the level's)"""
+    """initial k (unset: the level's)"""
     k_decay_k: Optional[float] = None
-    """K: k falls by k0/(K*1000) per update (default: the level's)"""
+    """K: k falls by k0/(K*1000) per update (unset: the level's)"""
     k_min: Optional[float] = None
-    """floor of k (default: the level's)"""
+    """floor of k (unset: the level's)"""
     top_n: Optional[int] = None
-    """dataset episodes (highest return) prefilled into the buffer (default: the level's)"""
-    no_offline_data: bool = False
+    """dataset episodes (highest return) prefilled into the buffer (unset: the level's)"""
+    no_offline_data: tyro.conf.FlagCreatePairsOff[bool] = False
     """start with an empty buffer (section 6.4)"""
     rho: float = 1.0
     """ensemble reduction rho*min + (1-rho)*max (1 = plain min, the default; Table 7 lists 0.75)"""
@@ -89,7 +93,7 @@ class Args(C.RunFlags):
     check_every: int = 1000
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
-    """run directory (default runs/<env>-<level>__aca_online__<seed>)"""
+    """run directory (unset: runs/<env>-<level>__aca_online__<seed>)"""
     bf16: bool = False
     """run the twin critics' hidden layers in bf16 (output layers, losses and log-probs stay fp32; see benchmarks/RESULTS.md)"""
     compile: bool = False

@@ -2,6 +2,7 @@
 
 Throws the offline critic away and rebuilds it from the offline policy pi0:
     Q_i(s,a) = log pi0(a|s) + R_i(s,a),  R_i initialised from Z_i exactly     (Eqs. 12, 16)
+
 R_i has Z_i's hidden layers; its first layer's state columns copy Z_i's and its action columns are
 zero, so R_i(s,a) == Z_i(s) for every (s,a) (checked). pi0 = frozen copy of the policy; alpha = 1.
 
@@ -65,13 +66,13 @@ class Args(C.RunFlags):
     gamma: float = 0.99
     """discount"""
     beta: Optional[float] = None
-    """beta for the diagnostics (default: the level's beta of Table 8)"""
+    """beta for the diagnostics (unset: the level's beta of Table 8)"""
     carry_optimizers: bool = False
-    """carry the offline Adam states (actor, critic, temperature) into the online phase, as the authors' code did (default: fresh)"""
+    """carry the offline Adam states (actor, critic, temperature) into the online phase, as the authors' code did (off: fresh states)"""
     diag_samples: int = 10_000
     """dataset transitions used for the report's statistics"""
     ood_dataset: Optional[str] = None
-    """dataset whose high-norm states are the out-of-distribution ones (default: this dataset)"""
+    """dataset whose high-norm states are the out-of-distribution ones (unset: this dataset)"""
     figure: bool = True
     """write align_figure1.png"""
     ckpt_every: int = 10_000
@@ -79,7 +80,7 @@ class Args(C.RunFlags):
     check_every: int = 1000
     """Z-fitting steps between non-finite checks"""
     run_dir: Optional[str] = None
-    """where aligned.pt goes (default: the offline checkpoint's directory); --resume continues an interrupted Z fit there"""
+    """where aligned.pt goes (unset: the offline checkpoint's directory); --resume continues an interrupted Z fit there"""
     allow_partial: bool = False
     """align an offline checkpoint whose run stopped before its --total-steps"""
 

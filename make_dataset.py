@@ -14,6 +14,7 @@ next_observations, terminals, timeouts, infos/qpos, infos/qvel, infos/action_log
                  replay buffer, which is not kept)
   expert         the best evaluated snapshot (or the pinned one)
   medium-expert  medium followed by expert (twice the size)
+
 Actions are SAMPLED from the stochastic policy, as D4RL did. The metadata holds the env id, the
 provenance, and the reference returns of a random and of the expert policy.
 The snapshots come from `python baselines/sac.py --snapshot-dir DIR` (agents/<env> by default).
@@ -53,7 +54,7 @@ class Args:
     steps_per_level: Optional[int] = None
     """transitions per level (medium-expert gets twice); default the D4RL sizes"""
     snapshots: Optional[str] = None
-    """snapshot dir with manifest.json (default: the committed agents/<env>)"""
+    """snapshot dir with manifest.json (unset: the committed agents/<env>)"""
     seed: int = 0
     """rollout seed"""
     ref_episodes: int = 20

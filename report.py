@@ -26,6 +26,7 @@ offline run each one started from) and writes into --out:
   aggregate.md / .csv      per method over all its runs: mean and std, and the interquartile
                            mean with a 95% stratified-bootstrap interval (rliable's definitions,
                            written out here: rliable 1.2 does not import beside pandas 3)
+
 Rows are datasets by env, level and source (a Minari, a built-in and a D4RL hopper-medium stay
 apart), and by data file where runs of one source name different files (a built-in level
 re-pinned; an online run that read no data is counted on its offline run's file). A cell over one

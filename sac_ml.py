@@ -17,6 +17,7 @@ Where the paper and the authors' code differ (see --help of each flag):
   --update-order authors  temperature, critics, Z, actor, each seeing the last one's step (default: `update`)
                  paper    temperature, critics, actor, Z (Algorithm 1)         (`update_variant`)
                  joint    every loss on one parameter snapshot, one optimiser step (rlkit's order)
+
 Transitions: the dataset's next_observations; timeouts are not terminals (we bootstrap).
 """
 
@@ -43,7 +44,7 @@ class Args(C.RunFlags):
     env: str = "hopper"
     """environment: hopper, halfcheetah or walker2d"""
     level: Optional[str] = None
-    """dataset level: random, medium, medium-replay, medium-expert, expert (default: the data's own; medium with --env alone)"""
+    """dataset level: random, medium, medium-replay, medium-expert, expert (unset: the data's own; medium with --env alone)"""
     dataset: Optional[str] = None
     """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
     download: bool = False
@@ -87,7 +88,7 @@ class Args(C.RunFlags):
     check_every: int = 1000
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
-    """run directory (default runs/<env>-<level>__sac_ml__<seed>)"""
+    """run directory (unset: runs/<env>-<level>__sac_ml__<seed>)"""
     bf16: bool = False
     """run the twin critics' hidden layers in bf16 (output layers, losses and log-probs stay fp32; see benchmarks/RESULTS.md)"""
     compile: bool = False

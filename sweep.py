@@ -55,13 +55,13 @@ class Args:
     eval_every: int = 1000
     """evaluation interval of every online phase, and of the offline ones unless --offline-eval-every"""
     offline_eval_every: Optional[int] = None
-    """evaluation interval of every offline phase (SAC+ML, CQL, AWAC's offline part; default: --eval-every)"""
+    """evaluation interval of every offline phase (SAC+ML, CQL, AWAC's offline part; unset: --eval-every)"""
     eval_episodes: int = 10
     """evaluation episodes"""
     z_steps: int = 100_000
     """align.py's Z fit for CQL checkpoints (CQL-ACA)"""
     dataset_template: Optional[str] = None
-    """dataset per env/level, e.g. 'data/{env}-{level}.hdf5' or 'builtin:{env}-{level}' (default: --env/--level)"""
+    """dataset per env/level, e.g. 'data/{env}-{level}.hdf5' or 'builtin:{env}-{level}' (unset: --env/--level)"""
     root: str = "runs/sweep"
     """where run directories go: ROOT/<env>-<level>/<phase>__<seed>"""
     workers: int = 1

@@ -176,6 +176,6 @@ def record_video(actor, env_id: str, path, seed: int = 0, device="cpu", max_step
     try:
         iio.imwrite(path, np.stack(frames), fps=env.metadata.get("render_fps", 30))
     except Exception as e:  # no ffmpeg plugin (ImportError, OSError, ...), or one that fails
-        raise UserError(f"--capture-video: cannot write {path} ({type(e).__name__}: {e}); "
-                        "pip install 'imageio[ffmpeg]', or drop --capture-video") from None
+        raise UserError(f"--capture-video: cannot write {path}: imageio has no mp4 writer here ({type(e).__name__}); "
+                        "pip install 'imageio[ffmpeg]' (not among the pinned requirements), or drop --capture-video") from None
     return path

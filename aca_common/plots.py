@@ -6,11 +6,12 @@ from __future__ import annotations
 import numpy as np
 
 
-def plot_q_vs_action(path, x: np.ndarray, rows) -> None:
+def plot_q_vs_action(path, x: np.ndarray, rows) -> list:
     """One row of panels per state, one panel per action dim. `rows`: (state name, [(offline Q or
     None, aligned Q, the dataset's action value) per dim]), each Q over the action values `x`.
-    The offline Q on the left axis, the aligned Q on the right (their scales differ), the dataset
-    action as a dashed line."""
+    The offline Q on the left axis, the aligned Q on the right (their scales differ, so no tick
+    values, as the paper's Figure 1 has none), the dataset action as a dashed line. Returns each
+    panel's (left, right) y-axis names."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -18,6 +19,7 @@ def plot_q_vs_action(path, x: np.ndarray, rows) -> None:
 
     n_dims = len(rows[0][1])
     fig, axes = plt.subplots(len(rows), n_dims, figsize=(3.0 * n_dims, 2.6 * len(rows)), squeeze=False)
+    names = []
     for r, (name, curves) in enumerate(rows):
         for j, (q_off, q_al, a_data) in enumerate(curves):
             ax = axes[r, j]
@@ -29,8 +31,11 @@ def plot_q_vs_action(path, x: np.ndarray, rows) -> None:
             ax2.set_yticks([])
             ax.axvline(a_data, color="k", ls="--", lw=0.8)
             ax.set_title(f"a[{j}] ({name})", fontsize=8)
+            ax.set_ylabel("offline Q" if q_off is not None else "", color="tab:blue", fontsize=8)
+            ax2.set_ylabel("aligned Q", color="tab:red", fontsize=8)
+            names.append((ax.get_ylabel(), ax2.get_ylabel()))
             if r == len(rows) - 1:
-                ax.set_xlabel("action value")
+                ax.set_xlabel(f"action a[{j}]")
     handles = [plt.Line2D([], [], color="tab:blue"), plt.Line2D([], [], color="tab:red"),
                plt.Line2D([], [], color="k", ls="--")]
     fig.legend(handles, ["offline Q (left axis)", "aligned Q (right axis)", "dataset action"], loc="lower center",
@@ -39,6 +44,7 @@ def plot_q_vs_action(path, x: np.ndarray, rows) -> None:
     fig.tight_layout(rect=(0, 0.06, 1, 0.95))
     fig.savefig(path, dpi=110)
     plt.close(fig)
+    return names
 
 
 # One colour per method in every figure the project draws: the paper's scheme (Figure 2) for its

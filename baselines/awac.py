@@ -6,6 +6,7 @@
           A = min_i Q_i(s,a) - min_i Q_i(s, a~), one a~ ~ pi(s)
   critic: SAC's with the temperature fixed at ~0: y = r + gamma (1-d) min_i Qbar_i(s', a'), a' ~ pi(s')
   batch 256, no weight decay (Table 9; d3rlpy's own defaults were 1024 and 1e-4)
+
 Offline phase on the dataset, then online with the buffer prefilled with ALL dataset transitions,
 one update per environment step. Writes offline.pt (after the offline phase) and online.pt.
 AWAC's policy is not a squashed Gaussian, so align.py does not take its checkpoint.
@@ -37,7 +38,7 @@ class Args(C.RunFlags):
     env: str = "hopper"
     """environment: hopper, halfcheetah or walker2d"""
     level: Optional[str] = None
-    """dataset level: random, medium, medium-replay, medium-expert, expert (default: the data's own; medium with --env alone)"""
+    """dataset level: random, medium, medium-replay, medium-expert, expert (unset: the data's own; medium with --env alone)"""
     dataset: Optional[str] = None
     """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
     download: bool = False
@@ -51,7 +52,7 @@ class Args(C.RunFlags):
     eval_every: int = 1000
     """evaluate every N online steps (0 = only at the end of the phase); offline too unless --offline-eval-every"""
     offline_eval_every: Optional[int] = None
-    """evaluate every N offline iterations (0 = only at the end of the phase; default: --eval-every)"""
+    """evaluate every N offline iterations (0 = only at the end of the phase; unset: --eval-every)"""
     eval_episodes: int = 10
     """evaluation episodes"""
     batch_size: int = 256
@@ -75,7 +76,7 @@ class Args(C.RunFlags):
     check_every: int = 1000
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
-    """run directory (default runs/<env>-<level>__awac__<seed>)"""
+    """run directory (unset: runs/<env>-<level>__awac__<seed>)"""
     compile: bool = False
     """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
 

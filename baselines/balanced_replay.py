@@ -13,6 +13,7 @@ original's ensemble of 5 and epoch loop are not used).
   samples start at priority 1; new online samples enter at the running max priority, which never
   decreases and is preset to M f / ((1 - f) N) (f = 0.5, N = 1000, M = dataset size) before
   going online.
+
 The policy, twin Q (+targets) and the temperature's value come from the checkpoint, with fresh
 Adam states, as in every transfer of this project (--carry-optimizers carries the actor's,
 critic's and temperature's; Off2OnRL restarts its temperature at 1: --init-alpha 1).
@@ -41,6 +42,7 @@ import aca_common as C  # noqa: E402
 import torch  # noqa: E402
 import torch.nn as nn
 import torch.nn.functional as F  # noqa: E402
+import tyro  # noqa: E402
 
 
 @dataclass
@@ -57,7 +59,7 @@ class Args(C.RunFlags):
     """override the checkpoint's level"""
     dataset: Optional[str] = None
     """override the checkpoint's dataset"""
-    no_offline_data: bool = False
+    no_offline_data: tyro.conf.FlagCreatePairsOff[bool] = False
     """refused: balanced replay is defined by its mix of offline and online data"""
     seed: int = 1
     """random seed"""
@@ -80,9 +82,9 @@ class Args(C.RunFlags):
     alpha_lr: float = 3e-4
     """temperature learning rate"""
     carry_optimizers: bool = False
-    """carry the offline Adam states (actor, critic, temperature) as the authors' code did (default: fresh)"""
+    """carry the offline Adam states (actor, critic, temperature) as the authors' code did (off: fresh states)"""
     init_alpha: Optional[float] = None
-    """start the temperature at this value (Off2OnRL's balanced replay: 1; default: the checkpoint's)"""
+    """start the temperature at this value (Off2OnRL's balanced replay: 1; unset: the checkpoint's)"""
     density_lr: float = 3e-4
     """density-ratio net learning rate"""
     temperature: float = 5.0
@@ -100,7 +102,7 @@ class Args(C.RunFlags):
     check_every: int = 1000
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
-    """run directory (default runs/<env>-<level>__br_from_<algo>__<seed>)"""
+    """run directory (unset: runs/<env>-<level>__br_from_<algo>__<seed>)"""
     compile: bool = False
     """capture the whole update in one graph (torch.compile fullgraph; no CUDA graphs: the online FIFO's size changes every step): same losses, faster"""
 

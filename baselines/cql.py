@@ -12,6 +12,7 @@ CQL->BR and ACA-from-CQL (section 6.3).
           lagrange = exp(log_lagrange) clamped to [0, 1e6], initial 1, lr 1e-4, maximising
           lagrange (penalty - threshold) (d3rlpy's and CQL's "alpha'"; alpha is always the
           SAC temperature here: --lagrange-lr, --init-lagrange, --lagrange-threshold).
+
 All 30 sampled actions go through both Q nets as one batched ensemble forward.
 
     python baselines/cql.py --env hopper --level medium
@@ -44,7 +45,7 @@ class Args(C.RunFlags):
     env: str = "hopper"
     """environment: hopper, halfcheetah or walker2d"""
     level: Optional[str] = None
-    """dataset level: random, medium, medium-replay, medium-expert, expert (default: the data's own; medium with --env alone)"""
+    """dataset level: random, medium, medium-replay, medium-expert, expert (unset: the data's own; medium with --env alone)"""
     dataset: Optional[str] = None
     """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
     download: bool = False
@@ -86,7 +87,7 @@ class Args(C.RunFlags):
     check_every: int = 1000
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
-    """run directory (default runs/<env>-<level>__cql__<seed>)"""
+    """run directory (unset: runs/<env>-<level>__cql__<seed>)"""
     compile: bool = False
     """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
     bf16: bool = False

@@ -74,9 +74,9 @@ class Args(C.RunFlags):
     alpha_lr: float = 3e-4
     """temperature learning rate"""
     init_alpha: Optional[float] = None
-    """initial temperature (default: 1 from scratch, the checkpoint's with --ckpt; SAC+ML's can fall to ~0 offline)"""
+    """initial temperature (unset: 1 from scratch, the checkpoint's with --ckpt; SAC+ML's can fall to ~0 offline)"""
     carry_optimizers: bool = False
-    """with --ckpt: carry the offline Adam states (actor, critic, temperature) as the authors' code did (default: fresh)"""
+    """with --ckpt: carry the offline Adam states (actor, critic, temperature) as the authors' code did (off: fresh states)"""
     snapshot_dir: Optional[str] = None
     """keep policy snapshots + eval returns here (behaviour agents for make_dataset.py)"""
     snapshot_every: int = 10_000
@@ -90,7 +90,7 @@ class Args(C.RunFlags):
     check_every: int = 1000
     """updates between non-finite checks of the losses and parameters (1 = every update)"""
     run_dir: Optional[str] = None
-    """run directory (default runs/<env>-<level>__sac__<seed>, or __sac_scratch__ without --ckpt)"""
+    """run directory (unset: runs/<env>-<level>__sac_from_<sac_ml or cql>__<seed>, or __sac_scratch__ without --ckpt)"""
     compile: bool = False
     """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
 

@@ -323,3 +323,30 @@ def test_a_dataset_smaller_than_a_batch_is_refused(tmp_path, script):
     small = write_d4rl(tmp_path / "hopper_medium-v2.hdf5", n=100)
     assert_user_error(run_script(script, "--dataset", small, "--env", "hopper", "--total-steps", 5,
                                  "--run-dir", tmp_path / "r"), "100 transitions", "--batch-size 256")
+
+
+def test_figure_1_names_its_axes(tmp_path):
+    x = np.linspace(-1, 1, 5)
+    names = C.plot_q_vs_action(tmp_path / "f.png", x, [("dataset", [(x, x, 0.0), (None, x, 0.1)])])
+    assert names == [("offline Q", "aligned Q"), ("", "aligned Q")] and (tmp_path / "f.png").stat().st_size > 1000
+
+
+def test_the_help_names_the_real_default_run_dir_and_no_flag_twice():
+    out = run_script("baselines/sac.py", "--help").stdout
+    assert "__sac_from_<sac_ml or cql>__" in out and "__sac__<seed>" not in out
+    online = run_script("aca_online.py", "--help").stdout
+    assert "--no-no-offline-data" not in online and "--no-offline-data" in online
+    assert "(unset: the level's)" in " ".join(online.split())  # not a second "(default: ...)" beside tyro's
+
+
+def test_the_readme_smoke_run_writes_where_it_says():
+    """The front page's one-minute run: each script that makes a run directory is given its own
+    under runs/smoke*, so that a later protocol run never collides with it."""
+    text = (ROOT / "README.md").read_text()
+    block = text.split("All three phases end to end", 1)[1].split("```bash", 1)[1].split("```", 1)[0]
+    lines = [ln for ln in block.splitlines() if ln.startswith("python ")]
+    for ln in lines:
+        if ln.split()[1] in ("sac_ml.py", "aca_online.py"):
+            assert "--run-dir runs/smoke" in ln, ln
+    dirs = [ln.split("--run-dir ")[1].split()[0] for ln in lines if "--run-dir" in ln]
+    assert len(dirs) == len(set(dirs)) == 2

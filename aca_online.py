@@ -330,8 +330,10 @@ def main():
                           f"{args.buffer_size:,}: the prefill would be cut; raise --buffer-size or lower --top-n")
     r_init = "rf" if args.ablation == "none" else "qf_offline"  # R_i(s,a) == Z_i(s) (Algorithm 2), or the offline Q_i
     if r_init not in blob:
-        raise C.UserError(f"--ablation {args.ablation} needs the offline Q, which {args.ckpt} does not keep; "
-                          "align a checkpoint that has one (sac_ml.py or baselines/cql.py)")
+        why = (f"{args.ckpt} lacks R (rf), which align.py writes; align its offline checkpoint again with align.py"
+               if r_init == "rf" else f"--ablation {args.ablation} needs the offline Q, which {args.ckpt} does not keep; "
+               "align a checkpoint that has one (sac_ml.py or baselines/cql.py)")
+        raise C.UserError(why)
     script = "aca_online" if args.ablation == "none" else f"aca_{args.ablation.replace('-', '_')}"
     run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps,
                    data=ds.identity() if ds is not None else C.trained_data(meta), env_id=env_id)

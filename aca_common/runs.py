@@ -85,6 +85,22 @@ def provenance(device: Optional[str] = None) -> dict:
     return out
 
 
+def write_csv(path: Path, fields, rows) -> None:
+    """Write `rows` to `path` through a temporary file renamed into place: a failed write (a full
+    disk) leaves the old file as it was and no temporary one, and is one line naming the file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        with tmp.open("w", newline="") as fh:
+            w = csv.DictWriter(fh, fieldnames=list(fields), restval="")
+            w.writeheader()
+            w.writerows(rows)
+        os.replace(tmp, path)
+    except OSError as e:
+        tmp.unlink(missing_ok=True)
+        raise UserError(f"cannot write {path}: {e.strerror or e}; free disk space or check the directory's permissions "
+                        "(the file is as it was before this write)") from None
+
+
 def _jsonable(v):
     return json.loads(json.dumps(v, default=str))
 
@@ -441,20 +457,10 @@ class Run:
         if not self.diags:
             return
         fields = list(dict.fromkeys(k for r in self.diags for k in r))
-        tmp = self.dir / ".diagnostics.csv.tmp"
-        with tmp.open("w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=fields, restval="")
-            w.writeheader()
-            w.writerows(self.diags)
-        os.replace(tmp, self.dir / "diagnostics.csv")
+        write_csv(self.dir / "diagnostics.csv", fields, self.diags)
 
     def _write_evals(self) -> None:
-        tmp = self.dir / ".evals.csv.tmp"
-        with tmp.open("w", newline="") as fh:
-            w = csv.DictWriter(fh, fieldnames=EVAL_FIELDS)
-            w.writeheader()
-            w.writerows(self.evals)
-        os.replace(tmp, self.dir / "evals.csv")
+        write_csv(self.dir / "evals.csv", EVAL_FIELDS, self.evals)
 
     def save(self, path, phase: str, algo: str, meta: dict, modules: dict, opts: dict, **extra) -> None:
         """A resumable checkpoint: every module's state_dict (a tensor: its value), the optimisers'

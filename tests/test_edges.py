@@ -350,3 +350,35 @@ def test_the_readme_smoke_run_writes_where_it_says():
             assert "--run-dir runs/smoke" in ln, ln
     dirs = [ln.split("--run-dir ")[1].split()[0] for ln in lines if "--run-dir" in ln]
     assert len(dirs) == len(set(dirs)) == 2
+
+
+def test_an_aligned_checkpoint_without_r_says_so(offline, tmp_path):
+    p = run_script("align.py", "--ckpt", offline / "offline.pt", "--run-dir", tmp_path / "al", "--diag-samples", 100,
+                   "--no-figure")
+    assert p.returncode == 0, p.stderr[-2000:]
+    blob = torch.load(tmp_path / "al" / "aligned.pt", weights_only=True)
+    del blob["rf"]
+    torch.save(blob, tmp_path / "al" / "aligned.pt")
+    p = run_script("aca_online.py", "--ckpt", tmp_path / "al" / "aligned.pt", "--total-steps", 5, "--run-dir", tmp_path / "on")
+    assert_user_error(p, "lacks R (rf)")
+    assert "offline Q" not in p.stderr
+
+
+def test_a_failed_csv_write_leaves_the_old_file_and_no_temporary_one(tmp_path, monkeypatch):
+    """A full disk while evals.csv is rewritten: one line naming the file, the old file as it was,
+    no .tmp left beside it."""
+    from aca_common import runs
+
+    f = tmp_path / "evals.csv"
+    runs.write_csv(f, ["a"], [{"a": 1}])
+    before = f.read_text()
+    real_replace = os.replace
+
+    def full_disk(src, dst):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(runs.os, "replace", full_disk)
+    with pytest.raises(C.UserError, match="cannot write .*evals.csv: No space left on device; free disk space"):
+        runs.write_csv(f, ["a"], [{"a": 2}])
+    monkeypatch.setattr(runs.os, "replace", real_replace)
+    assert f.read_text() == before and [p.name for p in tmp_path.iterdir()] == ["evals.csv"]

@@ -85,6 +85,9 @@ def test_kill9_then_resume(phase, tiny_data, offline_ckpts, tmp_path):
     every_ckpt = int(args[args.index("--ckpt-every") + 1])
     resumed_at = int(m.group(1))
     assert resumed_at == killed_at and killed_at >= every_ckpt  # lost at most one checkpoint interval
+    if phase == "aca_online":  # the start-up line gives the prefill, and the resumed buffer apart from it
+        line = next(ln for ln in p.stdout.splitlines() if ln.startswith("ACA online"))
+        assert "top-2 episodes prefilled" in line and f"resumed at step {killed_at}, the buffer holds" in line
     final = C.load_checkpoint(run / ckpt_name, phases=(ckpt_phase,))
     total = int(args[args.index("--total-steps") + 1])
     assert final["step"] == total and killed_at < total

@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Literal, Optional
 
 import aca_common as C
+from aca_common import jobs
 
 METHODS = ("SAC-ACA", "SAC-SAC", "CQL-SAC", "CQL-BR", "AWAC", "SAC", "ACA-BC-only", "ACA-R-init-by-Q", "CQL-ACA")
 OFFLINE_OF = {"SAC-ACA": "sac_ml", "SAC-SAC": "sac_ml", "ACA-BC-only": "sac_ml", "ACA-R-init-by-Q": "sac_ml",
@@ -88,6 +89,8 @@ class Args:
     """SLURM array jobs running at once"""
     runs_per_gpu: int = 1
     """jobs packed into one array task, side by side on its GPU (a small run leaves most of a GPU idle)"""
+    slurm_signal_delay: Optional[int] = None
+    """seconds before --slurm-time at which SLURM sends SIGUSR2 (checkpoint, then requeue; unset: a quarter of the limit, at most 120)"""
     slurm_max_requeues: int = 20
     """times a job that reaches --slurm-time is requeued to continue (submitit's max_num_timeout)"""
     track: bool = False
@@ -204,32 +207,6 @@ def build_jobs(args: Args) -> list:
     return jobs
 
 
-RUNNING: set = set()  # the training processes this sweep started, stopped with it
-STOPPING: list = []  # set once a signal came: no new step starts
-
-
-def signal_children(signum: int) -> None:
-    """Send `signum` to every training process of this sweep and wait until each has ended (each
-    writes a checkpoint and exits). It waits without reaping (waitid's WNOWAIT): the thread that
-    started a process may be inside its wait() and reaps it there."""
-    for p in list(RUNNING):
-        p.send_signal(signum)
-    for p in list(RUNNING):
-        try:
-            os.waitid(os.P_PID, p.pid, os.WEXITED | os.WNOWAIT)
-        except ChildProcessError:  # already reaped
-            pass
-
-
-def stop_children(signum, frame) -> None:
-    """SIGINT / SIGTERM / SIGHUP to the sweep reach its training processes too (each writes a
-    checkpoint and exits; a hang-up reaches them as SIGTERM), so that a re-run of the sweep never
-    starts a second writer beside one."""
-    STOPPING.append(signum)
-    signal_children(signal.SIGTERM if signum == signal.SIGHUP else signum)
-    raise SystemExit(128 + signum)
-
-
 # What a finished step's record may differ in from the sweep's command and still count as done:
 # the flags that change no result (threads, device, logging), and paths compared by content.
 NOT_COMPARED = (set(C.SAFE_ON_RESUME) - {"total_steps"}) | set(C.BY_CONTENT)
@@ -282,67 +259,6 @@ def flags_changed_since(cmd: list, marker) -> list:
     return out
 
 
-def recorded_input(marker) -> Optional[str]:
-    """The content hash of the checkpoint a finished step was made from, as its record names it
-    (align.json beside an aligned.pt, run.json beside a summary.json); None where it names none."""
-    marker = Path(marker)
-    try:
-        rec = json.loads((marker.parent / ("align.json" if marker.name == "aligned.pt" else "run.json")).read_text())
-    except (OSError, ValueError):
-        return None
-    ins = rec.get("inputs") if isinstance(rec, dict) else None
-    return ins[0].get("sha256") if ins else None
-
-
-def input_changed(cmd: list, marker) -> Optional[str]:
-    """Where a step's input checkpoint (its --ckpt) is no longer the one its finished run was made
-    from (an offline run continued or replaced since), a line saying so; else None."""
-    src = Path(cmd[cmd.index("--ckpt") + 1]) if "--ckpt" in cmd else None
-    was = recorded_input(marker) if marker is not None and Path(marker).exists() else None
-    if src is None or was is None or not src.is_file() or C.file_sha256(src) == was:
-        return None
-    return f"{src} has changed since {Path(marker).parent} was made from it"
-
-
-def run_job(name: str, steps: list, log_dir: str) -> str:
-    """Run a job's steps in order, skipping finished ones and resuming interrupted ones."""
-    log = Path(log_dir) / f"{name}.log"
-    log.parent.mkdir(parents=True, exist_ok=True)
-    repo = Path(__file__).resolve().parent
-    for cmd, marker, run_dir, ckpt_name in steps:
-        # a step is done when its result exists and was made from its input as it is now: a step
-        # after one that ran again (a longer offline phase, --resume-changed) is made again from it
-        stale = input_changed(cmd, marker or (Path(run_dir) / "summary.json" if run_dir else None))
-        if marker is not None and Path(marker).exists() and stale is None:  # None: made with other flags (--resume-changed)
-            continue
-        if STOPPING:
-            raise RuntimeError(f"job {name}: not started (the sweep was stopped)")
-        cmd = list(cmd)
-        # an interrupted step continues from its last checkpoint (or, with none yet, starts over:
-        # the scripts' --resume does either); align.py continues an interrupted Z fit the same way,
-        # and an alignment made with other flags (--resume-changed) is made again; a step whose
-        # input has changed since is made afresh
-        if stale is not None or (marker is None and run_dir is None):
-            cmd.append("--overwrite")
-        elif run_dir is None or Path(run_dir).exists():
-            cmd.append("--resume")
-        with log.open("a") as fh:
-            if stale is not None:
-                fh.write(f"# {stale}: made again\n")
-            fh.write(f"$ {shlex.join(cmd)}\n")
-            fh.flush()
-            proc = subprocess.Popen(cmd, cwd=str(repo), stdout=fh, stderr=subprocess.STDOUT, start_new_session=True,
-                                    env={**os.environ, "ACA_NO_PROGRESS": "1"})  # signals reach it once, from us
-            RUNNING.add(proc)
-            try:
-                rc = proc.wait()
-            finally:
-                RUNNING.discard(proc)
-        if rc != 0:
-            raise RuntimeError(f"job {name}: `{shlex.join(cmd)}` exited {rc}; see {log}")
-    return name
-
-
 # Measured on one CPU core of this project's machine, for --dry-run's estimate: updates (offline) or
 # environment steps (online, one update each) per second, eager, on an AVX-512 core (benchmarks/RESULTS.md,
 # run 5); on an AVX2 core scaled by run 8's rates against run 6's (AVX2 against AVX-512, eager), and with
@@ -371,12 +287,12 @@ def offline_eval_every(args: Args) -> int:
     return args.eval_every if args.offline_eval_every is None else args.offline_eval_every
 
 
-def check_phase_flags(jobs: list) -> None:
+def check_phase_flags(grid: list) -> None:
     """--dry-run: each phase's script parses and range-checks its command's flags (and exits, running
     nothing: ACA_CHECK_ONLY), once per script and set of flags, so that a bad flag is found now and
     not in the real run; the first refusal is this sweep's, one line."""
     seen = set()
-    for _, steps in jobs:
+    for _, steps in grid:
         for cmd, _, _, _ in steps:
             key = (cmd[1], tuple(t for t in cmd[2:] if t.startswith("--")))
             if key in seen:
@@ -395,7 +311,7 @@ def estimate_hours(steps: list, args: Args) -> float:
     for cmd, _, _, _ in steps:
         script = cmd[1]
         if script == "align.py":  # Z is fitted only for a CQL checkpoint (SAC+ML's has its own)
-            from_cql = Path(cmd[cmd.index("--ckpt") + 1]).parent.name.startswith("cql__")
+            from_cql = "--ckpt" in cmd and Path(cmd[cmd.index("--ckpt") + 1]).parent.name.startswith("cql__")
             total += 60.0 + (args.z_steps / 300.0 if from_cql else 0.0)
             continue
         off, on = offline_eval_every(args), args.eval_every
@@ -414,7 +330,9 @@ def estimate_hours(steps: list, args: Args) -> float:
 def slurm_parameters(args: Args, after: Optional[str] = None) -> dict:
     """sbatch options for every job of the sweep (submitit's SlurmExecutor names); `after`: the
     array jobs (colon-separated ids) a wave of phase jobs waits for."""
-    extra = {"dependency": f"afterany:{after}"} if after else {}
+    # a later phase runs only once its own job's previous phase ended well (afterok; a requeued job has
+    # not ended); where that phase failed, SLURM cancels it rather than leaving it pending
+    extra = {"dependency": f"afterok:{after}", "kill_on_invalid_dep": "yes"} if after else {}
     for kv in args.slurm_additional_parameters:
         k, sep, v = kv.partition("=")
         if not sep or not k:
@@ -423,12 +341,24 @@ def slurm_parameters(args: Args, after: Optional[str] = None) -> dict:
     gpus = args.slurm_gpus or (1 if args.device.startswith("cuda") else 0)
     params = dict(time=args.slurm_time, cpus_per_task=args.slurm_cpus, job_name="aca-sweep",
                   array_parallelism=args.slurm_array_parallelism, additional_parameters=extra,
-                  signal_delay_s=120)  # SIGUSR2 two minutes before the limit: checkpoint, then requeue
+                  signal_delay_s=signal_delay(args),  # SIGUSR2 before the limit: checkpoint, then requeue
+                  setup=[f"export PYTHONPATH={shlex.quote(str(jobs.REPO_ROOT))}${{PYTHONPATH:+:$PYTHONPATH}}"])
     for key, v in (("partition", args.slurm_partition), ("account", args.slurm_account), ("qos", args.slurm_qos),
                    ("mem", args.slurm_mem), ("gpus_per_node", gpus or None)):
         if v is not None:
             params[key] = v
     return params
+
+
+def signal_delay(args: Args) -> int:
+    """Seconds before --slurm-time at which SLURM sends SIGUSR2: --slurm-signal-delay, else a quarter
+    of the limit, at most 120 s (a 2-minute limit gets it at 90 s, not at its start)."""
+    if args.slurm_signal_delay is not None:
+        if not 0 < args.slurm_signal_delay < args.slurm_time * 60:
+            raise C.UserError(f"--slurm-signal-delay must be in (0, --slurm-time x 60 = {args.slurm_time * 60}) s, got "
+                              f"{args.slurm_signal_delay}")
+        return args.slurm_signal_delay
+    return max(1, min(120, args.slurm_time * 60 // 4))
 
 
 def still_queued(state: str) -> bool:
@@ -461,34 +391,16 @@ def wave_after(split: list, k: int, submitted: dict, names=None) -> Optional[str
 
 
 def submit(args: Args, todo: list, log_dir: str) -> list:
-    """Submit the jobs as SLURM arrays (or submitit's local executor), each task a Checkpointable:
-    at its time limit it is requeued and continues where it stopped (every step resumes from its
-    checkpoint). A job split by phase (`parts`) goes in waves: wave k holds the k-th part of every
-    job; each part of a later wave is its own submission that waits for its own job's previous part
-    (`wave_after`; SLURM's afterany: a part whose input phase failed stops with a one-line error naming the
-    missing checkpoint). Parts still queued from
-    an earlier run of the same sweep are not submitted again."""
-    try:
-        import submitit
-    except ImportError:
-        raise C.UserError("--executor slurm needs submitit: pip install submitit") from None
-
-    class Job(submitit.helpers.Checkpointable):
-        """One array task: a pack of --runs-per-gpu jobs side by side (threads, each running its
-        steps in order), sharing the task's GPU."""
-
-        def __call__(self, names, steps, log_dir):
-            if len(names) == 1:
-                return run_job(names[0], steps[0], log_dir)
-            with ThreadPoolExecutor(max_workers=len(names)) as pool:
-                futs = [pool.submit(run_job, n, st, log_dir) for n, st in zip(names, steps)]
-                return ", ".join(f.result() for f in futs)
-
-        def checkpoint(self, names, steps, log_dir):
-            """SLURM's SIGUSR2 before the time limit (or a preemption): the running training steps
-            checkpoint and exit first, then the same task is requeued and resumes them."""
-            signal_children(signal.SIGUSR2)
-            return super().checkpoint(names, steps, log_dir)
+    """Submit the jobs as SLURM arrays (or submitit's local executor), each task a `jobs.Job`: at its
+    time limit it gets SIGUSR2 (--slurm-signal-delay before it), its training steps checkpoint, and
+    the task is requeued and continues where it stopped (every step resumes from its checkpoint), at
+    most --slurm-max-requeues times. A job split by phase (`parts`) goes in waves: wave k holds the
+    k-th part of every job; each part of a later wave is its own submission that waits for its own
+    job's previous part to end well (`wave_after`; SLURM's afterok: a part whose input phase failed,
+    or ran out of requeues, is cancelled and never runs on an unfinished input). Parts still queued
+    from an earlier run of the same sweep are not submitted again. Returns one line per failed
+    submission: (its parts' names, the line naming its jobs, their run dirs, its log and SLURM's state)."""
+    import submitit
 
     folder = Path(args.root) / "submitit"
     queued_file = folder / "queued.json"
@@ -517,34 +429,75 @@ def submit(args: Args, todo: list, log_dir: str) -> list:
             continue
         packs = [wave[i:i + args.runs_per_gpu] for i in range(0, len(wave), args.runs_per_gpu)]
         if slurm and k > 0:  # each pack waits for its own jobs' previous parts
-            jobs = []
+            subs = []
             for pk in packs:
                 ex.update_parameters(**slurm_parameters(args, wave_after(split, k, submitted, {n for n, _ in pk})))
-                jobs.append(ex.submit(Job(), [n for n, _ in pk], [st for _, st in pk], log_dir))
+                subs.append(ex.submit(jobs.Job(), [n for n, _ in pk], [st for _, st in pk], log_dir))
         else:
             if slurm:
                 ex.update_parameters(**slurm_parameters(args))
-            jobs = ex.map_array(Job(), [[n for n, _ in pk] for pk in packs], [[st for _, st in pk] for pk in packs],
+            subs = ex.map_array(jobs.Job(), [[n for n, _ in pk] for pk in packs], [[st for _, st in pk] for pk in packs],
                                 [log_dir] * len(packs))
-        submitted.update({n: j.job_id for pk, j in zip(packs, jobs) for n, _ in pk})
+        submitted.update({n: j.job_id for pk, j in zip(packs, subs) for n, _ in pk})
         folder.mkdir(parents=True, exist_ok=True)
         queued_file.write_text(json.dumps(submitted, indent=1))
-        pending += [(" + ".join(n for n, _ in pk), j) for pk, j in zip(packs, jobs)]
+        pending += [(pk, j) for pk, j in zip(packs, subs)]
         if not slurm:  # locally, a wave ends before the next starts
-            failed += wait(pending)
+            failed += wait(pending, log_dir)
             pending = []
-    return failed + wait(pending)
+    return failed + wait(pending, log_dir)
 
 
-def wait(jobs: list) -> list:
-    """Wait for submitted jobs; the failures, one line each."""
+def wait(pending: list, log_dir: str) -> list:
+    """Wait for submitted jobs (each a pack of the sweep's jobs); (names, line) per failure, the line naming the
+    sweep's jobs, their run dirs, the logs and SLURM's final state (sacct's where accounting is on),
+    and, for a job that ran out of requeues, the command that continues it."""
     failed = []
-    for n, job in jobs:
+    for pk, job in pending:
+        names = " + ".join(n for n, _ in pk)
         try:
             print(f"done: {job.result()}", flush=True)
         except Exception as e:  # submitit wraps the job's exception
-            failed.append(f"job {n}: {str(e).strip().splitlines()[-1]}")
+            state = slurm_state(job)
+            dirs = sorted({str(d or Path(m).parent) for _, st in pk for _, m, d, _ in st if d or m})
+            why = (str(e).strip().splitlines() or [type(e).__name__])[-1]
+            if "TIMEOUT" in state or "timed-out" in why.lower():
+                why = f"ran out of requeues (--slurm-max-requeues); run the same sweep again to continue it ({why})"
+            elif state.startswith("CANCELLED") and any("." in n for n, _ in pk):
+                why = f"not run: the phase before it did not finish ({why})"
+            failed.append(([n for n, _ in pk], f"job {names} (SLURM {job.job_id}, {state}): {why}; run dirs "
+                           f"{', '.join(dirs)}; logs {', '.join(str(Path(log_dir) / (n + '.log')) for n, _ in pk)} and "
+                           f"{job.paths.stderr}"))
+        else:
+            requeues = slurm_requeues(job)
+            if requeues:
+                print(f"requeued {requeues} time(s): {names} (SLURM {job.job_id})", flush=True)
     return failed
+
+
+def slurm_state(job) -> str:
+    """A finished job's state: sacct's (accounting), else submitit's."""
+    if shutil.which("sacct"):
+        p = subprocess.run(["sacct", "-n", "-X", "-P", "-j", str(job.job_id), "-o", "State"], capture_output=True,
+                           text=True)
+        if p.returncode == 0 and p.stdout.strip():
+            return p.stdout.split()[0]
+    try:
+        return job.state
+    except Exception:  # noqa: BLE001 - submitit without a scheduler to ask
+        return "unknown"
+
+
+def slurm_requeues(job) -> int:
+    """How often SLURM requeued a job (sacct's Restarts; 0 without accounting or a SLURM job)."""
+    if not shutil.which("sacct") or not str(job.job_id)[:1].isdigit():
+        return 0
+    p = subprocess.run(["sacct", "-n", "-X", "-P", "-j", str(job.job_id), "-o", "Restarts", "-D"], capture_output=True,
+                       text=True)
+    try:
+        return max(int(x) for x in p.stdout.split()) if p.stdout.split() else 0
+    except ValueError:
+        return 0
 
 
 def main():
@@ -552,12 +505,12 @@ def main():
     args.root = str(Path(args.root).resolve())  # done-ness, logs and runs all under one absolute root
     if args.dataset_template and not args.dataset_template.startswith(("builtin:", "d4rl:", "minari:")):
         args.dataset_template = str(Path(args.dataset_template).resolve())
-    jobs = build_jobs(args)
-    stale = [(n, cmd, m, d) for n, st in jobs for cmd, m, _, _ in st if Path(m).exists()
+    all_jobs = build_jobs(args)
+    stale = [(n, cmd, m, d) for n, st in all_jobs for cmd, m, _, _ in st if Path(m).exists()
              for d in [flags_changed_since(cmd, m)] if d]
     for n, cmd, m, d in stale:
         print(f"{n}: {Path(m).parent} was made with other flags ({'; '.join(d)})", flush=True)
-    moved = [(n, m, why) for n, st in jobs for cmd, m, _, _ in st for why in [input_changed(cmd, m)] if why]
+    moved = [(n, m, why) for n, st in all_jobs for cmd, m, _, _ in st for why in [jobs.input_changed(cmd, m)] if why]
     for n, _, why in moved:
         print(f"{n}: {why}", flush=True)
     if (stale or moved) and not args.resume_changed:
@@ -565,14 +518,14 @@ def main():
                           "or from another input than this sweep's (listed above); pass --resume-changed to continue "
                           "them with these flags and make the later steps again from their inputs, or use a new --root")
     redo = {str(m) for _, _, m, _ in stale} | {str(m) for _, m, _ in moved}
-    jobs = [(n, [(cmd, None if str(m) in redo else m, d, c) for cmd, m, d, c in st]) for n, st in jobs]
-    todo = [(n, st) for n, st in jobs if not all(m is not None and Path(m).exists() for _, m, _, _ in st)]
+    all_jobs = [(n, [(cmd, None if str(m) in redo else m, d, c) for cmd, m, d, c in st]) for n, st in all_jobs]
+    todo = [(n, st) for n, st in all_jobs if not all(m is not None and Path(m).exists() for _, m, _, _ in st)]
     # longest first: a CQL job (its offline phase is several times slower) started last would leave
     # the other workers idle at the end of the grid
     todo.sort(key=lambda job: "-cql-" not in job[0])
-    print(f"{len(jobs)} jobs, {len(jobs) - len(todo)} already done, {len(todo)} to run", flush=True)
+    print(f"{len(all_jobs)} jobs, {len(all_jobs) - len(todo)} already done, {len(todo)} to run", flush=True)
     if args.dry_run:
-        check_phase_flags(jobs)
+        check_phase_flags(all_jobs)
         hours = [estimate_hours(st, args) for _, st in todo]
         for (name, steps), h in zip(todo, hours):
             where = ("one CPU core's measured rates; no GPU rates are measured yet (benchmarks/gpu_check.sh prints "
@@ -587,24 +540,31 @@ def main():
                  "requeued and continues)" if max(hours, default=0) * 60 > args.slurm_time else ""))
         return
     log_dir = str(Path(args.root) / "logs")
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(jobs.REPO_ROOT)] + [p for p in [os.environ.get("PYTHONPATH")] if p])
     t0 = time.time()
     failed = []
     if args.executor == "local":
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
-            signal.signal(sig, stop_children)
+            signal.signal(sig, jobs.stop_children)
         with ThreadPoolExecutor(max_workers=max(1, args.workers)) as pool:
-            futs = {pool.submit(run_job, n, st, log_dir): n for n, st in todo}
+            futs = {pool.submit(jobs.run_job, n, st, log_dir): n for n, st in todo}
             for f, n in futs.items():
                 try:
                     print(f"done: {f.result()}", flush=True)
                 except RuntimeError as e:
-                    failed.append(str(e))
+                    failed.append((n, str(e)))
+        bad = {n for n, _ in failed}
     else:
-        failed = submit(args, todo, log_dir)
-    print(f"sweep finished in {time.time() - t0:.0f} s; {len(todo) - len(failed)} jobs ok, {len(failed)} failed",
-          flush=True)
+        lines = submit(args, todo, log_dir)
+        bad = {n.rsplit(".", 1)[0] if n not in dict(todo) else n for names, _ in lines for n in names}
+        failed = [line for _, line in lines]
+        for line in failed:
+            print(f"failed: {line}", flush=True)
+    print(f"sweep finished in {time.time() - t0:.0f} s; {len(todo) - len(bad)} of {len(todo)} jobs ok, "
+          f"{len(bad)} failed", flush=True)
     if failed:
-        raise C.UserError("; ".join(failed))
+        raise C.UserError("; ".join(f for _, f in failed) if args.executor == "local" else
+                          f"{len(bad)} job(s) failed (listed above): {failed[0]}")
 
 
 if __name__ == "__main__":

@@ -702,8 +702,8 @@ class Episodes:
         self.obs, _ = env.reset(seed=seed)
         self.ret, self.len = 0.0, 0
         self._stage = None
-        run.episodes = self
-        restored = run.restored or {}
+        run.episodes = self  # Run.save keeps this episode's state
+        restored = getattr(run, "restored", None) or {}
         if restored.get("phase") == "online" and restored.get("episodes"):
             self.load(restored["episodes"])
 

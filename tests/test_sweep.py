@@ -139,7 +139,16 @@ def test_slurm_script_has_account_memory_array_and_requeue_signal(tmp_path):
         assert f"#SBATCH {line}" in text, line
     text = slurm._make_sbatch_string(command="python -m x", folder=tmp_path, map_count=3,
                                      **sweep.slurm_parameters(args, after="4242"))
-    assert "#SBATCH --dependency=afterany:4242" in text  # a wave of phase jobs starts after the last
+    # a wave of phase jobs starts once its previous phase ended well, and is cancelled where it failed
+    assert "#SBATCH --dependency=afterok:4242" in text and "#SBATCH --kill-on-invalid-dep=yes" in text
+    assert "export PYTHONPATH=" in text  # the task imports aca_common.jobs from this checkout
+    # SIGUSR2 follows the limit: a quarter of it, at most 2 minutes; or the flag
+    short = slurm._make_sbatch_string(command="x", folder=tmp_path, **sweep.slurm_parameters(sweep.Args(slurm_time=2)))
+    assert "#SBATCH --signal=USR2@30" in short
+    flag = sweep.slurm_parameters(sweep.Args(slurm_time=2, slurm_signal_delay=50))
+    assert flag["signal_delay_s"] == 50
+    with pytest.raises(C.UserError):
+        sweep.slurm_parameters(sweep.Args(slurm_time=1, slurm_signal_delay=60))
     assert sweep.still_queued("PENDING") and sweep.still_queued("REQUEUED") and not sweep.still_queued("COMPLETED")
     with pytest.raises(C.UserError):
         sweep.slurm_parameters(sweep.Args(slurm_additional_parameters=("noequals",)))

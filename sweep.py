@@ -350,6 +350,26 @@ def slurm_parameters(args: Args, after: Optional[str] = None) -> dict:
     return params
 
 
+def sbatch_test(args: Args) -> str:
+    """--dry-run on SLURM: the cluster's own sbatch checks the job script this sweep would submit
+    (`sbatch --test-only`: the partition, account, time, CPUs and GPUs asked for), submitting
+    nothing; its answer, or a one-line refusal."""
+    import tempfile
+
+    from submitit.slurm import slurm
+
+    if shutil.which("sbatch") is None:
+        raise C.UserError("--executor slurm: no SLURM cluster found here (sbatch missing); use --executor local")
+    with tempfile.TemporaryDirectory() as d:
+        script = Path(d) / "job.sh"
+        script.write_text(slurm._make_sbatch_string(command="true", folder=d, **slurm_parameters(args)))
+        p = subprocess.run(["sbatch", "--test-only", str(script)], capture_output=True, text=True)
+    said = " ".join((p.stderr + p.stdout).split())
+    if p.returncode != 0:
+        raise C.UserError(f"sbatch refuses this sweep's job script: {said}")
+    return said
+
+
 def signal_delay(args: Args) -> int:
     """Seconds before --slurm-time at which SLURM sends SIGUSR2: --slurm-signal-delay, else a quarter
     of the limit, at most 120 s (a 2-minute limit gets it at 90 s, not at its start)."""
@@ -489,15 +509,13 @@ def slurm_state(job) -> str:
 
 
 def slurm_requeues(job) -> int:
-    """How often SLURM requeued a job (sacct's Restarts; 0 without accounting or a SLURM job)."""
-    if not shutil.which("sacct") or not str(job.job_id)[:1].isdigit():
+    """How often SLURM requeued a job (scontrol's Restarts, while the controller still holds the job;
+    0 where it does not, or without SLURM)."""
+    if not shutil.which("scontrol") or not str(job.job_id)[:1].isdigit():
         return 0
-    p = subprocess.run(["sacct", "-n", "-X", "-P", "-j", str(job.job_id), "-o", "Restarts", "-D"], capture_output=True,
-                       text=True)
-    try:
-        return max(int(x) for x in p.stdout.split()) if p.stdout.split() else 0
-    except ValueError:
-        return 0
+    p = subprocess.run(["scontrol", "-o", "show", "job", str(job.job_id)], capture_output=True, text=True)
+    counts = [int(t.split("=", 1)[1]) for t in p.stdout.split() if t.startswith("Restarts=") and t[9:].isdigit()]
+    return max(counts, default=0)
 
 
 def main():
@@ -526,6 +544,8 @@ def main():
     print(f"{len(all_jobs)} jobs, {len(all_jobs) - len(todo)} already done, {len(todo)} to run", flush=True)
     if args.dry_run:
         check_phase_flags(all_jobs)
+        if args.executor == "slurm":
+            print(f"# sbatch --test-only: {sbatch_test(args)}", flush=True)
         hours = [estimate_hours(st, args) for _, st in todo]
         for (name, steps), h in zip(todo, hours):
             where = ("one CPU core's measured rates; no GPU rates are measured yet (benchmarks/gpu_check.sh prints "

@@ -382,3 +382,35 @@ def test_a_failed_csv_write_leaves_the_old_file_and_no_temporary_one(tmp_path, m
         runs.write_csv(f, ["a"], [{"a": 2}])
     monkeypatch.setattr(runs.os, "replace", real_replace)
     assert f.read_text() == before and [p.name for p in tmp_path.iterdir()] == ["evals.csv"]
+
+
+def test_capture_video_without_an_mp4_writer_is_one_line_with_its_install_command(monkeypatch, tmp_path):
+    import imageio.v3 as iio
+
+    from aca_common import envs
+
+    def no_writer(*a, **k):
+        raise ValueError("Could not find a backend to open `x.mp4` with iomode `w`.\nBased on the extension, ...")
+
+    class Frames:  # an env that renders without a GL context (this machine may have none)
+        metadata = {"render_fps": 30}
+        action_space = SimpleNamespace(shape=(3,))
+
+        def reset(self, seed=None):
+            return np.zeros(11), {}
+
+        def step(self, a):
+            return np.zeros(11), 0.0, True, False, {}
+
+        def render(self):
+            return np.zeros((4, 4, 3), dtype=np.uint8)
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(envs, "gym_module", lambda: SimpleNamespace(make=lambda *a, **k: Frames()))
+    monkeypatch.setattr(iio, "imwrite", no_writer)
+    with pytest.raises(C.UserError) as e:
+        envs.record_video(None, "Hopper-v4", tmp_path / "v.mp4", max_steps=1)
+    msg = str(e.value)
+    assert "\n" not in msg and "pip install 'imageio[ffmpeg]'" in msg and "drop --capture-video" in msg

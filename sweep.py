@@ -481,7 +481,7 @@ def wait(pending: list, log_dir: str) -> list:
             state = slurm_state(job)
             dirs = sorted({str(d or Path(m).parent) for _, st in pk for _, m, d, _ in st if d or m})
             why = (str(e).strip().splitlines() or [type(e).__name__])[-1]
-            if "TIMEOUT" in state or "timed-out" in why.lower():
+            if "TIMEOUT" in state or "timed-out" in str(e).lower():
                 why = f"ran out of requeues (--slurm-max-requeues); run the same sweep again to continue it ({why})"
             elif state.startswith("CANCELLED") and any("." in n for n, _ in pk):
                 why = f"not run: the phase before it did not finish ({why})"

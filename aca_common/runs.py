@@ -383,8 +383,13 @@ class Run:
                    sync_tensorboard=True, dir=str(self.dir), resume="allow")
 
     def _on_signal(self, signum, frame) -> None:
-        if self.stop_signal is not None:  # a second signal: stop at once
-            raise KeyboardInterrupt
+        """The first signal stops the loop at the end of its step, with a checkpoint. A second SIGINT
+        (Ctrl-C again) stops at once; a repeated SIGTERM or SIGUSR2 changes nothing (SLURM signals
+        every process of a job and the sweep passes the signal on too: both wait for the checkpoint)."""
+        if self.stop_signal is not None:
+            if signum == signal.SIGINT:
+                raise KeyboardInterrupt
+            return
         self.stop_signal = signum
 
     def steps(self, start: int, total: int, save: Callable[[int], None], desc: Optional[str] = None):

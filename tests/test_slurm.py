@@ -132,10 +132,13 @@ def test_scancel_or_a_killed_job_step_then_the_same_sweep_again_resumes_with_one
     proc = start()
     wait_ckpt(after=t0)
     ids = running_offline()
-    pids = subprocess.run(["scontrol", "listpids", ids[0]], env=cluster, capture_output=True, text=True).stdout.split()
-    for pid in [x for x in pids if x.isdigit()]:
+    listed = subprocess.run(["scontrol", "listpids", ids[0]], env=cluster, capture_output=True, text=True).stdout
+    pids = {int(ln.split()[0]) for ln in listed.splitlines()[1:] if ln.split() and ln.split()[0].isdigit()}
+    pids = {p for p in pids if p > 1 and p != os.getpid()}  # the job's processes (the first column), never 0 or us
+    assert pids, listed
+    for pid in pids:
         try:
-            os.kill(int(pid), signal.SIGKILL)
+            os.kill(pid, signal.SIGKILL)
         except ProcessLookupError:
             pass
     proc.communicate(timeout=300)
@@ -156,11 +159,8 @@ def test_a_failed_phase_stops_its_later_phases_and_the_error_names_the_log(clust
     failed job with its run dir, its log and SLURM's state."""
     root = tmp_path / "f"
     bad = tmp_path / "missing.hdf5"
-    p = subprocess.run([sys.executable, str(ROOT / "sweep.py"), "--envs", "hopper", "--levels", "medium",
-                        "--dataset-template", str(bad), "--root", str(root), "--methods", "SAC-ACA",
-                        "--offline-steps", 100000, "--online-steps", 100000, "--executor", "slurm",
-                        "--slurm-partition", "debug", "--slurm-time", 1, "--slurm-cpus", 1], cwd=str(ROOT),
-                       env=cluster, capture_output=True, text=True, timeout=600)
+    p = sweep(cluster, root, bad, "--methods", "SAC-ACA", "--offline-steps", 100000, "--online-steps", 100000,
+              "--executor", "slurm", "--slurm-partition", "debug", "--slurm-time", 1, "--slurm-cpus", 1, timeout=600)
     assert p.returncode == 2, p.stdout[-3000:] + p.stderr[-3000:]
     lines = [ln for ln in p.stdout.splitlines() if ln.startswith("failed: ")]
     assert any("FAILED" in ln and "hopper-medium-sac_ml-1.0.log" in ln for ln in lines), p.stdout[-3000:]

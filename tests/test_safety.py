@@ -33,8 +33,11 @@ def test_overwrite_replaces_only_own_outputs(data, offline, tmp_path):
     (run / "aligned.pt").write_bytes(b"another phase's file")
     p = run_script(*args, "--overwrite")
     assert p.returncode == 0, p.stderr[-2000:]
-    assert (run / "notes.txt").read_text() == "mine" and (run / "aligned.pt").read_bytes() == b"another phase's file"
-    assert "replacing" in p.stdout and "other files are kept" in p.stdout
+    assert (run / "notes.txt").read_text() == "mine"  # not this script's: kept
+    # what align.py made from the replaced run is moved aside, not left beside the new offline.pt
+    assert not (run / "aligned.pt").exists()
+    assert next((run / "superseded").iterdir()).joinpath("aligned.pt").read_bytes() == b"another phase's file"
+    assert "replacing" in p.stdout and "other files are kept" in p.stdout and "superseded" in p.stdout
     # an online phase refuses to overwrite the directory its input checkpoint lives in
     al = run_script("align.py", "--ckpt", offline / "offline.pt", "--diag-samples", 100, "--no-figure")
     assert al.returncode == 0, al.stderr[-2000:]
@@ -204,7 +207,7 @@ def test_fractional_terminals_are_refused(tmp_path):
 def test_sweep_rerun_continues_every_interrupted_step(tmp_path):
     """A re-run passes --resume to every step whose run dir exists (the scripts continue from their
     checkpoint, or start over with none), and to align.py always (an interrupted Z fit continues)."""
-    import sweep
+    from aca_common import jobs
 
     run_dir = tmp_path / "awac__1"
     run_dir.mkdir()
@@ -213,7 +216,7 @@ def test_sweep_rerun_continues_every_interrupted_step(tmp_path):
     steps = [(echo + ["awac"], tmp_path / "awac__1" / "summary.json", run_dir, "online.pt"),
              (echo + ["align"], tmp_path / "aligned.pt", None, None),
              (echo + ["fresh"], tmp_path / "new" / "summary.json", tmp_path / "new", "online.pt")]
-    sweep.run_job("j", steps, str(tmp_path / "logs"))
+    jobs.run_job("j", steps, str(tmp_path / "logs"))
     log = (tmp_path / "logs" / "j.log").read_text()
     assert "['awac', '--resume']" in log and "['align', '--resume']" in log and "['fresh']" in log
     assert "--overwrite" not in log
@@ -253,11 +256,11 @@ def test_a_slurm_requeue_checkpoints_the_running_step_and_the_requeued_job_resum
     run, logs = tmp_path / "r", tmp_path / "logs"
     step = [sys.executable, "sac_ml.py", "--dataset", str(data), "--env", "hopper", "--eval-every", "20",
             "--eval-episodes", "1", "--ckpt-every", "0", "--run-dir", str(run)]
-    job = (f"import json, signal, sys\nsys.path.insert(0, {str(ROOT)!r})\nimport sweep\n"
-           "def requeue(signum, frame):\n    sweep.signal_children(signum)\n    print('requeued', flush=True)\n"
+    job = (f"import json, signal, sys\nsys.path.insert(0, {str(ROOT)!r})\nfrom aca_common import jobs\n"
+           "def requeue(signum, frame):\n    jobs.signal_children(signum)\n    print('requeued', flush=True)\n"
            "    sys.exit(0)\n"
            "signal.signal(signal.SIGUSR2, requeue)\n"
-           "sweep.run_job('j', [(json.loads(sys.argv[1]), sys.argv[2], sys.argv[3], 'offline.pt')], sys.argv[4])\n")
+           "jobs.run_job('j', [(json.loads(sys.argv[1]), sys.argv[2], sys.argv[3], 'offline.pt')], sys.argv[4])\n")
     first = subprocess.Popen([sys.executable, "-c", job, json.dumps(step + ["--total-steps", "100000"]),
                               str(run / "summary.json"), str(run), str(logs)], cwd=str(ROOT), env=ENV,
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -269,9 +272,9 @@ def test_a_slurm_requeue_checkpoints_the_running_step_and_the_requeued_job_resum
     log = (logs / "j.log").read_text()
     assert "SIGUSR2: stopped at step" in log, log[-2000:]
     done = C.load_checkpoint(run / "offline.pt")["step"]
-    import sweep
+    from aca_common import jobs
 
-    sweep.run_job("j", [(step + ["--total-steps", str(done + 40)], run / "summary.json", run, "offline.pt")], logs)
+    jobs.run_job("j", [(step + ["--total-steps", str(done + 40)], run / "summary.json", run, "offline.pt")], logs)
     assert f"resumed {run / 'offline.pt'} at step {done}" in (logs / "j.log").read_text()
     rows = [ln.split(",")[1] for ln in (run / "evals.csv").read_text().splitlines()[1:]]
     assert rows == [str(s) for s in sorted(set(range(0, done + 41, 20)) | {done + 40})], (done, rows)

@@ -42,6 +42,15 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 # walker2d-expert seed 1: ran at commit 6fc39dc with --compile (500k, finished, aligned); its online
 # phases start from the committed offline.pt and aligned.pt, after
 #   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/walker2d-expert__sac_ml__1 $R/
+# hopper-medium-expert and walker2d-medium-expert seed 1 (ENV=hopper|walker2d LEVEL=medium-expert): every phase at
+#   commit 772a760 with --compile (offline too), fp32, --threads 1, an AMD EPYC with torch CPU capability AVX512
+#   (fp32 rather than its faster bf16: a run continued on an AVX2 machine, where bf16 is about 12x slower, keeps one
+#   precision), from a worktree of that commit; the data built first with
+#   make_dataset.py --env $ENV --levels medium-expert --cache (hopper-medium-expert-cffeb4d39e.hdf5, 59.3;
+#   walker2d-medium-expert-ce267faece.hdf5, 71.4); the offline run is resumed from its committed checkpoint where a
+#   machine was lost:
+#   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/${ENV}-medium-expert__sac_ml__1 $R/   # then add --resume
+#   python sac_ml.py ... --compile   (the same command as below, with --compile)
 python sac_ml.py --env $ENV --level $LEVEL --seed $SEED --total-steps 500000 --eval-every 5000 \
     --eval-episodes 10 --ckpt-every 25000 --run-dir $OFF --threads 1
 # hopper-medium seed 1: the offline phase ran eagerly at commit 355d233; alignment and both online

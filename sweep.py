@@ -480,7 +480,7 @@ def wait(pending: list, log_dir: str) -> list:
         except Exception as e:  # submitit wraps the job's exception
             state = slurm_state(job)
             dirs = sorted({str(d or Path(m).parent) for _, st in pk for _, m, d, _ in st if d or m})
-            why = (str(e).strip().splitlines() or [type(e).__name__])[-1]
+            why = failure_reason(e)
             if "TIMEOUT" in state or "timed-out" in str(e).lower():
                 why = f"ran out of requeues (--slurm-max-requeues); run the same sweep again to continue it ({why})"
             elif state.startswith("CANCELLED") and any("." in n for n, _ in pk):
@@ -495,13 +495,31 @@ def wait(pending: list, log_dir: str) -> list:
     return failed
 
 
+def failure_reason(e: Exception) -> str:
+    """The line of a failed job's error that says why: the training step's own (run_job's "exited N;
+    see LOG"), submitit's, else the error's last line."""
+    lines = [ln.strip() for ln in str(e).splitlines() if ln.strip()]
+    for ln in reversed(lines):
+        for kind in ("RuntimeError: ", "UncompletedJobError: "):
+            if kind in ln:
+                return ln.split(kind, 1)[1]
+    return next((ln for ln in reversed(lines) if not ln.startswith("- ")), type(e).__name__)
+
+
 def slurm_state(job) -> str:
-    """A finished job's state: sacct's (accounting), else submitit's."""
+    """A finished job's state: sacct's (accounting, asked again for a few seconds while it still
+    shows the job running: its record can lag the job's end), else submitit's."""
     if shutil.which("sacct"):
-        p = subprocess.run(["sacct", "-n", "-X", "-P", "-j", str(job.job_id), "-o", "State"], capture_output=True,
-                           text=True)
-        if p.returncode == 0 and p.stdout.strip():
-            return p.stdout.split()[0]
+        state = ""
+        for _ in range(20):
+            p = subprocess.run(["sacct", "-n", "-X", "-P", "-j", str(job.job_id), "-o", "State"], capture_output=True,
+                               text=True)
+            state = p.stdout.split()[0] if p.returncode == 0 and p.stdout.strip() else ""
+            if state and not still_queued(state):
+                return state
+            time.sleep(0.5)
+        if state:
+            return state
     try:
         return job.state
     except Exception:  # noqa: BLE001 - submitit without a scheduler to ask

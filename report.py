@@ -676,7 +676,7 @@ def results_table(recs, out: Path, methods=README_METHODS, first: int = 20) -> s
                 differs.append(f"{m} {verb[change_class(np.mean(deltas))]}, paper {verb[change_class(p[1])]}")
         n, judged = len(differs), sum(1 for m in methods if paper.get(m) and cells.get((ds, m)))
         verdict = ("as the paper" if not n else differs[0] if n == 1 else "both differ from the paper" if n == judged == 2
-                   else "all differ from the paper" if n == judged else f"{n} of {judged} differ from the paper")
+                   else "all differ from the paper" if n == judged else f"{n} of {judged} differ")
         row.insert(1, "/".join(map(str, sorted(set(seeds)))))
         study = next((study_of(r["run_dir"]) for m in methods for r in cells.get((ds, m), [])), None)
         link = "-"

@@ -186,7 +186,6 @@ def source_changed(aligned_path, blob) -> Optional[str]:
     or where it is not at its recorded path. The content hash is aligned.pt's own record, else that
     of align.json beside it (aligned checkpoints made before they recorded it)."""
     import json
-    from pathlib import Path
 
     meta = blob.get("meta") or {}
     src, was = meta.get("offline_ckpt"), meta.get("offline_sha256")

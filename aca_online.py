@@ -14,7 +14,7 @@ One update per environment step; the buffer is prefilled with the top-N dataset 
     python aca_online.py --ckpt runs/hopper-medium__sac_ml__1/aligned.pt
 
 The env, dataset and level come from the checkpoint; flags override. The per-level defaults of
-beta, k and the prefill are C.ACA_LEVEL_SETTINGS (Table 8, the authors' configs; --help lists them).
+beta, k and the prefill are TABLE_8 below (the authors' configs; --help lists them).
 
 --no-offline-data: no prefill, beta x 1.5 for medium-replay, medium-expert and expert (App. F).
 
@@ -27,10 +27,11 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Literal, NamedTuple, Optional
 
 import aca_common as C
 
+import numpy as np
 import torch
 import torch.nn as nn
 import tyro
@@ -100,6 +101,54 @@ class Args(C.RunFlags):
     """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
     force_bf16: bool = False
     """run --bf16 even where bf16 is not native (an AVX2-only CPU, where it is about 12x slower than fp32)"""
+
+
+class LevelSettings(NamedTuple):
+    """ACA's settings for a dataset level; each has a flag that overrides it."""
+
+    beta: float  # CLIP_beta's scale (Eq. 21): the soft floor under log pi0
+    k0: float  # k at the first online update (Eq. 28)
+    K: float  # k's decay (A.2.2): k falls by k0 / (K * 1000) per update
+    k_min: float  # k's floor
+    top_n: int  # the dataset episodes of highest return prefilled into the online buffer (Algorithm 3)
+
+
+TABLE_8 = {  # the paper's Table 8, as the authors' configs set it (align.py keeps its own copy of the beta column)
+    "random": LevelSettings(beta=7.0, k0=1.0, K=10.0, k_min=0.0, top_n=0),
+    "medium": LevelSettings(beta=7.0, k0=1.0, K=40.0, k_min=0.5, top_n=0),
+    "medium-replay": LevelSettings(beta=7.0, k0=1.0, K=40.0, k_min=0.5, top_n=50),
+    "medium-expert": LevelSettings(beta=15.0, k0=1.0, K=100.0, k_min=1.0, top_n=50),
+    "expert": LevelSettings(beta=15.0, k0=1.0, K=100.0, k_min=1.0, top_n=50),
+}
+
+
+def level_settings(level: str, args: Args) -> tuple[LevelSettings, list[str]]:
+    """Table 8's row for `level`, with App. F's change under --no-offline-data (no prefill, beta x 1.5
+    on the three levels with good data) and then each flag that is set; also the settings that
+    differ from the row (the run's variant label)."""
+    row = TABLE_8[level]
+    if args.no_offline_data:
+        if args.top_n:
+            raise C.UserError("--top-n > 0 contradicts --no-offline-data; drop one of them")
+        good = level in ("medium-replay", "medium-expert", "expert")
+        row = row._replace(top_n=0, beta=row.beta * 1.5 if good else row.beta)
+    flags = dict(beta=args.beta, k0=args.k0, K=args.k_decay_k, k_min=args.k_min, top_n=args.top_n)
+    out = row._replace(**{k: v for k, v in flags.items() if v is not None})
+    if out.K <= 0 or out.k_min > out.k0:  # A.2.2: k falls from k0 to k_min
+        raise C.UserError(f"the k schedule k0 {out.k0:g} -> k_min {out.k_min:g} over K {out.K:g} cannot run: k falls "
+                          "from k0 to k_min (k_min <= k0) at k0/(K*1000) per update (K > 0); fix --k0, --k-min or --k-decay-k")
+    changed = [f"{k}={v:g}" for k, v, d in zip(out._fields, out, row) if v != d]
+    return out, changed
+
+
+def top_episodes(ds, n: int) -> np.ndarray:
+    """Algorithm 3's prefill: the row indices of the dataset's n episodes of highest return (on a
+    tie, the earlier episode first), in that order."""
+    if n <= 0:
+        return np.zeros(0, dtype=np.int64)
+    bounds = ds.episode_bounds()
+    order = np.argsort(-ds.episode_returns(), kind="stable")[:n]
+    return np.concatenate([np.arange(*bounds[i]) for i in order])
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -296,7 +345,7 @@ def diagnostics(net, batch, out: dict, k: float, beta: float, args, diag_states,
 def main():
     args = C.cli(Args, description=__doc__ + "\nPer-level defaults: " + "; ".join(
         f"{lvl} beta {c.beta:g}, (k0, K, k_min) ({c.k0:g}, {c.K:g}, {c.k_min:g}), top-{c.top_n}"
-        for lvl, c in C.ACA_LEVEL_SETTINGS.items()) + ".")
+        for lvl, c in TABLE_8.items()) + ".")
     device = C.setup_torch(args.seed, args.threads, args.device)
     blob = C.load_checkpoint(args.ckpt, phases=("aligned",),
                              instead="run align.py --ckpt <offline.pt> first and pass the aligned.pt it writes")
@@ -305,26 +354,14 @@ def main():
     info = C.check_env_level(env_name, level)  # the level picks beta, k and the prefill
     env_id = meta.get("env_id", info.env_id) if args.env is None else info.env_id
 
-    beta, k0, K, k_min, top_n = C.ACA_LEVEL_SETTINGS[level]
-    if args.no_offline_data:  # App. F: no prefill, and beta x 1.5 on the three levels with good data
-        top_n, beta = 0, beta * 1.5 if level in ("medium-replay", "medium-expert", "expert") else beta
-        if args.top_n:
-            raise C.UserError("--top-n > 0 contradicts --no-offline-data; drop one of them")
-    defaults = (beta, k0, K, k_min, top_n)
-    beta, k0, K, k_min, top_n = (level_value if flag is None else flag for flag, level_value in zip(
-        (args.beta, args.k0, args.k_decay_k, args.k_min, args.top_n), defaults))
-    changed = [f"{name}={v:g}" for name, v, d in zip(("beta", "k0", "K", "k_min", "top_n"), (beta, k0, K, k_min, top_n),
-                                                      defaults) if v != d] + C.changed_flags(args, (
-        "rho", "actor_lr", "critic_lr", "alpha_lr", "actor_grad_clip", "batch_size", "gamma", "tau"))
-
-    if K <= 0 or k_min > k0:  # A.2.2: k falls from k0 to k_min
-        raise C.UserError(f"the k schedule k0 {k0:g} -> k_min {k_min:g} over K {K:g} cannot run: k falls from k0 to "
-                          "k_min (k_min <= k0) at k0/(K*1000) per update (K > 0); fix --k0, --k-min or --k-decay-k")
+    (beta, k0, K, k_min, top_n), changed = level_settings(level, args)
+    changed += C.changed_flags(args, ("rho", "actor_lr", "critic_lr", "alpha_lr", "actor_grad_clip", "batch_size",
+                                      "gamma", "tau"))
     env = C.make_env(env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     C.check_ckpt_env(blob, args.ckpt, env_id, obs_dim, act_dim)
     ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset) if top_n > 0 else None
-    prefill = ds.top_episodes(top_n) if ds is not None else []  # Algorithm 3: the top-N dataset episodes
+    prefill = top_episodes(ds, top_n) if ds is not None else []  # Algorithm 3: the top-N dataset episodes
     if len(prefill) > args.buffer_size:
         raise C.UserError(f"the top-{top_n} episodes hold {len(prefill):,} transitions, more than --buffer-size "
                           f"{args.buffer_size:,}: the prefill would be cut; raise --buffer-size or lower --top-n")

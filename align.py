@@ -85,6 +85,11 @@ class Args(C.RunFlags):
     """align an offline checkpoint whose run stopped before its --total-steps"""
 
 
+# beta of CLIP_beta per dataset level: Table 8's beta column (aca_online.py holds the whole table;
+# a test checks that the two agree). Here it sets the diagnostics' clip and Figure 1's.
+TABLE_8_BETA = {"random": 7.0, "medium": 7.0, "medium-replay": 7.0, "medium-expert": 15.0, "expert": 15.0}
+
+
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
 
 
@@ -344,10 +349,10 @@ def t0_report(args, blob, ds, level, data, actor0, zf, rf, steps, max_diff, g, a
     """align_report.json: the t=0 online TD error on dataset transitions (mean square, mean, std;
     clipped and not), |C_beta| beside |Z| (Appendix G/H: the offline choice of beta) with a
     suggested beta, and what the alignment started from."""
-    if args.beta is None and level not in C.ACA_LEVEL_SETTINGS:
+    if args.beta is None and level not in TABLE_8_BETA:
         raise C.UserError(f"the level of {ds.source} is unknown (neither its name nor its metadata says); pass "
                           f"--level {{{','.join(C.LEVELS)}}} or --beta")
-    beta = args.beta if args.beta is not None else C.ACA_LEVEL_SETTINGS[level].beta
+    beta = args.beta if args.beta is not None else TABLE_8_BETA[level]
     obs_t, act_t, rew_t, nxt_t, done_t = data
     n = min(args.diag_samples, len(ds))
     idx = torch.randperm(len(ds), generator=g)[:n].to(device)

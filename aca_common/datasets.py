@@ -74,14 +74,6 @@ class Dataset:
     def episode_returns(self) -> np.ndarray:
         return np.array([self.rewards[s:e].sum() for s, e in self.episode_bounds()])
 
-    def top_episodes(self, n: int) -> np.ndarray:
-        """Row indices of the n episodes with the highest returns (online prefill)."""
-        if n <= 0:
-            return np.zeros(0, dtype=np.int64)
-        bounds = self.episode_bounds()
-        order = np.argsort(-self.episode_returns(), kind="stable")[:n]
-        return np.concatenate([np.arange(*bounds[i]) for i in order])
-
     def score(self, ret: float) -> float:
         return normalized_score(ret, self.ref_min, self.ref_max)
 

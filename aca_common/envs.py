@@ -7,7 +7,7 @@ import copy
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import NamedTuple, Optional
+from typing import Optional
 
 import numpy as np
 import torch
@@ -33,26 +33,6 @@ LEVELS = ("random", "medium", "medium-replay", "medium-expert", "expert")
 # The mean episode return of D4RL's <env>-medium-v2 file, what a built-in medium level aims at
 # (within +-15%); the values the commonly used D4RL download scripts print for the v2 files.
 D4RL_MEDIUM_RETURNS = {"hopper": 1422.0, "walker2d": 2852.0, "halfcheetah": 4770.0}
-
-
-class LevelSettings(NamedTuple):
-    """ACA's settings for a dataset level (Table 8, the authors' configs), which align.py (beta) and
-    aca_online.py (all of them) read; each has a flag that overrides it."""
-
-    beta: float  # CLIP_beta's scale (Eq. 21): the soft floor under log pi0
-    k0: float  # k at the first online update (Eq. 28)
-    K: float  # k's decay (A.2.2): k falls by k0 / (K * 1000) per update
-    k_min: float  # k's floor
-    top_n: int  # the dataset episodes of highest return prefilled into the online buffer
-
-
-ACA_LEVEL_SETTINGS = {
-    "random": LevelSettings(beta=7.0, k0=1.0, K=10.0, k_min=0.0, top_n=0),
-    "medium": LevelSettings(beta=7.0, k0=1.0, K=40.0, k_min=0.5, top_n=0),
-    "medium-replay": LevelSettings(beta=7.0, k0=1.0, K=40.0, k_min=0.5, top_n=50),
-    "medium-expert": LevelSettings(beta=15.0, k0=1.0, K=100.0, k_min=1.0, top_n=50),
-    "expert": LevelSettings(beta=15.0, k0=1.0, K=100.0, k_min=1.0, top_n=50),
-}
 
 
 def check_env_level(env: str, level: Optional[str]) -> EnvInfo:

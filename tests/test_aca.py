@@ -87,12 +87,18 @@ def test_c_beta_and_clip_beta_formulas():
     ("random", 5_000, 0.5), ("random", 10_000, 0.0), ("expert", 50_000, 1.0),
 ])
 def test_k_schedule(level, steps, expect):
-    cfg = C.ACA_LEVEL_SETTINGS[level]
+    cfg = aca_online.TABLE_8[level]
     k0, K, k_min = cfg.k0, cfg.K, cfg.k_min
     k = k0
     for _ in range(steps):
         k = aca_online.k_schedule(k, k0, K, k_min)
     assert k == pytest.approx(expect, abs=1e-6)
+
+
+def test_align_beta_column_is_table_8s():
+    """align.py keeps its own copy of Table 8's beta column; it must be aca_online.py's."""
+    assert align.TABLE_8_BETA == {level: row.beta for level, row in aca_online.TABLE_8.items()}
+    assert list(align.TABLE_8_BETA) == list(C.LEVELS)
 
 
 def test_actor_gradient_flows_through_log_pi0():

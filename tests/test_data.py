@@ -9,6 +9,8 @@ import pytest
 
 from conftest import C, assert_user_error, run_script, sac_ml, write_d4rl
 
+import aca_online
+
 
 def test_d4rl_float32_roundtrip(tmp_path):
     p = write_d4rl(tmp_path / "hopper_medium-v2.hdf5")
@@ -60,7 +62,7 @@ def test_d4rl_dir_lookup_and_default_resolution(tmp_path, monkeypatch, capsys):
 def test_top_episodes_by_return(tmp_path):
     ds = C.read_d4rl_hdf5(write_d4rl(tmp_path / "hopper_medium-v2.hdf5"), "hopper", "medium")
     rets = ds.episode_returns()
-    rows = ds.top_episodes(2)
+    rows = aca_online.top_episodes(ds, 2)
     best = np.argsort(-rets)[:2]
     bounds = ds.episode_bounds()
     assert len(rows) == sum(bounds[i][1] - bounds[i][0] for i in best)

@@ -14,6 +14,8 @@ import torch
 
 from conftest import C, ROOT, assert_user_error, run_script, sac_ml
 
+import aca_online
+
 # D4RL's infos.py REF_MIN_SCORE / REF_MAX_SCORE for the -v2 MuJoCo datasets
 D4RL_REFS = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.0), "walker2d": (1.629008, 4592.3)}
 
@@ -45,7 +47,7 @@ def test_episode_bounds_split_where_next_observation_does_not_continue():
     ds = _dataset(obs, nxt, term, tout, [1, 2, 3, 4, 5, 6, 7])
     assert ds.episode_bounds() == [(0, 2), (2, 4), (4, 6), (6, 7)]
     np.testing.assert_allclose(ds.episode_returns(), [3, 7, 11, 7])
-    np.testing.assert_array_equal(np.sort(ds.top_episodes(1)), [4, 5])
+    np.testing.assert_array_equal(np.sort(aca_online.top_episodes(ds, 1)), [4, 5])
 
 
 def test_medium_replay_proportions_follow_training_steps(tiny_data, tiny_agent):

@@ -51,6 +51,8 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 #   machine was lost:
 #   mkdir -p $R && cp -r results/aca-vs-sac-protocol/runs/${ENV}-medium-expert__sac_ml__1 $R/   # then add --resume
 #   python sac_ml.py ... --compile   (the same command as below, with --compile)
+#   SAC->SAC on both was stopped with its machine (at 70k on hopper, 30k on walker2d) and continued exactly with
+#   python baselines/sac.py --ckpt $OFF/offline.pt --seed 1 --run-dir $R/${ENV}-medium-expert__sac_from_sac_ml__1 --threads 1 --compile --resume
 python sac_ml.py --env $ENV --level $LEVEL --seed $SEED --total-steps 500000 --eval-every 5000 \
     --eval-episodes 10 --ckpt-every 25000 --run-dir $OFF --threads 1
 # hopper-medium seed 1: the offline phase ran eagerly at commit 355d233; alignment and both online

@@ -27,9 +27,10 @@ from __future__ import annotations
 import copy
 import math
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Literal, NamedTuple, Optional
 
-import aca_common as C
+from aca_common import checkpoints, cli, datasets, envs, replay, runs
 
 import numpy as np
 import torch
@@ -38,8 +39,8 @@ import tyro
 import torch.nn.functional as F
 
 @dataclass
-class Args(C.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+class Args(cli.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
 
     ckpt: str
     """aligned checkpoint (aligned.pt from align.py)"""
@@ -98,7 +99,7 @@ class Args(C.RunFlags):
     bf16: bool = False
     """run the twin critics' hidden layers in bf16 (output layers, losses and log-probs stay fp32; see benchmarks/RESULTS.md)"""
     compile: bool = False
-    """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
+    """run the update under torch.compile (each loss its own graph): same losses; on a CPU faster for CQL only (docs/speed.md)"""
     force_bf16: bool = False
     """run --bf16 even where bf16 is not native (an AVX2-only CPU, where it is about 12x slower than fp32)"""
 
@@ -122,6 +123,10 @@ TABLE_8 = {  # the paper's Table 8, as the authors' configs set it (align.py kee
 }
 
 
+TABLE_8_TEXT = "; ".join(f"{level} beta {c.beta:g}, (k0, K, k_min) ({c.k0:g}, {c.K:g}, {c.k_min:g}), top-{c.top_n}"
+                         for level, c in TABLE_8.items()) + "."
+
+
 def level_settings(level: str, args: Args) -> tuple[LevelSettings, list[str]]:
     """Table 8's row for `level`, with App. F's change under --no-offline-data (no prefill, beta x 1.5
     on the three levels with good data) and then each flag that is set; also the settings that
@@ -129,13 +134,13 @@ def level_settings(level: str, args: Args) -> tuple[LevelSettings, list[str]]:
     row = TABLE_8[level]
     if args.no_offline_data:
         if args.top_n:
-            raise C.UserError("--top-n > 0 contradicts --no-offline-data; drop one of them")
+            raise cli.UserError("--top-n > 0 contradicts --no-offline-data; drop one of them")
         good = level in ("medium-replay", "medium-expert", "expert")
         row = row._replace(top_n=0, beta=row.beta * 1.5 if good else row.beta)
     flags = dict(beta=args.beta, k0=args.k0, K=args.k_decay_k, k_min=args.k_min, top_n=args.top_n)
     out = row._replace(**{k: v for k, v in flags.items() if v is not None})
     if out.K <= 0 or out.k_min > out.k0:  # A.2.2: k falls from k0 to k_min
-        raise C.UserError(f"the k schedule k0 {out.k0:g} -> k_min {out.k_min:g} over K {out.K:g} cannot run: k falls "
+        raise cli.UserError(f"the k schedule k0 {out.k0:g} -> k_min {out.k_min:g} over K {out.K:g} cannot run: k falls "
                           "from k0 to k_min (k_min <= k0) at k0/(K*1000) per update (K > 0); fix --k0, --k-min or --k-decay-k")
     changed = [f"{k}={v:g}" for k, v, d in zip(out._fields, out, row) if v != d]
     return out, changed
@@ -271,19 +276,19 @@ def reduce(q: torch.Tensor, rho: float) -> torch.Tensor:
 def update(net, opts, batch, k, beta: float, args, target_entropy: float) -> dict:
     """One online ACA update (Algorithm 3): temperature (11), critic (30)-(31), actor (29), Polyak.
     --ablation bc-only trains R with the plain SAC critic (32)-(33) instead. pi(.|s'), pi0(.|s) and
-    pi(.|s) for the targets are each computed once; the actor's loss makes its own forward inside its
-    step. `k`: a float or a 0-dim tensor (a compiled update takes it as a tensor)."""
+    pi(.|s) for the targets are each computed once; the actor's loss makes its own forward.
+    `k`: a float or a 0-dim tensor (a compiled update takes it as a tensor)."""
     s, a, r, s2, d = batch
     with torch.no_grad():  # pi0 is frozen; pi(.|s) and pi(.|s') are only targets here
         pi_s, pi_s2, pi0_s = net.actor.dist(s), net.actor.dist(s2), net.actor0.dist(s)
         cb_s = c_beta(pi0_s, beta)
-
-    def alpha_loss_fn():  # temperature (11)
-        with torch.no_grad():
-            _, logp_t = pi_s.sample()
-        return -(net.log_alpha * (logp_t + target_entropy)).mean()
-    alpha_loss = opts.step(alpha_loss_fn, "temperature")
+        _, logp_t = pi_s.sample()
+    alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()  # temperature (11)
+    opts["temperature"].zero_grad()
+    alpha_loss.backward()
+    opts["temperature"].step()
     alpha = net.log_alpha.detach().exp()
+
     aca_critic = args.ablation != "bc-only"
     # critic (30)-(31): y = r + gamma (1-d) (min Rbar(s',a') + k CLIP(log pi0(a'|s')) - alpha log pi(a'|s'))
     with torch.no_grad():
@@ -294,22 +299,25 @@ def update(net, opts, batch, k, beta: float, args, target_entropy: float) -> dic
             v2 = v2 + k * clip_beta(pi0_s2.log_prob_u(u2), c_beta(pi0_s2, beta))
         y = r + args.gamma * (1.0 - d) * v2
         prior = k * clip_beta(pi0_s.log_prob(a), cb_s) if aca_critic else torch.zeros_like(r)
+    q = net.rf(torch.cat([s, a], -1)) + prior  # Q^{k,beta}_i(s,a), Eq. 28
+    qf_loss = (q - y).pow(2).mean(1).sum()
+    opts["critic"].zero_grad()
+    qf_loss.backward()
+    opts["critic"].step()
 
-    def critic_loss_fn():
-        q = net.rf(torch.cat([s, a], -1)) + prior  # Q^{k,beta}_i(s,a), Eq. 28
-        return (q - y).pow(2).mean(1).sum(), q
-    q_loss, q = opts.step(critic_loss_fn, "critic")
-
-    def actor_loss_fn():  # actor (29): the gradient flows through log pi0(a|s) via a; R's weights detached
-        pa, logp, u = net.actor.dist(s).sample(with_u=True)
-        q_pi = k * clip_beta(pi0_s.log_prob_u(u), cb_s) + reduce(net.rf(torch.cat([s, pa], -1), detach=True), args.rho)
-        return (alpha * logp - q_pi).mean()
-    actor_loss, grad_norm = opts.step(actor_loss_fn, "actor", clip_grad_norm=args.actor_grad_clip)
+    # actor (29): the gradient flows through log pi0(a|s) via a; R's weights detached
+    pa, logp, u = net.actor.dist(s).sample(with_u=True)
+    q_pi = k * clip_beta(pi0_s.log_prob_u(u), cb_s) + reduce(net.rf(torch.cat([s, pa], -1), detach=True), args.rho)
+    actor_loss = (alpha * logp - q_pi).mean()
+    opts["actor"].zero_grad()
+    actor_loss.backward()
+    grad_norm = nn.utils.clip_grad_norm_(net.actor.parameters(), args.actor_grad_clip)  # B.3
+    opts["actor"].step()
     with torch.no_grad():
         for t, p in zip(net.rf_target.parameters(), net.rf.parameters()):
             t.lerp_(p, args.tau)
-    return dict(alpha_loss=alpha_loss, qf_loss=q_loss, q=q, y=y, actor_loss=actor_loss, alpha=alpha,
-                grad_norm=grad_norm, c_beta=cb_s)
+    return dict(alpha_loss=alpha_loss.detach(), qf_loss=qf_loss.detach(), q=q.detach(), y=y, actor_loss=actor_loss.detach(),
+                alpha=alpha, grad_norm=grad_norm, c_beta=cb_s)
 
 
 def diagnostics(net, batch, out: dict, k: float, beta: float, args, diag_states, gen) -> dict:
@@ -338,105 +346,57 @@ def diagnostics(net, batch, out: dict, k: float, beta: float, args, diag_states,
                 barrier_frac=barrier.item(), grad_r_norm=g_r.norm(dim=-1).mean().item(),
                 grad_prior_norm=g_p.norm(dim=-1).mean().item())
     if diag_states is not None:
-        diag["drift"] = C.policy_drift(net.actor, net.actor0, diag_states)
+        diag["drift"] = replay.policy_drift(net.actor, net.actor0, diag_states)
     return diag
 
 
 def main():
-    args = C.cli(Args, description=__doc__ + "\nPer-level defaults: " + "; ".join(
-        f"{lvl} beta {c.beta:g}, (k0, K, k_min) ({c.k0:g}, {c.K:g}, {c.k_min:g}), top-{c.top_n}"
-        for lvl, c in TABLE_8.items()) + ".")
-    device = C.setup_torch(args.seed, args.threads, args.device)
-    blob = C.load_checkpoint(args.ckpt, phases=("aligned",),
-                             instead="run align.py --ckpt <offline.pt> first and pass the aligned.pt it writes")
-    meta = dict(blob["meta"])
-    env_name, level = args.env or meta["env"], args.level or meta["level"]
-    info = C.check_env_level(env_name, level)  # the level picks beta, k and the prefill
-    env_id = meta.get("env_id", info.env_id) if args.env is None else info.env_id
-
+    args = cli.cli(Args, description=__doc__ + "\nPer-level defaults: " + TABLE_8_TEXT)
+    device = cli.setup_torch(args.seed, args.threads, args.device)
+    blob, meta, env_name, level, info, env_id, r_init, script = load_aligned(args)
     (beta, k0, K, k_min, top_n), changed = level_settings(level, args)
-    changed += C.changed_flags(args, ("rho", "actor_lr", "critic_lr", "alpha_lr", "actor_grad_clip", "batch_size",
-                                      "gamma", "tau"))
-    env = C.make_env(env_id)
-    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
-    C.check_ckpt_env(blob, args.ckpt, env_id, obs_dim, act_dim)
-    ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset) if top_n > 0 else None
-    prefill = top_episodes(ds, top_n) if ds is not None else []  # Algorithm 3: the top-N dataset episodes
-    if len(prefill) > args.buffer_size:
-        raise C.UserError(f"the top-{top_n} episodes hold {len(prefill):,} transitions, more than --buffer-size "
-                          f"{args.buffer_size:,}: the prefill would be cut; raise --buffer-size or lower --top-n")
-    r_init = "rf" if args.ablation == "none" else "qf_offline"  # R_i(s,a) == Z_i(s) (Algorithm 2), or the offline Q_i
-    if r_init not in blob:
-        why = (f"{args.ckpt} lacks R (rf), which align.py writes; align its offline checkpoint again with align.py"
-               if r_init == "rf" else f"--ablation {args.ablation} needs the offline Q, which {args.ckpt} does not keep; "
-               "align a checkpoint that has one (sac_ml.py or baselines/cql.py)")
-        raise C.UserError(why)
-    script = "aca_online" if args.ablation == "none" else f"aca_{args.ablation.replace('-', '_')}"
-    run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps,
-                   data=ds.identity() if ds is not None else C.trained_data(meta), env_id=env_id)
-
-    stale = C.source_changed(args.ckpt, blob)
-    if stale:  # the aligned checkpoint holds all it needs; the run says what it started from
-        print(f"note: {stale}", flush=True)
-        run.note(offline_changed_since_alignment=stale)
-    actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
-    actor0 = Actor.from_state(blob["actor_config"], blob["actor0"], device).requires_grad_(False)  # theta_0
-    rf = Twin(obs_dim + act_dim, bf16=args.bf16).to(device)
-    rf.load_state_dict(blob[r_init])
-    rf_target = copy.deepcopy(rf).requires_grad_(False)
-    log_alpha = torch.zeros(1, device=device, requires_grad=True)  # alpha reset to 1
-    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
-                        critic=torch.optim.Adam(rf.parameters(), lr=args.critic_lr, fused=True),
-                        temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
-    if not run.resuming:  # the offline states travel only with align.py --carry-optimizers (the authors' code)
-        C.say_carried(C.carry_optimizers(opts, blob.get("optimizers", {})), "align.py --carry-optimizers")
+    env, obs_dim, act_dim = make_env(blob, args, env_id)
+    ds, prefill = prefill_rows(args, blob, top_n)  # Algorithm 3: the top-N dataset episodes
+    run = runs.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps,
+                      data=ds.identity() if ds is not None else datasets.trained_data(meta), env_id=env_id)
+    note_stale_offline(run, args, blob)
+    net, opts = networks(blob, r_init, args, obs_dim + act_dim, device, carry=not run.resuming)
     target_entropy = -float(act_dim)
-    net = C.Nets(actor=actor, actor0=actor0, rf=rf, rf_target=rf_target, log_alpha=log_alpha)
-    rb = C.ReplayBuffer(obs_dim, act_dim, args.buffer_size, device)
+    rb = replay.ReplayBuffer(obs_dim, act_dim, args.buffer_size, device)
     if ds is not None:
         rb.add_dataset(ds, prefill)
-
-    own_refs = tuple((meta.get("dataset_info") or {}).get(k) for k in ("own_ref_min", "own_ref_max"))  # if any
-    offline_evals = blob.get("offline_evals", [])
-    offline_score = offline_evals[-1]["normalized_score"] if offline_evals else None
     ckpt_path = run.dir / "online.pt"
-    modules = dict(actor=actor, rf=rf, rf_target=rf_target, log_temperature=log_alpha, buffer=rb)
+    modules = dict(actor=net.actor, rf=net.rf, rf_target=net.rf_target, log_temperature=net.log_alpha, buffer=rb)
     st = run.restore(ckpt_path, "online", script, modules, opts, (obs_dim, act_dim, env_id))
     k, step0, n_updates = (st["k"], st["step"], st["updates"]) if st else (k0, 0, 0)
     settings = dict(beta=beta, k0=k0, K=K, k_min=k_min, top_n=top_n, prefilled=len(prefill))
-    k_updates = (k0 - k_min) * K * 1000.0 / k0 if k0 > k_min else 0.0  # k falls k0/(K*1000) per update
-    k_text = f"k {k0:g} -> {k_min:g} over {k_updates / 1000:g}k updates" if k_updates else f"k held at {k0:g}"
-    print(f"ACA online on {env_id}: beta {beta}, {k_text}, "
-          f"top-{top_n} episodes prefilled ({len(prefill)} transitions)"
-          + (f"; resumed at step {step0}, the buffer holds {rb.size}" if step0 else ""), flush=True)
+    announce(env_id, settings, step0, rb.size)
     meta.update(env=env_name, level=level, env_id=env_id, seed=args.seed, script="aca_online.py",
                 aligned_ckpt=str(args.ckpt), settings=settings, ablation=args.ablation)
 
     def save(step):
-        run.save(ckpt_path, "online", script, meta, modules, opts, actor_config=actor.config, actor0=blob["actor0"],
-                 k=k, step=step, updates=n_updates, offline_evals=offline_evals)
+        run.save(ckpt_path, "online", script, meta, modules, opts, actor_config=net.actor.config, actor0=blob["actor0"],
+                 k=k, step=step, updates=n_updates, offline_evals=blob.get("offline_evals", []))
 
     def do_eval(step):
-        run.evaluate(actor, env_id, "online", step, (info.ref_min, info.ref_max), own_refs, args.total_steps, device)
+        own_refs = tuple((meta.get("dataset_info") or {}).get(k) for k in ("own_ref_min", "own_ref_max"))  # if any
+        run.evaluate(net.actor, env_id, "online", step, (info.ref_min, info.ref_max), own_refs, args.total_steps, device)
         run.log("charts/k", k, step)
-
     diag_states = blob["diag_states"].to(device) if "diag_states" in blob else (  # dataset states, fixed by align.py
-        C.diagnostic_states(ds, device) if ds is not None else None)
-    diag_gen = torch.Generator(device=device)
+        replay.diagnostic_states(ds, device) if ds is not None else None)
     batch, out = None, None
     if step0 == 0:
         do_eval(0)
-    episodes = C.Episodes(env, run, seed=args.seed + step0)
-    step_fn = C.compiled(update, net, opts, device) if args.compile else update
+    episodes = runs.Episodes(env, run, seed=args.seed + step0)
+    step_fn = torch.compile(update) if args.compile else update
     k_dev = torch.zeros((), device=device)  # k as a device tensor: the compiled update reads it without recompiling
-    timer = C.Timer(device)
-    guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, rf))
+    timer = runs.Timer(device)
+    guard = runs.FiniteGuard(args.check_every, ckpt_path, (net.actor, net.rf))
     for step in run.steps(step0, args.total_steps, save):
         obs = episodes.obs
-        action = actor.act(episodes.obs_tensor(device), deterministic=False)[0].cpu().numpy()  # the step's one sync
+        action = net.actor.act(episodes.obs_tensor(device), deterministic=False)[0].cpu().numpy()  # the step's one sync
         next_obs, reward, terminated, truncated = episodes.step(action, step)
-        # a time-limit truncation is not a terminal: the target bootstraps through it (only `terminated` ends it)
-        rb.add(obs, action, reward, next_obs, terminated)
+        rb.add(obs, action, reward, next_obs, terminated)  # a time-limit truncation is not a terminal: bootstrap through it
         if rb.size > args.batch_size:
             with timer:
                 batch = rb.sample(args.batch_size)
@@ -445,30 +405,118 @@ def main():
                 n_updates += 1
             guard.update(n_updates, out)
             if n_updates % 1000 == 0 or n_updates <= 10:
-                run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
-                              "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
-                              "losses/alpha_loss": out["alpha_loss"].item(), "losses/actor_grad_norm": out["grad_norm"].item(),
-                              "losses/C_beta": out["c_beta"].mean().item(), "charts/k": k, "charts/SPS": run.sps(step + 1)},
-                             step + 1)
+                log_losses(run, out, k, step + 1)
         done = step + 1
-        if C.due(done, args.eval_every, args.total_steps):
-            if out is not None:
-                diag_gen.manual_seed(args.seed * 1_000_003 + done)
-                run.log_diagnostics("online", done, diagnostics(net, batch, out, k, beta, args, diag_states, diag_gen))
+        if runs.due(done, args.eval_every, args.total_steps):
+            if out is not None:  # policy actions from a generator of their own, seeded by the step
+                gen = torch.Generator(device=device).manual_seed(args.seed * 1_000_003 + done)
+                run.log_diagnostics("online", done, diagnostics(net, batch, out, k, beta, args, diag_states, gen))
             do_eval(done)
         if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
             save(done)
     guard.check(n_updates)
     save(args.total_steps)
+    run.finish(script="aca_online.py", method=method_label(args, blob, meta, changed), env=env_name, level=level,
+               env_id=env_id, dataset=meta.get("dataset"), seed=args.seed, steps=args.total_steps, settings=settings,
+               offline_normalized_score=offline_score(blob), offline_run_dir=meta.get("offline_run_dir"),
+               updates_per_s=timer.rate(), checkpoint=str(ckpt_path))
+
+
+
+def make_env(blob, args, env_id: str):
+    """The online env, its dimensions checked against the checkpoint's."""
+    env = envs.make_env(env_id)
+    obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
+    checkpoints.check_ckpt_env(blob, args.ckpt, env_id, obs_dim, act_dim)
+    return env, obs_dim, act_dim
+
+
+def networks(blob, r_init: str, args, in_dim: int, device, carry: bool):
+    """Algorithm 3's start from aligned.pt: pi from pi0, pi0 frozen, R (R == Z, or the offline Q
+    under --ablation) and its target, alpha = 1; their Adam optimisers, keyed by role as checkpoints
+    store them (`carry`: with the offline states aligned.pt carries, if any)."""
+    actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
+    actor0 = Actor.from_state(blob["actor_config"], blob["actor0"], device).requires_grad_(False)  # theta_0
+    rf = Twin(in_dim, bf16=args.bf16).to(device)
+    rf.load_state_dict(blob[r_init])
+    rf_target = copy.deepcopy(rf).requires_grad_(False)
+    log_alpha = torch.zeros(1, device=device, requires_grad=True)  # alpha reset to 1
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),
+                critic=torch.optim.Adam(rf.parameters(), lr=args.critic_lr, fused=True),
+                temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
+    if carry:  # the offline states travel only with align.py --carry-optimizers (the authors' code)
+        checkpoints.say_carried(checkpoints.carry_optimizers(opts, blob.get("optimizers", {})), "align.py --carry-optimizers")
+    return SimpleNamespace(actor=actor, actor0=actor0, rf=rf, rf_target=rf_target, log_alpha=log_alpha), opts
+
+
+def load_aligned(args):
+    """aligned.pt, validated; the env and level (flags override the checkpoint's), which checkpoint
+    entry R starts from (R_i == Z_i, Algorithm 2, or the offline Q_i under --ablation) and the run's name."""
+    blob = checkpoints.load_checkpoint(args.ckpt, phases=("aligned",),
+                                       instead="run align.py --ckpt <offline.pt> first and pass the aligned.pt it writes")
+    meta = dict(blob["meta"])
+    env_name, level = args.env or meta["env"], args.level or meta["level"]
+    info = envs.check_env_level(env_name, level)  # the level picks beta, k and the prefill
+    env_id = meta.get("env_id", info.env_id) if args.env is None else info.env_id
+    r_init = "rf" if args.ablation == "none" else "qf_offline"
+    if r_init not in blob:
+        why = (f"{args.ckpt} lacks R (rf), which align.py writes; align its offline checkpoint again with align.py"
+               if r_init == "rf" else f"--ablation {args.ablation} needs the offline Q, which {args.ckpt} does not keep; "
+               "align a checkpoint that has one (sac_ml.py or baselines/cql.py)")
+        raise cli.UserError(why)
+    script = "aca_online" if args.ablation == "none" else f"aca_{args.ablation.replace('-', '_')}"
+    return blob, meta, env_name, level, info, env_id, r_init, script
+
+
+def prefill_rows(args, blob, top_n: int):
+    """The dataset (only where a prefill needs it) and the rows of its top-N episodes."""
+    ds = datasets.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset) if top_n > 0 else None
+    prefill = top_episodes(ds, top_n) if ds is not None else []
+    if len(prefill) > args.buffer_size:
+        raise cli.UserError(f"the top-{top_n} episodes hold {len(prefill):,} transitions, more than --buffer-size "
+                            f"{args.buffer_size:,}: the prefill would be cut; raise --buffer-size or lower --top-n")
+    return ds, prefill
+
+
+def log_losses(run, out: dict, k: float, step: int) -> None:
+    run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
+                  "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
+                  "losses/alpha_loss": out["alpha_loss"].item(), "losses/actor_grad_norm": out["grad_norm"].item(),
+                  "losses/C_beta": out["c_beta"].mean().item(), "charts/k": k, "charts/SPS": run.sps(step)}, step)
+
+
+def note_stale_offline(run, args, blob) -> None:
+    """The aligned checkpoint holds all it needs; if its offline.pt changed since, the run says so."""
+    stale = checkpoints.source_changed(args.ckpt, blob)
+    if stale:
+        print(f"note: {stale}", flush=True)
+        run.note(offline_changed_since_alignment=stale)
+
+
+def announce(env_id: str, settings: dict, step0: int, buffer_size: int) -> None:
+    k0, K, k_min = settings["k0"], settings["K"], settings["k_min"]
+    k_updates = (k0 - k_min) * K * 1000.0 / k0 if k0 > k_min else 0.0  # k falls k0/(K*1000) per update
+    k_text = f"k {k0:g} -> {k_min:g} over {k_updates / 1000:g}k updates" if k_updates else f"k held at {k0:g}"
+    print(f"ACA online on {env_id}: beta {settings['beta']}, {k_text}, top-{settings['top_n']} episodes prefilled "
+          f"({settings['prefilled']} transitions)"
+          + (f"; resumed at step {step0}, the buffer holds {buffer_size}" if step0 else ""), flush=True)
+
+
+def offline_score(blob):
+    """The offline run's last normalised score, as aligned.pt carries it."""
+    evals = blob.get("offline_evals", [])
+    return evals[-1]["normalized_score"] if evals else None
+
+
+def method_label(args, blob, meta, changed: list) -> str:
+    """The method as the report names it; a run off the paper's defaults carries its variants (Table 8's
+    settings, then the other hyper-parameters, that differ)."""
     method = ("CQL->" if meta.get("offline_algo") == "cql" else "SAC->") + {
         "none": "ACA", "bc-only": "ACA (BC only)", "r-init-by-q": "ACA (R init by Q)"}[args.ablation]
-    variants = C.aligned_variants(blob) + changed
-    method += f" [{', '.join(variants)}]" if variants else ""  # variants of the paper's defaults stay apart
-    run.finish(script="aca_online.py", method=method, env=env_name, level=level, env_id=env_id,
-               dataset=meta.get("dataset"), seed=args.seed, steps=args.total_steps,
-               offline_normalized_score=offline_score, offline_run_dir=meta.get("offline_run_dir"),
-               settings=settings, updates_per_s=timer.rate(), checkpoint=str(ckpt_path))
+    variants = checkpoints.aligned_variants(blob) + changed + cli.changed_flags(args, (
+        "rho", "actor_lr", "critic_lr", "alpha_lr", "actor_grad_clip", "batch_size", "gamma", "tau"))
+    return method + (f" [{', '.join(variants)}]" if variants else "")
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
-import aca_common as C
+from aca_common import checkpoints, cli, datasets, envs, plots, replay, runs
 
 import numpy as np
 import torch
@@ -40,8 +40,8 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 @dataclass
-class Args(C.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+class Args(cli.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
 
     ckpt: str
     """offline checkpoint (offline.pt of sac_ml.py or baselines/cql.py)"""
@@ -158,14 +158,12 @@ class Actor(nn.Module):
 
 class Twin(nn.Module):
     """Twin MLPs [in, 256, 256, 1] as one batched ensemble: each layer is one batched matmul over
-    both members, with nn.Linear's default init per member. `detach=True` uses detached weights
-    (the actor's view of the critic). `bf16` runs the two hidden layers in bf16 (gradients reach
-    the fp32 weights; the output layer and all that follows stay fp32)."""
+    both members, with nn.Linear's default init per member."""
 
-    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2, bf16: bool = False):
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
         super().__init__()
         dims = [in_dim, hidden, hidden, 1]
-        self.n, self.hidden, self.bf16 = n, hidden, bf16
+        self.n, self.hidden = n, hidden
         self.w = nn.ParameterList()
         self.b = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:]):
@@ -173,16 +171,13 @@ class Twin(nn.Module):
             self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-    def forward(self, x: torch.Tensor, detach: bool = False, bf16: Optional[bool] = None) -> torch.Tensor:
-        """x: (B, in) -> (n, B); `bf16` overrides the module's choice for this call."""
-        w = [p.detach() for p in self.w] if detach else list(self.w)
-        b = [p.detach() for p in self.b] if detach else list(self.b)
-        if self.bf16 if bf16 is None else bf16:
-            x, w[:2], b[:2] = x.bfloat16(), [p.bfloat16() for p in w[:2]], [p.bfloat16() for p in b[:2]]
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, in) -> (n, B)."""
+        w, b = self.w, self.b
         # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous
         h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
         h = torch.relu(torch.baddbmm(b[1], h, w[1]))
-        return torch.baddbmm(b[2], h.to(w[2].dtype), w[2]).squeeze(-1)
+        return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
 
 
 def r_from_z(zf: Twin, act_dim: int) -> Twin:
@@ -214,10 +209,10 @@ def clip_beta(logp0: torch.Tensor, cb: torch.Tensor) -> torch.Tensor:
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
-    device = C.setup_torch(args.seed, args.threads, args.device)
+    args = cli.cli(Args, description=__doc__)
+    device = cli.setup_torch(args.seed, args.threads, args.device)
     blob, ds = load_offline(args)
-    C.check_batch(ds, args.batch_size)
+    datasets.check_batch(ds, args.batch_size)
     meta = dict(blob["meta"])
     env, level = args.env or meta["env"], args.level or meta["level"]
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
@@ -225,13 +220,13 @@ def main():
     if out_dir.resolve() != Path(args.ckpt).resolve().parent:  # a directory of its own, or its offline run's
         foreign = [f for f in ("run.json", "offline.pt", "online.pt", "summary.json", "evals.csv") if (out_dir / f).exists()]
         if foreign:
-            raise C.UserError(f"--run-dir {out_dir} holds another run ({', '.join(foreign)}); align.py writes beside "
+            raise cli.UserError(f"--run-dir {out_dir} holds another run ({', '.join(foreign)}); align.py writes beside "
                               "its own offline.pt or into a directory of its own: choose another --run-dir")
     if (out_dir / "aligned.pt").exists() and not args.overwrite:  # --resume continues a Z fit, never replaces
-        raise C.UserError(f"{out_dir / 'aligned.pt'} already exists; pass --overwrite to align again, or --run-dir "
+        raise cli.UserError(f"{out_dir / 'aligned.pt'} already exists; pass --overwrite to align again, or --run-dir "
                           "elsewhere")
     own = ("aligned.pt", "align_report.json", "align_figure1.png", "align_zfit.pt")
-    run = C.Run(out_dir, args, "align", resume=args.resume, overwrite=args.overwrite, track=args.track,
+    run = runs.Run(out_dir, args, "align", resume=args.resume, overwrite=args.overwrite, track=args.track,
                 ckpts=("align_zfit.pt",), inputs=(args.ckpt,), data=ds.identity(), record="align.json",
                 markers=("aligned.pt", "align_zfit.pt"), own=own, beside_input=True, tb_dir="align")
     actor0 = Actor.from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)  # theta_0
@@ -239,16 +234,28 @@ def main():
     data = tuple(torch.as_tensor(x, device=device) for x in (
         ds.observations, ds.actions, ds.rewards, ds.next_observations, ds.terminals.astype(np.float32)))
     t0 = time.time()
-    zf, steps = fit_z(run, args, blob, data, actor0, alpha_off, device)
-    rf, max_diff, g = align(zf, data[0], act_dim, obs_dim, args.seed, device)
+    zf, steps = fit_z(run, args, blob, data, actor0, alpha_off, device)  # Z from the offline run (Eqs. 13-15)
+
+    # ---- Algorithm 2, line by line -----------------------------------------------------------
+    rf = r_from_z(zf, act_dim)  # R_i(s, a) <- Z_i(s): exactly, for every action (Eq. 16)
+    pi, pi0 = blob["actor"], blob["actor"]  # theta_0 <- theta: pi0 is the offline policy, frozen; pi starts at it
+    rf_target = copy.deepcopy(rf)  # Rbar_i <- R_i: the target copy
+    log_alpha = torch.zeros(1)  # alpha <- 1
+    aligned = dict(actor_config=blob["actor_config"], actor=pi, actor0=pi0, rf=rf.state_dict(),
+                   rf_target=rf_target.state_dict(), zf=zf.state_dict(), log_temperature=log_alpha)
+    # kept: pi, pi0, R, Rbar and Z. Deleted: the offline Q and its target (kept aside as qf_offline only for
+    # the ablations and Figure 1), the offline temperature, and the offline Adam states (but --carry-optimizers)
+    # ------------------------------------------------------------------------------------------
+
+    max_diff, g = check_r_is_z(zf, rf, data[0], act_dim, obs_dim, args.seed, device)
     report = t0_report(args, blob, ds, level, data, actor0, zf, rf, steps, max_diff, g, alpha_off, device)
     report["seconds"] = time.time() - t0
     (out_dir / "align_report.json").write_text(json.dumps(report, indent=2))
     if args.figure:
-        ood_ds = C.resolve_dataset(env, level, args.ood_dataset, quiet=True) if args.ood_dataset else ds
+        ood_ds = datasets.resolve_dataset(env, level, args.ood_dataset, quiet=True) if args.ood_dataset else ds
         figure1(out_dir / "align_figure1.png", blob, actor0, rf, ds, ood_ds, report["beta"], device, args.seed)
     out = out_dir / "aligned.pt"
-    write_aligned(out, args, blob, meta, env, level, ds, zf, rf, report)
+    write_aligned(out, args, blob, meta, env, level, ds, aligned, report)
     (out_dir / "align_zfit.pt").unlink(missing_ok=True)
     run.close()
     print(f"aligned: max|R-Z| = {max_diff:.2e}, Bellman residual at t=0 = {report['bellman_residual_t0']:.4g} "
@@ -260,10 +267,10 @@ def main():
 
 def load_offline(args):
     """The offline checkpoint and its dataset; an unfinished offline run only with --allow-partial."""
-    blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
+    blob = checkpoints.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
                              instead="align.py takes an offline.pt from sac_ml.py or baselines/cql.py")
-    C.require_finished(blob, args.ckpt, args.allow_partial, "align")
-    return blob, C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
+    checkpoints.require_finished(blob, args.ckpt, args.allow_partial, "align")
+    return blob, datasets.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
 
 
 def fit_z(run, args, blob, data, actor0, alpha_off, device):
@@ -286,7 +293,7 @@ def fit_z(run, args, blob, data, actor0, alpha_off, device):
     gen = torch.Generator(device=device).manual_seed(args.seed)
     start = 0
     if run.resuming:
-        st = C.load_checkpoint(zfit_path, phases=("zfit",))
+        st = checkpoints.load_checkpoint(zfit_path, phases=("zfit",))
         zf.load_state_dict(st["zf"])
         opt.load_state_dict(st["optimizer"])
         gen.set_state(st["rng"])
@@ -295,11 +302,11 @@ def fit_z(run, args, blob, data, actor0, alpha_off, device):
         print(f"resumed the Z fit at step {start}", flush=True)
 
     def save(step):
-        C.save_checkpoint(zfit_path, "zfit", "align", blob["meta"], actor_config=blob["actor_config"],
+        checkpoints.save_checkpoint(zfit_path, "zfit", "align", blob["meta"], actor_config=blob["actor_config"],
                           actor=blob["actor"], zf=zf.state_dict(), optimizer=opt.state_dict(), rng=gen.get_state(),
                           step=step)
 
-    guard = C.FiniteGuard(args.check_every, zfit_path, (zf,))
+    guard = runs.FiniteGuard(args.check_every, zfit_path, (zf,))
     act_dim = act_t.shape[1]
     for it in run.steps(start, steps, save, desc="fit Z"):
         idx = torch.randint(0, len(obs_t), (args.batch_size,), device=device, generator=gen)
@@ -328,21 +335,20 @@ def fit_z(run, args, blob, data, actor0, alpha_off, device):
     return zf, steps
 
 
-def align(zf, obs_t, act_dim: int, obs_dim: int, seed: int, device):
-    """Algorithm 2: R_i from Z_i exactly (Eq. 16), checked on dataset states and random states with
-    random actions. Returns R, max |R - Z| over the check, and the generator the report goes on with."""
-    rf = r_from_z(zf, act_dim)
+def check_r_is_z(zf, rf, obs_t, act_dim: int, obs_dim: int, seed: int, device):
+    """R(s,a) == Z(s) (Eq. 16) on dataset states and random states with random actions. Returns
+    max |R - Z| over the check, and the generator the report goes on with."""
     g = torch.Generator(device="cpu").manual_seed(seed)
     m = min(4096, len(obs_t))
     s_test = torch.cat([obs_t[:m], torch.randn(m, obs_dim, generator=g).to(device) * obs_t.std(0) * 3 + obs_t.mean(0)])
     a_test = (torch.rand(2 * m, act_dim, generator=g) * 2 - 1).to(device)
-    with torch.no_grad():  # R(s,a) == Z(s) for dataset and random states, random actions
+    with torch.no_grad():
         z_test = zf(s_test)
         max_diff = (rf(torch.cat([s_test, a_test], -1)) - z_test).abs().max().item()
     # exact up to float rounding (a matmul over obs+act columns may sum in another order)
     if not max_diff <= 1e-5 * (1.0 + z_test.abs().max().item()):
         raise RuntimeError(f"alignment failed: max |R - Z| = {max_diff}")
-    return rf, max_diff, g
+    return max_diff, g
 
 
 def t0_report(args, blob, ds, level, data, actor0, zf, rf, steps, max_diff, g, alpha_off, device) -> dict:
@@ -350,8 +356,8 @@ def t0_report(args, blob, ds, level, data, actor0, zf, rf, steps, max_diff, g, a
     clipped and not), |C_beta| beside |Z| (Appendix G/H: the offline choice of beta) with a
     suggested beta, and what the alignment started from."""
     if args.beta is None and level not in TABLE_8_BETA:
-        raise C.UserError(f"the level of {ds.source} is unknown (neither its name nor its metadata says); pass "
-                          f"--level {{{','.join(C.LEVELS)}}} or --beta")
+        raise cli.UserError(f"the level of {ds.source} is unknown (neither its name nor its metadata says); pass "
+                          f"--level {{{','.join(envs.LEVELS)}}} or --beta")
     beta = args.beta if args.beta is not None else TABLE_8_BETA[level]
     obs_t, act_t, rew_t, nxt_t, done_t = data
     n = min(args.diag_samples, len(ds))
@@ -387,25 +393,23 @@ def t0_report(args, blob, ds, level, data, actor0, zf, rf, steps, max_diff, g, a
     )
 
 
-def write_aligned(out, args, blob, meta, env, level, ds, zf, rf, report) -> None:
-    """aligned.pt: pi0 (the policy, also its starting point), R and its target (both R at t=0),
-    Z, alpha = 1, the offline Adam states only with --carry-optimizers, the offline evaluations,
-    the drift diagnostic's states, the report, and the offline Q for the ablations."""
+def write_aligned(out, args, blob, meta, env, level, ds, aligned: dict, report) -> None:
+    """aligned.pt: Algorithm 2's networks (`aligned`), the offline Adam states only with
+    --carry-optimizers, the offline evaluations, the drift diagnostic's states, the report, and the
+    offline Q for the ablations."""
     optimizers = {}
     if args.carry_optimizers:  # the authors' code: every offline Adam state carried, by role
-        optimizers = {k: v for k, v in blob.get("optimizers", {}).items() if k in C.OPTIMIZER_ROLES}
+        optimizers = {k: v for k, v in blob.get("optimizers", {}).items() if k in checkpoints.OPTIMIZER_ROLES}
         print(f"carrying the offline Adam states of: {', '.join(optimizers) or 'none (the checkpoint has none)'}",
               flush=True)
-    payload = dict(actor_config=blob["actor_config"], actor=blob["actor"], actor0=blob["actor"],
-                   rf=rf.state_dict(), rf_target=copy.deepcopy(rf).state_dict(), zf=zf.state_dict(),
-                   log_temperature=torch.zeros(1), optimizers=optimizers, offline_evals=blob.get("evals", []),
-                   diag_states=C.diagnostic_states(ds, "cpu"), report=report)
+    payload = dict(aligned, optimizers=optimizers, offline_evals=blob.get("evals", []),
+                   diag_states=replay.diagnostic_states(ds, "cpu"), report=report)
     if "qf" in blob:  # kept aside for the ablations (R init by Q, BC only) and Figure 1
         payload.update(qf_offline=blob["qf"], qf_offline_target=blob.get("qf_target", blob["qf"]))
     meta.update(env=env, level=level, dataset=ds.source, offline_ckpt=str(args.ckpt),
-                offline_sha256=C.file_sha256(args.ckpt),  # which offline.pt this was made from, by content
+                offline_sha256=runs.file_sha256(args.ckpt),  # which offline.pt this was made from, by content
                 offline_algo=blob["algo"], offline_run_dir=str(Path(args.ckpt).resolve().parent))
-    C.save_checkpoint(out, "aligned", "align", meta, **payload)
+    checkpoints.save_checkpoint(out, "aligned", "align", meta, **payload)
 
 
 def t0_td_error(actor0, rf, rf_target, batch, beta: Optional[float], gamma: float, noise=None):
@@ -452,8 +456,8 @@ def figure1(path, blob, actor0, rf, ds, ood_ds, beta, device, seed):
                 q_of = qf_off(torch.cat([s, a], -1)).min(0).values.cpu().numpy() if qf_off is not None else None
             curves.append((q_of, q_al.cpu().numpy(), float(a_np[j])))
         rows.append((name, curves))
-    C.plot_q_vs_action(path, sweep.cpu().numpy(), rows)
+    plots.plot_q_vs_action(path, sweep.cpu().numpy(), rows)
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

@@ -17,7 +17,7 @@ next_observations, terminals, timeouts, infos/qpos, infos/qvel, infos/action_log
 
 Actions are SAMPLED from the stochastic policy, as D4RL did. The metadata holds the env id, the
 provenance, and the reference returns of a random and of the expert policy.
-The snapshots come from `python baselines/sac.py --snapshot-dir DIR` (agents/<env> by default).
+The snapshots come from `python agents/train_agent.py --snapshot-dir DIR` (agents/<env> by default).
 Existing files are never overwritten unless --overwrite. With --cache the levels go into the
 built-in cache under their cache-key names: what a script does on the first use of builtin:<env>-<level>.
 """
@@ -34,7 +34,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
-import aca_common as C
+from aca_common.agents import agent_manifest, agents_dir, load_manifest, pick_snapshots, write_manifest
+from aca_common.cli import Interrupted, UserError, cli, run_main, setup_torch
+from aca_common.datasets import D4RL_KEYS, Dataset, builtin_path, level_size, read_d4rl_hdf5, resolve_dataset
+from aca_common.envs import ENVS, LEVELS, check_env_level, evaluate, gym_module
+from aca_common.runs import progress
 
 import h5py
 import numpy as np
@@ -49,7 +53,7 @@ class Args:
     """environment: hopper, halfcheetah or walker2d"""
     out: str = "data"
     """output directory"""
-    levels: tuple[str, ...] = C.LEVELS
+    levels: tuple[str, ...] = LEVELS
     """levels to build"""
     steps_per_level: Optional[int] = None
     """transitions per level (medium-expert gets twice); default the D4RL sizes"""
@@ -77,7 +81,7 @@ class Args:
     """torch CPU threads"""
     replay_until: Optional[int] = None
     """rebuild an agent's replay buffer: medium-replay's recipe over the training run up to this step (not up to
-    medium), one transition per step, into <out>/<env>-replay-<step>.hdf5 (for baselines/sac.py --prefill)"""
+    medium), one transition per step, into <out>/<env>-replay-<step>.hdf5 (for agents/train_agent.py --prefill)"""
     replay_recipe: Literal["episodes", "chunks"] = "episodes"
     """medium-replay: episodes (each snapshot's share in whole episodes, one env, as a replay buffer holds them) or
     chunks (each share in 16 envs cut at the share's end: the recipe before, whose cut episodes score low)"""
@@ -101,15 +105,10 @@ class SquashedGaussian:
     def __init__(self, mu: torch.Tensor, log_std: torch.Tensor):
         self.mu, self.log_std = mu, log_std
 
-    def sample(self, noise: Optional[torch.Tensor] = None, with_u: bool = False):
-        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u (`with_u`: u too)."""
+    def sample(self, noise: Optional[torch.Tensor] = None):
+        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u."""
         u = self.mu + self.log_std.exp() * (torch.randn_like(self.mu) if noise is None else noise)
-        a, logp = torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
-        return (a, logp, u) if with_u else (a, logp)
-
-    def log_prob_u(self, u: torch.Tensor) -> torch.Tensor:
-        """log pi(tanh(u)|s) from the pre-tanh u (exact and differentiable in u)."""
-        return squashed_log_prob(self.mu, self.log_std, u)
+        return torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
 
     def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
         """log pi(a|s) of given actions in [-1, 1] (dataset actions, another policy's)."""
@@ -156,7 +155,7 @@ def rollout(policy, env_id: str, steps: int, seed: int, num_envs: int = 16, rand
     the action log-probs; `timeouts` marks the 1000-step limit, `terminals` a true termination.
     `whole_episodes`: every episode runs to its end (an env stops at the first episode end after
     `steps` transitions in all), so it returns `steps` or more and cuts no episode."""
-    gym = C.gym_module()
+    gym = gym_module()
     envs = [gym.make(env_id, max_episode_steps=max_episode_steps) for _ in range(num_envs)]
     gen = torch.Generator().manual_seed(seed)
     rng = np.random.default_rng(seed)
@@ -165,7 +164,7 @@ def rollout(policy, env_id: str, steps: int, seed: int, num_envs: int = 16, rand
     total = 0
     active = [True] * num_envs
     act_dim = envs[0].action_space.shape[0]
-    bar = C.progress(steps, 0, desc=f"rollout {'random' if random_actions else 'policy'} on {env_id}")
+    bar = progress(steps, 0, desc=f"rollout {'random' if random_actions else 'policy'} on {env_id}")
     while any(active) if whole_episodes else total < steps:
         if random_actions:
             act = rng.uniform(-1, 1, size=(num_envs, act_dim)).astype(np.float32)
@@ -223,7 +222,7 @@ def load_snapshot_policy(env: str, snap: dict, snapshots_dir: Path) -> Actor:
     try:
         blob = torch.load(f, map_location="cpu", weights_only=True)
     except Exception as e:
-        raise C.UserError(f"behaviour snapshot {f} cannot be read ({type(e).__name__}); re-train or re-checkout it") from None
+        raise UserError(f"behaviour snapshot {f} cannot be read ({type(e).__name__}); re-train or re-checkout it") from None
     actor = Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
     actor.eval()
     return actor
@@ -231,11 +230,11 @@ def load_snapshot_policy(env: str, snap: dict, snapshots_dir: Path) -> Actor:
 
 def reference_returns(env: str, snapshots_dir: Path, episodes: int = 20, seed: int = 10_000) -> tuple:
     """(random-policy return, expert-policy return), each averaged over `episodes` episodes."""
-    man = C.load_manifest(snapshots_dir)
-    expert = load_snapshot_policy(env, C.pick_snapshots(man)["expert"], snapshots_dir)
-    env_id = C.ENVS[env].env_id
-    r_rand = C.evaluate(None, env_id, episodes, seed, random_actions=True)[0].mean()
-    r_exp = C.evaluate(expert, env_id, episodes, seed)[0].mean()
+    man = load_manifest(snapshots_dir)
+    expert = load_snapshot_policy(env, pick_snapshots(man)["expert"], snapshots_dir)
+    env_id = ENVS[env].env_id
+    r_rand = evaluate(None, env_id, episodes, seed, random_actions=True)[0].mean()
+    r_exp = evaluate(expert, env_id, episodes, seed)[0].mean()
     return float(r_rand), float(r_exp)
 
 
@@ -247,14 +246,14 @@ def build_level(env: str, level: str, out_path, snapshots=None, steps_per_level:
     whole episodes in one env, in training order (a share overshot by its last episode is taken from
     the next one), and cuts only the file's last episode at D4RL's size: what a replay buffer holds.
     `replay_until`: medium-replay of the training run up to that step instead of up to medium."""
-    info = C.check_env_level(env, level)
-    snapshots = Path(snapshots) if snapshots is not None else C.agents_dir() / env
+    info = check_env_level(env, level)
+    snapshots = Path(snapshots) if snapshots is not None else agents_dir() / env
     if not (snapshots / "manifest.json").is_file():
-        raise C.UserError(f"no manifest.json in snapshot dir {snapshots}; train with `python baselines/sac.py "
+        raise UserError(f"no manifest.json in snapshot dir {snapshots}; train with `python agents/train_agent.py "
                         f"--env {env} --random-steps 5000 --snapshot-dir {snapshots}`")
-    man = C.load_manifest(snapshots)
-    picks = C.pick_snapshots(man)
-    n = replay_until if replay_until is not None else C.level_size(env, level, steps_per_level)  # one row per step
+    man = load_manifest(snapshots)
+    picks = pick_snapshots(man)
+    n = replay_until if replay_until is not None else level_size(env, level, steps_per_level)  # one row per step
     if level == "random":
         parts = [(None, n, True)]
     elif level in ("medium", "expert"):
@@ -335,7 +334,7 @@ def concat_levels(parts: list, out_path) -> Path:
     with h5py.File(tmp, "w") as f:
         srcs = [h5py.File(p.path, "r") for p in parts]
         try:
-            for key in C.D4RL_KEYS + ("next_observations", "infos/qpos", "infos/qvel", "infos/action_log_probs"):
+            for key in D4RL_KEYS + ("next_observations", "infos/qpos", "infos/qvel", "infos/action_log_probs"):
                 f.create_dataset(key, data=np.concatenate([g[key][()] for g in srcs]), compression="gzip")
             md = f.create_group("metadata")
             for k, v in srcs[0]["metadata"].attrs.items():
@@ -356,7 +355,7 @@ def stop_build(signum, frame) -> None:
     """SIGINT / SIGTERM: remove the unfinished file and stop with one line (exit 128 + the signal)."""
     for f in UNFINISHED:
         Path(f).unlink(missing_ok=True)
-    raise C.Interrupted(f"{signal.Signals(signum).name} stopped the build; no unfinished file is left; run the same "
+    raise Interrupted(f"{signal.Signals(signum).name} stopped the build; no unfinished file is left; run the same "
                         "command again to build", signum)
 
 
@@ -364,14 +363,14 @@ def install(tmp: Path, out_path: Path, env: str, level: str) -> None:
     """Validate a written file as every script reads it, then rename it into place; a file that
     fails validation is removed, never left where the next run would find it."""
     try:
-        C.read_d4rl_hdf5(tmp, env, level)
+        read_d4rl_hdf5(tmp, env, level)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
     os.replace(tmp, out_path)
 
 
-def complete_episodes(ds: C.Dataset, max_steps: int = 1000) -> np.ndarray:
+def complete_episodes(ds: Dataset, max_steps: int = 1000) -> np.ndarray:
     """Which episodes are whole: ended by a termination or by the env's time limit (`max_steps`).
     The others are cut by the step budget (each rollout env's last episode), and their returns
     are not an episode's."""
@@ -383,10 +382,10 @@ def describe(path, env: str, level: str) -> str:
     mean return and D4RL- / own-reference-normalised scores, of its complete episodes for a level
     rolled out from one policy, of all its episodes for medium-replay (many short rollouts, one per
     snapshot and env, whose complete episodes are mostly the early failures)."""
-    return describe_dataset(C.read_d4rl_hdf5(path, env, level), path)
+    return describe_dataset(read_d4rl_hdf5(path, env, level), path)
 
 
-def describe_dataset(ds: C.Dataset, name) -> str:
+def describe_dataset(ds: Dataset, name) -> str:
     """`describe`'s line for a dataset already read (any source; its own level decides the mean)."""
     level = ds.level
     rets, whole = ds.episode_returns(), complete_episodes(ds)
@@ -407,14 +406,14 @@ def measure_snapshots(env: str, snaps: Path, episodes: int, seed: int) -> None:
     mf = snaps / "manifest.json"
     man = json.loads(mf.read_text())
     for snap in man["snapshots"]:
-        rets, _ = C.evaluate(load_snapshot_policy(env, snap, snaps), C.ENVS[env].env_id, episodes, seed,
+        rets, _ = evaluate(load_snapshot_policy(env, snap, snaps), ENVS[env].env_id, episodes, seed,
                              deterministic=False)
         snap.update(sampled_return=float(rets.mean()), sampled_return_std=float(rets.std()), sampled_episodes=episodes)
         print(f"{snap['file']}: sampled {rets.mean():.1f} +- {rets.std():.1f} (deterministic {snap['eval_return']:.1f})",
               flush=True)
-    C.write_manifest(snaps, man)
-    picks = C.pick_snapshots(dict(man, pinned={}))
-    pins = C.load_manifest(snaps).get("pinned", {})
+    write_manifest(snaps, man)
+    picks = pick_snapshots(dict(man, pinned={}))
+    pins = load_manifest(snaps).get("pinned", {})
     for lv in ("medium", "expert"):
         p = picks[lv]
         note = "" if pins.get(lv) in (None, p["file"]) else f" (levels.json pins {pins[lv]}: update it to re-pin)"
@@ -422,63 +421,63 @@ def measure_snapshots(env: str, snaps: Path, episodes: int, seed: int) -> None:
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
+    args = cli(Args, description=__doc__)
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, stop_build)
-    C.setup_torch(args.seed, args.threads, "cpu")
-    C.check_env_level(args.env, "medium")
+    setup_torch(args.seed, args.threads, "cpu")
+    check_env_level(args.env, "medium")
     for level in args.levels:
-        C.check_env_level(args.env, level)
+        check_env_level(args.env, level)
     if args.files and not args.describe:
-        raise C.UserError("--files names datasets for --describe; add --describe")
+        raise UserError("--files names datasets for --describe; add --describe")
     if args.describe and args.files:  # any datasets, D4RL's among them: the same line
         for spec in args.files:
-            print(describe_dataset(C.resolve_dataset(args.env, None, spec, quiet=True), spec), flush=True)
+            print(describe_dataset(resolve_dataset(args.env, None, spec, quiet=True), spec), flush=True)
         return
     if args.describe:  # files already built: no behaviour agent needed
         files = {lv: Path(args.out) / f"{args.env}-{lv}.hdf5" for lv in args.levels}
         missing = [str(p) for p in files.values() if not p.is_file()]
         if missing:
-            raise C.UserError(f"--describe: no {', '.join(missing)}; build them first (drop --describe), or pass --out / --levels")
+            raise UserError(f"--describe: no {', '.join(missing)}; build them first (drop --describe), or pass --out / --levels")
         for lv, p in files.items():
             print(describe(p, args.env, lv), flush=True)
         return
-    snaps = Path(args.snapshots) if args.snapshots else C.agents_dir() / args.env
+    snaps = Path(args.snapshots) if args.snapshots else agents_dir() / args.env
     if args.snapshots is None:
-        C.agent_manifest(args.env)  # says which command builds the agent when none is committed
+        agent_manifest(args.env)  # says which command builds the agent when none is committed
     elif not (snaps / "manifest.json").is_file():
-        raise C.UserError(f"no manifest.json in {snaps}; train with `python baselines/sac.py --snapshot-dir {snaps}`")
+        raise UserError(f"no manifest.json in {snaps}; train with `python agents/train_agent.py --snapshot-dir {snaps}`")
     if args.measure_snapshots:
         return measure_snapshots(args.env, snaps, args.measure_episodes, args.seed)
     out = Path(args.out)
     if args.replay_until is not None:
         if args.cache or args.steps_per_level is not None:
-            raise C.UserError("--replay-until writes one transition per training step into --out; drop --cache / "
+            raise UserError("--replay-until writes one transition per training step into --out; drop --cache / "
                               "--steps-per-level")
         if args.replay_until <= 0:
-            raise C.UserError(f"--replay-until {args.replay_until}: give the agent's step (a positive number)")
+            raise UserError(f"--replay-until {args.replay_until}: give the agent's step (a positive number)")
         targets = {"medium-replay": out / f"{args.env}-replay-{args.replay_until}.hdf5"}
     elif args.cache:  # the built-in cache, under the names scripts look for; present levels are kept
         if args.replay_recipe != "episodes":
-            raise C.UserError("--cache builds the built-in data, whose medium-replay is in whole episodes; drop "
+            raise UserError("--cache builds the built-in data, whose medium-replay is in whole episodes; drop "
                               "--replay-recipe, or build the other recipe into --out")
         if args.snapshots is not None or args.steps_per_level is not None:
-            raise C.UserError("--cache builds the committed agent's levels at D4RL sizes; drop --snapshots / "
+            raise UserError("--cache builds the committed agent's levels at D4RL sizes; drop --snapshots / "
                               "--steps-per-level, or build into --out instead")
         levels = set(args.levels) | ({"medium", "expert"} if "medium-expert" in args.levels else set())
-        targets = {lv: C.builtin_path(args.env, lv) for lv in sorted(levels) if not C.builtin_path(args.env, lv).is_file()}
+        targets = {lv: builtin_path(args.env, lv) for lv in sorted(levels) if not builtin_path(args.env, lv).is_file()}
         for p in targets.values():
             p.parent.mkdir(parents=True, exist_ok=True)
     else:
         targets = {lv: out / f"{args.env}-{lv}.hdf5" for lv in args.levels}
     existing = [str(p) for p in targets.values() if p.exists()]
     if existing and not args.overwrite:
-        raise C.UserError(f"{', '.join(existing)} already exist; pass --overwrite or another --out")
-    man = C.load_manifest(snaps)
+        raise UserError(f"{', '.join(existing)} already exist; pass --overwrite or another --out")
+    man = load_manifest(snaps)
     refs = tuple(man["reference_returns"]) if "reference_returns" in man else \
         reference_returns(args.env, snaps, episodes=args.ref_episodes)
     print(f"reference returns: random {refs[0]:.1f}, expert {refs[1]:.1f}", flush=True)
-    picks = C.pick_snapshots(man)
+    picks = pick_snapshots(man)
     print(f"medium = {picks['medium']['file']} (eval {picks['medium']['eval_return']:.0f}), "
           f"expert = {picks['expert']['file']} (eval {picks['expert']['eval_return']:.0f})", flush=True)
     tmpdir = None
@@ -492,12 +491,12 @@ def main():
                 if lv in targets:  # built above (levels are built in order, medium-expert last)
                     src = targets[lv]
                 elif args.cache:  # already in the cache
-                    src = C.builtin_path(args.env, lv)
+                    src = builtin_path(args.env, lv)
                 else:
                     tmpdir = tmpdir or Path(tempfile.mkdtemp(prefix="aca-mx-"))
                     src = build_level(args.env, lv, tmpdir / f"{lv}.hdf5", snaps, args.steps_per_level, args.seed,
                                       refs, args.replay_recipe)
-                parts.append(C.read_d4rl_hdf5(src, args.env, lv))
+                parts.append(read_d4rl_hdf5(src, args.env, lv))
             concat_levels(parts, path)
         else:
             build_level(args.env, level, path, snapshots=snaps, steps_per_level=args.steps_per_level, seed=args.seed,
@@ -508,4 +507,4 @@ def main():
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    run_main(main)

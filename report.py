@@ -46,7 +46,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional
 
-import aca_common as C
+from aca_common.checkpoints import load_checkpoint
+from aca_common.cli import UserError, cli, run_main
+from aca_common.datasets import trained_data
+from aca_common.envs import LEVELS
+from aca_common.runs import read_evals
 from aca_common import plots
 
 import numpy as np
@@ -120,7 +124,7 @@ def read_diagnostics(run_dir: Path) -> dict:
                 if r.get("phase", "online") == "online":
                     out[int(r["step"])] = {k: float(v) for k, v in r.items() if k not in ("phase", "step") and v != ""}
         except (KeyError, TypeError, ValueError, csv.Error):
-            raise C.UserError(f"{f} is truncated or not a diagnostics.csv (a row lacks a step or has a non-number); "
+            raise UserError(f"{f} is truncated or not a diagnostics.csv (a row lacks a step or has a non-number); "
                               "re-run or --resume that run, or move it out of the report's folders") from None
     return out
 
@@ -131,7 +135,7 @@ def read_summary(f: Path) -> dict:
     except (json.JSONDecodeError, UnicodeDecodeError):
         s = None
     if not isinstance(s, dict):
-        raise C.UserError(f"{f} is truncated or not a run's summary (JSON object); re-run or --resume that run, or "
+        raise UserError(f"{f} is truncated or not a run's summary (JSON object); re-run or --resume that run, or "
                           "move it out of the report's folders")
     return s
 
@@ -143,7 +147,7 @@ def collect(run_dirs, offline_dirs=()) -> list:
     for root in run_dirs:
         root = Path(root)
         if not root.exists():
-            raise C.UserError(f"{root} does not exist")
+            raise UserError(f"{root} does not exist")
         found += [f.parent.resolve() for m in RUN_FILES for f in root.rglob(m)]  # every run dir, to list what is left out
         for ckpt in sorted(root.rglob("online.pt")):  # an online run without a summary has not finished
             if not (ckpt.parent / "summary.json").is_file():
@@ -159,9 +163,9 @@ def collect(run_dirs, offline_dirs=()) -> list:
                 continue
             missing = [k for k in ("seed", "final_normalized_score") if k not in s]
             if missing:
-                raise C.UserError(f"{summ} lacks {', '.join(missing)}; re-run or --resume that run, or move it out of "
+                raise UserError(f"{summ} lacks {', '.join(missing)}; re-run or --resume that run, or move it out of "
                                   "the report's folders")
-            ev = C.read_evals(d)
+            ev = read_evals(d)
             online = [e for e in ev if e["phase"] == "online"]
             offline = [e for e in ev if e["phase"] == "offline"]  # AWAC keeps both phases in one dir
             od = None
@@ -171,7 +175,7 @@ def collect(run_dirs, offline_dirs=()) -> list:
                     od = next((p / od.name for p in (d.parent, *map(Path, offline_dirs)) if (p / od.name).is_dir()),
                               d.parent / od.name)
             if not offline and od is not None:
-                offline = [e for e in C.read_evals(od) if e["phase"] == "offline"]
+                offline = [e for e in read_evals(od) if e["phase"] == "offline"]
                 if not offline:
                     no_curve.append((d, Path(s["offline_run_dir"]).name))
             # the data file: the run's own record, else its offline run's (an online run that read no data)
@@ -245,7 +249,7 @@ def collect(run_dirs, offline_dirs=()) -> list:
             why = "not finished: no summary.json"
         print(f"left out ({why}): {d}", flush=True)
     if not recs:
-        raise C.UserError(f"no finished online runs (summary.json with a method) under {', '.join(map(str, run_dirs))}")
+        raise UserError(f"no finished online runs (summary.json with a method) under {', '.join(map(str, run_dirs))}")
     return recs
 
 
@@ -263,8 +267,8 @@ def offline_data(od: Path) -> Optional[dict]:
             return data
     if (od / "offline.pt").is_file():
         try:
-            return C.trained_data(C.load_checkpoint(od / "offline.pt")["meta"])
-        except C.UserError:
+            return trained_data(load_checkpoint(od / "offline.pt")["meta"])
+        except UserError:
             return None
     return None
 
@@ -343,7 +347,7 @@ def table2(recs, out: Path) -> str:
     for r in recs:
         cells[(r["dataset"], r["method"])].append(r)
     methods = ordered({r["method"] for r in recs})
-    level_rank = {lv: i for i, lv in enumerate(C.LEVELS)}
+    level_rank = {lv: i for i, lv in enumerate(LEVELS)}
     datasets = sorted({r["dataset"] for r in recs},
                       key=lambda d: (level_rank.get(d.split("-", 1)[1].split(" ")[0], 9), d))
     env_level = {r["dataset"]: (r["env"], r["level"]) for r in recs}
@@ -527,7 +531,7 @@ def figure2(recs, out: Path) -> Path:
 
     methods = ordered({r["method"] for r in recs})
     styles = plots.method_styles(methods)
-    level_rank = {lv: i for i, lv in enumerate(C.LEVELS)}
+    level_rank = {lv: i for i, lv in enumerate(LEVELS)}
     panels = {}  # (level, env column: the dataset less its level) -> its runs
     for r in recs:
         panels.setdefault((r["level"], r["dataset"].replace(f"-{r['level']}", "", 1)), []).append(r)
@@ -646,7 +650,7 @@ def results_table(recs, out: Path, methods=README_METHODS, first: int = 20) -> s
     for r in recs:
         cells[(r["dataset"], r["method"])].append(r)
     env_level = {r["dataset"]: (r["env"], r["level"]) for r in recs}
-    level_rank = {lv: i for i, lv in enumerate(C.LEVELS)}
+    level_rank = {lv: i for i, lv in enumerate(LEVELS)}
     datasets = sorted({r["dataset"] for r in recs if r["method"] in methods},
                       key=lambda d: (level_rank.get(env_level[d][1], 9), d))
     head = (["dataset", "seeds"] + [f"{m} {w}" for m in methods for w in ("paper", "ours")]
@@ -702,7 +706,7 @@ def write_into(path: Path, table: str) -> None:
     """Put `table` between the BEGIN and END markers of the Markdown file `path` (the README)."""
     text = path.read_text() if path.is_file() else ""
     if BEGIN not in text or END not in text or text.index(BEGIN) > text.index(END):
-        raise C.UserError(f"--into {path}: the file has no '{BEGIN}' ... '{END}' block to write the table into; "
+        raise UserError(f"--into {path}: the file has no '{BEGIN}' ... '{END}' block to write the table into; "
                           "add the two marker lines where the table goes")
     head, rest = text.split(BEGIN, 1)
     tail = rest.split(END, 1)[1]
@@ -726,21 +730,21 @@ def report_sources(marker: Path) -> Optional[list]:
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
+    args = cli(Args, description=__doc__)
     if not args.run_dirs:
-        raise C.UserError("name the run directories to report on: python report.py runs/sweep --out runs/sweep-report")
+        raise UserError("name the run directories to report on: python report.py runs/sweep --out runs/sweep-report")
     recs = collect(args.run_dirs, args.offline_dirs)
     out = Path(args.out)
     if out.exists() and not out.is_dir():
-        raise C.UserError(f"--out {out} is a file; pass a directory")
+        raise UserError(f"--out {out} is a file; pass a directory")
     sources = sorted(os.path.relpath(Path(d).resolve(), out.resolve()) for d in args.run_dirs)
     foreign = [f for f in OUTPUTS if (out / f).exists()] if not (out / MARKER).is_file() else []
     if foreign and not args.overwrite:
-        raise C.UserError(f"{out} already holds {', '.join(foreign)} that report.py did not write; pass --overwrite "
+        raise UserError(f"{out} already holds {', '.join(foreign)} that report.py did not write; pass --overwrite "
                           "or another --out")
     before = report_sources(out / MARKER)
     if before is not None and before != sources and not args.overwrite:
-        raise C.UserError(f"{out} holds the report of {', '.join(before)}, not of {', '.join(sources)}; pass --overwrite "
+        raise UserError(f"{out} holds the report of {', '.join(before)}, not of {', '.join(sources)}; pass --overwrite "
                           "to replace it, or another --out")
     out.mkdir(parents=True, exist_ok=True)
     (out / MARKER).write_text(json.dumps(dict(written_by="report.py", outputs=list(OUTPUTS), run_dirs=sources),
@@ -765,4 +769,4 @@ def main():
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    run_main(main)

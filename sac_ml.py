@@ -14,8 +14,8 @@ Where the paper and the authors' code differ (see --help of each flag):
                code    ... - alpha log pi(a'|s') as well (authors' code)
                consistent  y_Z = r + g(1-d) min Z(s'): the online target of Eq. 31 at t=0
                            (alpha = 1, k = 1, pi = pi0), so the aligned critic starts with no TD bias
-  --update-order authors  temperature, critics, Z, actor, each seeing the last one's step (default: `update`)
-                 paper    temperature, critics, actor, Z (Algorithm 1)         (`update_variant`)
+  --update-order authors  temperature, critics, Z, actor, each seeing the last one's step (default)
+                 paper    temperature, critics, actor, Z (Algorithm 1)
                  joint    every loss on one parameter snapshot, one optimiser step (rlkit's order)
 
 Transitions: the dataset's next_observations; timeouts are not terminals (we bootstrap).
@@ -27,9 +27,10 @@ import copy
 import math
 import shlex
 from dataclasses import dataclass
+from types import SimpleNamespace
 from typing import Literal, Optional
 
-import aca_common as C
+from aca_common import cli, datasets, replay, runs
 
 import numpy as np
 import torch
@@ -38,8 +39,8 @@ import torch.nn.functional as F
 
 
 @dataclass
-class Args(C.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+class Args(cli.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
 
     env: str = "hopper"
     """environment: hopper, halfcheetah or walker2d"""
@@ -92,7 +93,7 @@ class Args(C.RunFlags):
     bf16: bool = False
     """run the twin critics' hidden layers in bf16 (output layers, losses and log-probs stay fp32; see benchmarks/RESULTS.md)"""
     compile: bool = False
-    """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
+    """run the update under torch.compile (each loss its own graph): same losses; on a CPU faster for CQL only (docs/speed.md)"""
     force_bf16: bool = False
     """run --bf16 even where bf16 is not native (an AVX2-only CPU, where it is about 12x slower than fp32)"""
 
@@ -115,15 +116,10 @@ class SquashedGaussian:
     def __init__(self, mu: torch.Tensor, log_std: torch.Tensor):
         self.mu, self.log_std = mu, log_std
 
-    def sample(self, noise: Optional[torch.Tensor] = None, with_u: bool = False):
-        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u (`with_u`: u too)."""
+    def sample(self, noise: Optional[torch.Tensor] = None):
+        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u."""
         u = self.mu + self.log_std.exp() * (torch.randn_like(self.mu) if noise is None else noise)
-        a, logp = torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
-        return (a, logp, u) if with_u else (a, logp)
-
-    def log_prob_u(self, u: torch.Tensor) -> torch.Tensor:
-        """log pi(tanh(u)|s) from the pre-tanh u (exact and differentiable in u)."""
-        return squashed_log_prob(self.mu, self.log_std, u)
+        return torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
 
     def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
         """log pi(a|s) of given actions in [-1, 1] (dataset actions, another policy's)."""
@@ -154,13 +150,6 @@ class Actor(nn.Module):
     def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
         mu, log_std = self(obs)
         return torch.tanh(mu if deterministic else mu + log_std.exp() * torch.randn_like(mu))
-
-    @staticmethod
-    def from_state(config: dict, state: dict, device) -> "Actor":
-        """An actor from a checkpoint's actor_config and actor entries."""
-        actor = Actor(**config).to(device)
-        actor.load_state_dict(state)
-        return actor
 
 
 class Twin(nn.Module):
@@ -243,60 +232,61 @@ def actor_loss_fn(net, pi_s, s, a, alpha, omega, lambda_form):
 
 
 def update(net, opts, batch, args, target_entropy) -> dict:
-    """One SAC+ML iteration (Algorithm 1) in the authors' order: temperature, critics, Z, actor,
-    each seeing the previous one's step; returns the losses. Each `opts.step(loss, role)` is one
-    optimiser step of that loss. pi(.|s) and pi(.|s') are computed once for the targets; the actor's
-    loss makes its own forward inside its step (each loss draws its own actions, as the authors'
-    code does). --update-order paper / joint run `update_variant` instead."""
-    if args.update_order != "authors":
-        return update_variant(net, opts, batch, args, target_entropy)
-    s, a = batch[0], batch[1]
+    """One SAC+ML iteration (Algorithm 1); returns the losses. pi(.|s) and pi(.|s') are computed once
+    for the targets; the actor's loss makes its own forward (each loss draws its own actions, as the
+    authors' code does). --update-order:
+      authors  temperature, critics, Z, actor, each seeing the previous one's step (the default)
+      paper    Z after the actor (Algorithm 1), on the stepped policy
+      joint    every loss on one parameter snapshot, one backward, every optimiser steps (rlkit's order)"""
+    s, a, s2 = batch[0], batch[1], batch[3]
     with torch.no_grad():
-        pi_s, pi_s2 = net.actor.dist(s), net.actor.dist(batch[3])
-    a_loss = opts.step(lambda: alpha_loss_fn(net, pi_s, target_entropy), "temperature")  # temperature (11)
-    alpha = net.log_alpha.detach().exp()
-    q_loss, q = opts.step(lambda: critic_loss_fn(net, batch, pi_s2, alpha, args.gamma), "critic")  # critics (9)-(10)
-    z_loss, z_res = opts.step(lambda: z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target), "z")  # Z (13)-(15)
-    pi_loss, ml, lam = opts.step(lambda: actor_loss_fn(net, net.actor.dist(s), s, a, alpha, args.omega,
-                                                       args.lambda_form), "actor")  # actor (7)-(8)
+        pi_s, pi_s2 = net.actor.dist(s), net.actor.dist(s2)
+    if args.update_order == "joint":
+        alpha = net.log_alpha.detach().exp()
+        alpha_loss = alpha_loss_fn(net, pi_s, target_entropy)
+        qf_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
+        z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
+        actor_loss, ml, lam = actor_loss_fn(net, net.actor.dist(s), s, a, alpha, args.omega, args.lambda_form)
+        for opt in opts.values():
+            opt.zero_grad()
+        (alpha_loss + qf_loss + z_loss + actor_loss).backward()
+        for opt in opts.values():
+            opt.step()
+    else:
+        alpha_loss = alpha_loss_fn(net, pi_s, target_entropy)  # temperature (11)
+        opts["temperature"].zero_grad()
+        alpha_loss.backward()
+        opts["temperature"].step()
+        alpha = net.log_alpha.detach().exp()
+
+        qf_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)  # critics (9)-(10)
+        opts["critic"].zero_grad()
+        qf_loss.backward()
+        opts["critic"].step()
+
+        if args.update_order == "authors":  # Z (13)-(15) before the actor
+            z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
+            opts["z"].zero_grad()
+            z_loss.backward()
+            opts["z"].step()
+
+        actor_loss, ml, lam = actor_loss_fn(net, net.actor.dist(s), s, a, alpha, args.omega, args.lambda_form)  # (7)-(8)
+        opts["actor"].zero_grad()
+        actor_loss.backward()
+        opts["actor"].step()
+
+        if args.update_order == "paper":  # Z (13)-(15) after the actor, on the stepped policy
+            with torch.no_grad():
+                pi_s, pi_s2 = net.actor.dist(s), net.actor.dist(s2)
+            z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
+            opts["z"].zero_grad()
+            z_loss.backward()
+            opts["z"].step()
     with torch.no_grad():  # Polyak on the Q targets
         for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
             t.lerp_(p, args.tau)
-    return dict(alpha_loss=a_loss, qf_loss=q_loss, q=q, z_loss=z_loss, z_res=z_res, actor_loss=pi_loss, ml=ml,
-                lam=lam, alpha=alpha)
-
-
-def update_variant(net, opts, batch, args, target_entropy) -> dict:
-    """The two other orders of --update-order, each changing one thing against `update`:
-      paper  Z steps after the actor (Algorithm 1), so Z's loss sees the stepped policy;
-      joint  every loss on one parameter snapshot and one optimiser step each (rlkit's order)."""
-    s, a = batch[0], batch[1]
-    with torch.no_grad():
-        pi_s, pi_s2 = net.actor.dist(s), net.actor.dist(batch[3])
-    if args.update_order == "joint":
-        alpha = net.log_alpha.detach().exp()
-
-        def all_losses():
-            a_loss = alpha_loss_fn(net, pi_s, target_entropy)
-            q_loss, q = critic_loss_fn(net, batch, pi_s2, alpha, args.gamma)
-            z_loss, z_res = z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target)
-            pi_loss, ml, lam = actor_loss_fn(net, net.actor.dist(s), s, a, alpha, args.omega, args.lambda_form)
-            return a_loss + q_loss + z_loss + pi_loss, a_loss, q_loss, q, z_loss, z_res, pi_loss, ml, lam
-        _, a_loss, q_loss, q, z_loss, z_res, pi_loss, ml, lam = opts.step(all_losses, *opts)
-    else:  # paper
-        a_loss = opts.step(lambda: alpha_loss_fn(net, pi_s, target_entropy), "temperature")
-        alpha = net.log_alpha.detach().exp()
-        q_loss, q = opts.step(lambda: critic_loss_fn(net, batch, pi_s2, alpha, args.gamma), "critic")
-        pi_loss, ml, lam = opts.step(lambda: actor_loss_fn(net, net.actor.dist(s), s, a, alpha, args.omega,
-                                                           args.lambda_form), "actor")
-        with torch.no_grad():  # Z sees the stepped actor
-            pi_s, pi_s2 = net.actor.dist(s), net.actor.dist(batch[3])
-        z_loss, z_res = opts.step(lambda: z_loss_fn(net, batch, pi_s, pi_s2, alpha, args.gamma, args.z_target), "z")
-    with torch.no_grad():
-        for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
-            t.lerp_(p, args.tau)
-    return dict(alpha_loss=a_loss, qf_loss=q_loss, q=q, z_loss=z_loss, z_res=z_res, actor_loss=pi_loss, ml=ml,
-                lam=lam, alpha=alpha)
+    return dict(alpha_loss=alpha_loss.detach(), qf_loss=qf_loss.detach(), q=q.detach(), z_loss=z_loss.detach(),
+                z_res=z_res.detach(), actor_loss=actor_loss.detach(), ml=ml.detach(), lam=lam, alpha=alpha)
 
 
 def diagnostics(out: dict) -> dict:
@@ -307,12 +297,12 @@ def diagnostics(out: dict) -> dict:
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
-    device = C.setup_torch(args.seed, args.threads, args.device)
-    ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
-    C.check_batch(ds, args.batch_size)
-    run = C.Run.of(args, "sac_ml", args.env, ds.level, args.dataset, ckpts=("offline.pt",), total_steps=args.total_steps,
-                   data=ds.identity(), env_id=ds.env_id, later=C.ALIGN_OUTPUTS)
+    args = cli.cli(Args, description=__doc__)
+    device = cli.setup_torch(args.seed, args.threads, args.device)
+    ds = datasets.resolve_dataset(args.env, args.level, args.dataset, args.download)
+    datasets.check_batch(ds, args.batch_size)
+    run = runs.Run.of(args, "sac_ml", args.env, ds.level, args.dataset, ckpts=("offline.pt",), total_steps=args.total_steps,
+                   data=ds.identity(), env_id=ds.env_id, later=runs.ALIGN_OUTPUTS)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
 
     actor = Actor(obs_dim, act_dim, log_std_min=args.log_std_min).to(device)
@@ -320,14 +310,14 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     zf = Twin(obs_dim, bf16=args.bf16).to(device)  # Z_1, Z_2 (no target network: semi-gradient, Eq. 14)
     log_alpha = torch.tensor([float(np.log(args.init_alpha))], device=device, requires_grad=True)
-    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
-                        critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
-                        z=torch.optim.Adam(zf.parameters(), lr=args.z_lr, fused=True),
-                        temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
+                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
+                z=torch.optim.Adam(zf.parameters(), lr=args.z_lr, fused=True),
+                temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
     target_entropy = -float(act_dim)  # H_bar = |A| (Table 9), standard SAC target entropy -|A|
-    net = C.Nets(actor=actor, qf=qf, qf_target=qf_target, zf=zf, log_alpha=log_alpha)
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, zf=zf, log_alpha=log_alpha)
 
-    rb = C.ReplayBuffer(obs_dim, act_dim, len(ds), device)
+    rb = replay.ReplayBuffer(obs_dim, act_dim, len(ds), device)
     rb.add_dataset(ds)
     ckpt_path = run.dir / "offline.pt"
     meta = dict(env=ds.env_name or args.env, env_id=ds.env_id, level=ds.level,
@@ -347,9 +337,9 @@ def main():
 
     if start == 0 and args.eval_every:
         do_eval(0)
-    step_fn = C.compiled(update, net, opts, device) if args.compile else update
-    timer = C.Timer(device)
-    guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf, zf))
+    step_fn = torch.compile(update) if args.compile else update
+    timer = runs.Timer(device)
+    guard = runs.FiniteGuard(args.check_every, ckpt_path, (actor, qf, zf))
     for it in run.steps(start, args.total_steps, save):
         with timer:
             out = step_fn(net, opts, rb.sample(args.batch_size), args, target_entropy)
@@ -360,7 +350,7 @@ def main():
                           "losses/z_loss": out["z_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
                           "losses/ml_logp": out["ml"].item(), "losses/alpha": out["alpha"].item(),
                           "losses/alpha_loss": out["alpha_loss"].item(), "charts/SPS": run.sps(done)}, done)
-        if C.due(done, args.eval_every, args.total_steps):
+        if runs.due(done, args.eval_every, args.total_steps):
             run.log_diagnostics("offline", done, diagnostics(out))
             do_eval(done)
         if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
@@ -373,4 +363,4 @@ def main():
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

@@ -31,7 +31,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, Optional
 
-import aca_common as C
+from aca_common.cli import UserError, cli, run_main
+from aca_common.envs import check_env_level
+from aca_common.runs import BY_CONTENT, SAFE_ON_RESUME
 from aca_common import jobs
 
 METHODS = ("SAC-ACA", "SAC-SAC", "CQL-SAC", "CQL-BR", "AWAC", "SAC", "ACA-BC-only", "ACA-R-init-by-Q", "CQL-ACA")
@@ -118,23 +120,23 @@ class Args:
 def build_jobs(args: Args) -> list:
     """[(name, [(command, done_marker, run_dir, ckpt_name), ...]), ...]: one job per offline run."""
     if not args.methods:
-        raise C.UserError(f"--methods names no method; choose from {', '.join(METHODS)}")
+        raise UserError(f"--methods names no method; choose from {', '.join(METHODS)}")
     for flag, values in (("--envs", args.envs), ("--levels", args.levels), ("--seeds", args.seeds),
                          ("--methods", args.methods)):
         if not values:
-            raise C.UserError(f"{flag} names nothing; give at least one")
+            raise UserError(f"{flag} names nothing; give at least one")
         twice = sorted({v for v in values if values.count(v) > 1}, key=str)
         if twice:  # two jobs would race for one run directory
-            raise C.UserError(f"{flag} names {', '.join(map(str, twice))} twice; give each once")
+            raise UserError(f"{flag} names {', '.join(map(str, twice))} twice; give each once")
     for seed in args.seeds:
         if not 0 <= seed < 2 ** 32:
-            raise C.UserError(f"--seeds must be in [0, 2^32), got {seed}")
+            raise UserError(f"--seeds must be in [0, 2^32), got {seed}")
     for m in args.methods:
         if m not in METHODS:
-            raise C.UserError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+            raise UserError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
     for env in args.envs:
         for level in args.levels:
-            C.check_env_level(env, level)
+            check_env_level(env, level)
     py = [sys.executable]
     force = ["--force-bf16"] if args.force_bf16 else []
     comp = ["--compile"] if args.compile else []
@@ -158,7 +160,7 @@ def build_jobs(args: Args) -> list:
                     try:
                         data += ["--dataset", args.dataset_template.format(env=env, level=level)]
                     except (KeyError, IndexError, ValueError) as e:
-                        raise C.UserError(f"--dataset-template {args.dataset_template!r}: {type(e).__name__} {e}; "
+                        raise UserError(f"--dataset-template {args.dataset_template!r}: {type(e).__name__} {e}; "
                                           "it may name only {env} and {level}") from None
                 base = root / f"{env}-{level}"
                 s = ["--seed", str(seed)]
@@ -209,7 +211,7 @@ def build_jobs(args: Args) -> list:
 
 # What a finished step's record may differ in from the sweep's command and still count as done:
 # the flags that change no result (threads, device, logging), and paths compared by content.
-NOT_COMPARED = (set(C.SAFE_ON_RESUME) - {"total_steps"}) | set(C.BY_CONTENT)
+NOT_COMPARED = (set(SAFE_ON_RESUME) - {"total_steps"}) | set(BY_CONTENT)
 
 
 def recorded_flags(marker: Path) -> Optional[dict]:
@@ -262,13 +264,14 @@ def flags_changed_since(cmd: list, marker) -> list:
 # Measured on one CPU core of this project's machine, for --dry-run's estimate: updates (offline) or
 # environment steps (online, one update each) per second, eager, on an AVX-512 core (benchmarks/RESULTS.md,
 # run 5); on an AVX2 core scaled by run 8's rates against run 6's (AVX2 against AVX-512, eager), and with
-# --compile by the compiled update's rate against the eager one (run 8; balanced replay: run 9).
+# --compile by the compiled update's rate against the eager one (run 10, benchmarks/step_designs.py's
+# second set; SAC and AWAC, not measured there, at ACA's and SAC+ML's).
 RATES = {"sac_ml.py": 80.0, "baselines/cql.py": 12.0, "baselines/awac.py": 90.0, "aca_online.py": 95.0,
          "baselines/sac.py": 95.0, "baselines/balanced_replay.py": 60.0, "align.py": None}
 AVX2_FACTOR = {"sac_ml.py": 29.5 / 52.3, "baselines/cql.py": 3.5 / 9.5, "baselines/awac.py": 29.5 / 52.3,
                "aca_online.py": 34.4 / 70.9, "baselines/sac.py": 34.4 / 70.9, "baselines/balanced_replay.py": 34.4 / 70.9}
-COMPILE_FACTOR = {"sac_ml.py": 1.42, "baselines/cql.py": 1.66, "baselines/awac.py": 1.42, "aca_online.py": 1.42,
-                  "baselines/sac.py": 1.42, "baselines/balanced_replay.py": 1.78}
+COMPILE_FACTOR = {"sac_ml.py": 0.75, "baselines/cql.py": 0.93, "baselines/awac.py": 0.75, "aca_online.py": 0.79,
+                  "baselines/sac.py": 0.79, "baselines/balanced_replay.py": 0.83}
 EVAL_S = 1.5  # one 10-episode evaluation
 
 
@@ -302,7 +305,7 @@ def check_phase_flags(grid: list) -> None:
                                env={**os.environ, "ACA_CHECK_ONLY": "1"})
             if p.returncode != 0:
                 why = (p.stderr.strip().splitlines() or [f"exit {p.returncode}"])[-1].removeprefix("error: ")
-                raise C.UserError(f"{cmd[1]} refuses this sweep's flags: {why}")
+                raise UserError(f"{cmd[1]} refuses this sweep's flags: {why}")
 
 
 def estimate_hours(steps: list, args: Args) -> float:
@@ -336,7 +339,7 @@ def slurm_parameters(args: Args, after: Optional[str] = None) -> dict:
     for kv in args.slurm_additional_parameters:
         k, sep, v = kv.partition("=")
         if not sep or not k:
-            raise C.UserError(f"--slurm-additional-parameters takes key=value, got {kv!r}")
+            raise UserError(f"--slurm-additional-parameters takes key=value, got {kv!r}")
         extra[k.replace("-", "_")] = v
     gpus = args.slurm_gpus or (1 if args.device.startswith("cuda") else 0)
     params = dict(time=args.slurm_time, cpus_per_task=args.slurm_cpus, job_name="aca-sweep",
@@ -359,14 +362,14 @@ def sbatch_test(args: Args) -> str:
     from submitit.slurm import slurm
 
     if shutil.which("sbatch") is None:
-        raise C.UserError("--executor slurm: no SLURM cluster found here (sbatch missing); use --executor local")
+        raise UserError("--executor slurm: no SLURM cluster found here (sbatch missing); use --executor local")
     with tempfile.TemporaryDirectory() as d:
         script = Path(d) / "job.sh"
         script.write_text(slurm._make_sbatch_string(command="true", folder=d, **slurm_parameters(args)))
         p = subprocess.run(["sbatch", "--test-only", str(script)], capture_output=True, text=True)
     said = " ".join((p.stderr + p.stdout).split())
     if p.returncode != 0:
-        raise C.UserError(f"sbatch refuses this sweep's job script: {said}")
+        raise UserError(f"sbatch refuses this sweep's job script: {said}")
     return said
 
 
@@ -375,7 +378,7 @@ def signal_delay(args: Args) -> int:
     of the limit, at most 120 s (a 2-minute limit gets it at 90 s, not at its start)."""
     if args.slurm_signal_delay is not None:
         if not 0 < args.slurm_signal_delay < args.slurm_time * 60:
-            raise C.UserError(f"--slurm-signal-delay must be in (0, --slurm-time x 60 = {args.slurm_time * 60}) s, got "
+            raise UserError(f"--slurm-signal-delay must be in (0, --slurm-time x 60 = {args.slurm_time * 60}) s, got "
                               f"{args.slurm_signal_delay}")
         return args.slurm_signal_delay
     return max(1, min(120, args.slurm_time * 60 // 4))
@@ -428,7 +431,7 @@ def submit(args: Args, todo: list, log_dir: str) -> list:
     slurm = args.executor == "slurm"
     if slurm:
         if shutil.which("sbatch") is None:
-            raise C.UserError("--executor slurm: no SLURM cluster found here (sbatch missing); use --executor local")
+            raise UserError("--executor slurm: no SLURM cluster found here (sbatch missing); use --executor local")
         ex = submitit.SlurmExecutor(folder=folder, max_num_timeout=args.slurm_max_requeues)
         waiting = {n: i for n, i in queued.items() if still_queued(submitit.SlurmJob(folder, i).state)}
     else:
@@ -537,7 +540,7 @@ def slurm_requeues(job) -> int:
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
+    args = cli(Args, description=__doc__)
     args.root = str(Path(args.root).resolve())  # done-ness, logs and runs all under one absolute root
     if args.dataset_template and not args.dataset_template.startswith(("builtin:", "d4rl:", "minari:")):
         args.dataset_template = str(Path(args.dataset_template).resolve())
@@ -550,7 +553,7 @@ def main():
     for n, _, why in moved:
         print(f"{n}: {why}", flush=True)
     if (stale or moved) and not args.resume_changed:
-        raise C.UserError(f"{len(stale) + len(moved)} finished step(s) under {args.root} were made with other flags "
+        raise UserError(f"{len(stale) + len(moved)} finished step(s) under {args.root} were made with other flags "
                           "or from another input than this sweep's (listed above); pass --resume-changed to continue "
                           "them with these flags and make the later steps again from their inputs, or use a new --root")
     redo = {str(m) for _, _, m, _ in stale} | {str(m) for _, m, _ in moved}
@@ -601,9 +604,9 @@ def main():
     print(f"sweep finished in {time.time() - t0:.0f} s; {len(todo) - len(bad)} of {len(todo)} jobs ok, "
           f"{len(bad)} failed", flush=True)
     if failed:
-        raise C.UserError("; ".join(f for _, f in failed) if args.executor == "local" else
+        raise UserError("; ".join(f for _, f in failed) if args.executor == "local" else
                           f"{len(bad)} job(s) failed (listed above): {failed[0]}")
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    run_main(main)

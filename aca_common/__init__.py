@@ -9,10 +9,11 @@ checkpoint format.
   agents       behaviour agents' snapshot dirs, manifests and the level-selection rule
   replay       the replay buffer
   runs         run directories, the training loop's steps, the non-finite guard, progress, the timer
-  optim        the update's networks as one module, optimisers by role with one `step`, `--compile`
   plots        align.py's Q-vs-action figure
+  jobs         the sweep's jobs: checkpointable, signal-forwarding (local and SLURM)
 
-Scripts use it as `import aca_common as C` and call `C.<name>`.
+Scripts import the modules they use and call them by module (`from aca_common import runs`, then
+`runs.Run`), so that each name says which file to open; nothing is star-imported here.
 """
 
 import os
@@ -20,13 +21,3 @@ import os
 # Passive OpenMP waiting: with spin-waiting, two torch threads beside another busy process
 # run orders of magnitude slower. Must be set before torch starts its thread pool.
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-from .cli import *  # noqa: E402,F401,F403
-from .envs import *  # noqa: E402,F401,F403
-from .checkpoints import *  # noqa: E402,F401,F403
-from .agents import *  # noqa: E402,F401,F403
-from .datasets import *  # noqa: E402,F401,F403
-from .replay import *  # noqa: E402,F401,F403
-from .runs import *  # noqa: E402,F401,F403
-from .optim import *  # noqa: E402,F401,F403
-from .plots import *  # noqa: E402,F401,F403

@@ -1,4 +1,4 @@
-"""Behaviour agents: the snapshot dirs that baselines/sac.py --snapshot-dir writes and
+"""Behaviour agents: the snapshot dirs that agents/train_agent.py writes and
 make_dataset.py reads (policy files, manifest.json, the levels.json pins), and the rule that
 picks which snapshots make a built-in dataset's medium and expert levels."""
 
@@ -60,7 +60,7 @@ def write_manifest(snapshots_dir, manifest: dict) -> None:
 
 
 class PolicySnapshots:
-    """A behaviour agent's snapshot dir (baselines/sac.py --snapshot-dir), which make_dataset.py
+    """A behaviour agent's snapshot dir (agents/train_agent.py --snapshot-dir), which make_dataset.py
     reads: policy_<step>.pt files (actor_config, actor) and manifest.json, the env, the trainer,
     a uniform-random policy's return, the uniform-random warm-up steps (medium-replay rolls them out
     too), the training command, and each snapshot's evaluated return. A dir that already holds a
@@ -74,7 +74,7 @@ class PolicySnapshots:
         if mf.is_file() and not resume:
             raise UserError(f"snapshot dir {self.dir} already holds a manifest; use another --snapshot-dir or --resume")
         self.manifest = json.loads(mf.read_text()) if mf.is_file() else dict(
-            env=env, env_id=env_id, seed=seed, trainer="baselines/sac.py", snapshots=[], random_steps=random_steps,
+            env=env, env_id=env_id, seed=seed, trainer="agents/train_agent.py", snapshots=[], random_steps=random_steps,
             training_command=" ".join(["python", *sys.argv]),
             random_return=float(evaluate(None, env_id, episodes, 10_000, random_actions=True)[0].mean()))
 
@@ -94,7 +94,7 @@ def agent_manifest(env: str) -> dict:
     f = agents_dir() / env / "manifest.json"
     if not f.is_file():
         raise UserError(f"no behaviour agent for {env} is committed (agents/{env}/manifest.json); build one with "
-                        f"`python baselines/sac.py --env {env} --total-steps 1000000 --random-steps 5000 "
+                        f"`python agents/train_agent.py --env {env} --total-steps 1000000 --random-steps 5000 "
                         f"--snapshot-dir agents/{env}`")
     return load_manifest(f.parent)
 

@@ -34,7 +34,7 @@ class NonFiniteError(Exception):
 @dataclass(kw_only=True)
 class RunFlags:
     """The run flags every training script shares (where it runs, how it logs); a script's `Args`
-    adds its own flags to these (`class Args(C.RunFlags)`)."""
+    adds its own flags to these (`class Args(cli.RunFlags)`)."""
 
     resume: bool = False
     """continue the run in --run-dir from its last checkpoint"""

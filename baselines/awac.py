@@ -20,11 +20,12 @@ import copy
 import sys
 import time
 from dataclasses import dataclass
+from types import SimpleNamespace
 from pathlib import Path
 from typing import Optional
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import aca_common as C  # noqa: E402
+from aca_common import cli, datasets, envs, replay, runs  # noqa: E402
 
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
@@ -32,8 +33,8 @@ import torch.nn.functional as F  # noqa: E402
 
 
 @dataclass
-class Args(C.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+class Args(cli.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
 
     env: str = "hopper"
     """environment: hopper, halfcheetah or walker2d"""
@@ -78,7 +79,7 @@ class Args(C.RunFlags):
     run_dir: Optional[str] = None
     """run directory (unset: runs/<env>-<level>__awac__<seed>)"""
     compile: bool = False
-    """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
+    """run the update under torch.compile (each loss its own graph): same losses; on a CPU faster for CQL only (docs/speed.md)"""
 
 
 class AWACPolicy(nn.Module):
@@ -112,14 +113,12 @@ class AWACPolicy(nn.Module):
 
 class Twin(nn.Module):
     """Twin MLPs [in, 256, 256, 1] as one batched ensemble: each layer is one batched matmul over
-    both members, with nn.Linear's default init per member. `detach=True` uses detached weights
-    (the actor's view of the critic). `bf16` runs the two hidden layers in bf16 (gradients reach
-    the fp32 weights; the output layer and all that follows stay fp32)."""
+    both members, with nn.Linear's default init per member."""
 
-    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2, bf16: bool = False):
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
         super().__init__()
         dims = [in_dim, hidden, hidden, 1]
-        self.n, self.hidden, self.bf16 = n, hidden, bf16
+        self.n, self.hidden = n, hidden
         self.w = nn.ParameterList()
         self.b = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:]):
@@ -127,16 +126,13 @@ class Twin(nn.Module):
             self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-    def forward(self, x: torch.Tensor, detach: bool = False, bf16: Optional[bool] = None) -> torch.Tensor:
-        """x: (B, in) -> (n, B); `bf16` overrides the module's choice for this call."""
-        w = [p.detach() for p in self.w] if detach else list(self.w)
-        b = [p.detach() for p in self.b] if detach else list(self.b)
-        if self.bf16 if bf16 is None else bf16:
-            x, w[:2], b[:2] = x.bfloat16(), [p.bfloat16() for p in w[:2]], [p.bfloat16() for p in b[:2]]
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """x: (B, in) -> (n, B)."""
+        w, b = self.w, self.b
         # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous
         h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
         h = torch.relu(torch.baddbmm(b[1], h, w[1]))
-        return torch.baddbmm(b[2], h.to(w[2].dtype), w[2]).squeeze(-1)
+        return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
 
 
 def awac_weights(q_data: torch.Tensor, v: torch.Tensor, lam: float) -> torch.Tensor:
@@ -147,43 +143,45 @@ def awac_weights(q_data: torch.Tensor, v: torch.Tensor, lam: float) -> torch.Ten
 
 def update(net, opts, batch, args) -> dict:
     """One AWAC update (d3rlpy 1.1's order): critic, then the actor on weights from the updated
-    critic, then Polyak; returns the losses. Each `opts.step(loss, role)` is one optimiser step."""
+    critic, then Polyak; returns the losses."""
     s, a, r, s2, d = batch
     with torch.no_grad():  # critic target: no entropy term (temperature ~0)
         y = r + args.gamma * (1 - d) * net.qf_target(torch.cat([s2, net.actor.sample(s2)], -1)).min(0).values
+    q = net.qf(torch.cat([s, a], -1))
+    qf_loss = (q - y).pow(2).mean(1).sum()
+    opts["critic"].zero_grad()
+    qf_loss.backward()
+    opts["critic"].step()
 
-    def critic_loss_fn():
-        q = net.qf(torch.cat([s, a], -1))
-        return (q - y).pow(2).mean(1).sum(), q
-    q_loss, q = opts.step(critic_loss_fn, "critic")
     with torch.no_grad():  # advantage weights at the updated critic
         w = awac_weights(net.qf(torch.cat([s, a], -1)).min(0).values,
                          net.qf(torch.cat([s, net.actor.sample(s)], -1)).min(0).values, args.lam)
-    actor_loss = opts.step(lambda: -(w * net.actor.log_prob(s, a)).sum(), "actor")
+    actor_loss = -(w * net.actor.log_prob(s, a)).sum()
+    opts["actor"].zero_grad()
+    actor_loss.backward()
+    opts["actor"].step()
     with torch.no_grad():
         for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
             t.lerp_(p, args.tau)
-    return dict(qf_loss=q_loss, actor_loss=actor_loss, q=q)
+    return dict(qf_loss=qf_loss.detach(), actor_loss=actor_loss.detach(), q=q.detach())
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
-    device = C.setup_torch(args.seed, args.threads, args.device)
-    ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
-    C.check_batch(ds, args.batch_size)
-    run = C.Run.of(args, "awac", args.env, ds.level, args.dataset, ckpts=("offline.pt", "online.pt"),
+    args = cli.cli(Args, description=__doc__)
+    device = cli.setup_torch(args.seed, args.threads, args.device)
+    ds = datasets.resolve_dataset(args.env, args.level, args.dataset, args.download)
+    datasets.check_batch(ds, args.batch_size)
+    run = runs.Run.of(args, "awac", args.env, ds.level, args.dataset, ckpts=("offline.pt", "online.pt"),
                    data=ds.identity(), env_id=ds.env_id)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
-    env = C.make_env(ds.env_id)
-
-    actor = AWACPolicy(obs_dim, act_dim).to(device)
-    qf = Twin(obs_dim + act_dim).to(device)
+    env = envs.make_env(ds.env_id)
+    actor, qf = AWACPolicy(obs_dim, act_dim).to(device), Twin(obs_dim + act_dim).to(device)
     qf_target = copy.deepcopy(qf).requires_grad_(False)
-    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, weight_decay=args.actor_weight_decay,
-                                              fused=True),
-                        critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True))  # keyed by role, as checkpoints store them
-    net = C.Nets(actor=actor, qf=qf, qf_target=qf_target)
-    rb = C.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) + args.total_steps), device)
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, weight_decay=args.actor_weight_decay,
+                                      fused=True),
+                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True))  # keyed by role, as checkpoints store them
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target)
+    rb = replay.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) + args.total_steps), device)
     rb.add_dataset(ds)  # offline: the dataset; online: prefilled with ALL of it
     off_path, on_path = run.dir / "offline.pt", run.dir / "online.pt"
     meta = dict(env=ds.env_name or args.env, env_id=ds.env_id, level=ds.level,
@@ -196,83 +194,88 @@ def main():
         run.save(on_path if phase == "online" else off_path, phase, "awac", meta, modules(phase), opts,
                  actor_config=actor.config, step=step)
 
-    on = run.resuming and on_path.is_file()
-    run.total_steps = args.total_steps if on else args.offline_steps  # what a resume may not run past
-    st = run.restore(on_path if on else off_path, "online" if on else "offline", "awac",
-                     modules("online" if on else "offline"), opts)
-    off_start, on_start = (args.offline_steps, st["step"]) if on else (st["step"] if st else 0, 0)
-    if st and not on:
-        run.evals = [e for e in run.evals if e["phase"] == "offline"]
+    off_start, on_start = restore(run, args, off_path, on_path, modules, opts)
 
     def do_eval(phase, step):  # tensorboard: one axis, the online steps after the offline ones (as the losses)
         run.evaluate(actor, ds.env_id, phase, step, (ds.ref_min, ds.ref_max), (ds.own_ref_min, ds.own_ref_max),
                      args.offline_steps if phase == "offline" else args.total_steps, device,
                      tb_step=step if phase == "offline" else args.offline_steps + step)
 
-    def log_losses(out, tb_step):  # both phases; tensorboard's axis: the online steps after the offline ones
-        run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
-                      "losses/qf_values": out["q"].mean().item(), "charts/SPS": run.sps(tb_step)}, tb_step)
-
-    def save_offline(step):
-        save(step, "offline")
-
-    def save_online(step):
-        save(step, "online")
-
-    step_fn = C.compiled(update, net, opts, device) if args.compile else update
-    off_eval_every = args.eval_every if args.offline_eval_every is None else args.offline_eval_every
-    t0, timer = time.time(), C.Timer(device)
-    guard = C.FiniteGuard(args.check_every, off_path, (actor, qf))
-    # ---- offline ---------------------------------------------------------------------------
-    if off_start < args.offline_steps:
-        if off_start == 0 and off_eval_every:
-            do_eval("offline", 0)
-        for it in run.steps(off_start, args.offline_steps, save_offline, desc="awac offline"):
-            with timer:
-                out = step_fn(net, opts, rb.sample(args.batch_size), args)
-            done = it + 1
-            guard.update(done, out)
-            if done % 1000 == 0:
-                log_losses(out, done)
-            if C.due(done, off_eval_every, args.offline_steps):
-                do_eval("offline", done)
-            if args.ckpt_every and done % args.ckpt_every == 0 and done < args.offline_steps:  # resumable (the last: below)
-                save_offline(done)
-        guard.check(args.offline_steps)
-        save_offline(args.offline_steps)
+    step_fn = torch.compile(update) if args.compile else update
+    t0, timer = time.time(), runs.Timer(device)
+    guard = runs.FiniteGuard(args.check_every, off_path, (actor, qf))
+    if off_start < args.offline_steps:  # ---- offline: AWAC on the dataset ----
+        offline_phase(run, args, net, opts, rb, step_fn, timer, guard, off_start, do_eval, lambda step: save(step, "offline"))
     guard.ckpt_path = on_path
-    offline_score = [e for e in run.evals if e["phase"] == "offline"][-1]["normalized_score"]
-    # ---- online ----------------------------------------------------------------------------
+    # ---- online: AWAC, the buffer prefilled with the dataset ----
     if on_start == 0:
         do_eval("online", 0)
-    episodes = C.Episodes(env, run, seed=args.seed + on_start, log_offset=args.offline_steps)
-    timer_on = C.Timer(device)
-    for step in run.steps(on_start, args.total_steps, save_online, desc="awac online"):
+    episodes = runs.Episodes(env, run, seed=args.seed + on_start, log_offset=args.offline_steps)
+    timer_on = runs.Timer(device)
+    for step in run.steps(on_start, args.total_steps, lambda step: save(step, "online"), desc="awac online"):
         obs = episodes.obs
         action = actor.act(episodes.obs_tensor(device), deterministic=False)[0].cpu().numpy()  # the step's one sync
         next_obs, reward, terminated, truncated = episodes.step(action, step)
-        # a time-limit truncation is not a terminal: the target bootstraps through it (only `terminated` ends it)
-        rb.add(obs, action, reward, next_obs, terminated)
+        rb.add(obs, action, reward, next_obs, terminated)  # a time-limit truncation is not a terminal: bootstrap through it
         with timer_on:
             out = step_fn(net, opts, rb.sample(args.batch_size), args)
         done = step + 1
         guard.update(args.offline_steps + done, out)
         if done % 1000 == 0:
-            log_losses(out, args.offline_steps + done)
-        if C.due(done, args.eval_every, args.total_steps):
+            log_losses(run, out, args.offline_steps + done)
+        if runs.due(done, args.eval_every, args.total_steps):
             do_eval("online", done)
         if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
-            save_online(done)
+            save(done, "online")
     guard.check(args.offline_steps + args.total_steps)
-    save_online(args.total_steps)
-    variants = C.changed_flags(args, ("actor_lr", "critic_lr", "actor_weight_decay", "batch_size", "lam", "gamma", "tau"))
-    method = "AWAC" + (f" [{', '.join(variants)}]" if variants else "")  # variants of the paper's settings stay apart
-    run.finish(script="baselines/awac.py", method=method, env=meta["env"], level=meta["level"], env_id=ds.env_id,
-               dataset=ds.source, seed=args.seed, steps=args.total_steps, offline_steps=args.offline_steps,
-               offline_normalized_score=offline_score, offline_run_dir=str(run.dir),
+    save(args.total_steps, "online")
+    variants = cli.changed_flags(args, ("actor_lr", "critic_lr", "actor_weight_decay", "batch_size", "lam", "gamma", "tau"))
+    run.finish(script="baselines/awac.py", method="AWAC" + (f" [{', '.join(variants)}]" if variants else ""),  # variants apart
+               env=meta["env"], level=meta["level"], env_id=ds.env_id, dataset=ds.source, seed=args.seed,
+               steps=args.total_steps, offline_steps=args.offline_steps, offline_run_dir=str(run.dir),
+               offline_normalized_score=[e for e in run.evals if e["phase"] == "offline"][-1]["normalized_score"],
                updates_per_s=timer_on.rate() if timer_on.count else timer.rate(), offline_updates_per_s=timer.rate(),
                wall_s=time.time() - t0, checkpoint=str(on_path))
 
 
+
+def restore(run, args, off_path, on_path, modules, opts):
+    """Where a --resume goes on: in the online phase from online.pt, else in the offline phase."""
+    on = run.resuming and on_path.is_file()
+    run.total_steps = args.total_steps if on else args.offline_steps  # what a resume may not run past
+    st = run.restore(on_path if on else off_path, "online" if on else "offline", "awac",
+                     modules("online" if on else "offline"), opts)
+    if st and not on:
+        run.evals = [e for e in run.evals if e["phase"] == "offline"]
+    return (args.offline_steps, st["step"]) if on else (st["step"] if st else 0, 0)
+
+
+def offline_phase(run, args, net, opts, rb, step_fn, timer, guard, start, do_eval, save):
+    """AWAC's offline updates on the dataset, from `start` to --offline-steps, with their evaluations
+    and checkpoints."""
+    eval_every = args.eval_every if args.offline_eval_every is None else args.offline_eval_every
+    if start == 0 and eval_every:
+        do_eval("offline", 0)
+    for it in run.steps(start, args.offline_steps, save, desc="awac offline"):
+        with timer:
+            out = step_fn(net, opts, rb.sample(args.batch_size), args)
+        done = it + 1
+        guard.update(done, out)
+        if done % 1000 == 0:
+            log_losses(run, out, done)
+        if runs.due(done, eval_every, args.offline_steps):
+            do_eval("offline", done)
+        if args.ckpt_every and done % args.ckpt_every == 0 and done < args.offline_steps:  # resumable (the last: below)
+            save(done)
+    guard.check(args.offline_steps)
+    save(args.offline_steps)
+
+
+def log_losses(run, out: dict, tb_step: int) -> None:
+    """Both phases; tensorboard's axis: the online steps after the offline ones."""
+    run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/actor_loss": out["actor_loss"].item(),
+                  "losses/qf_values": out["q"].mean().item(), "charts/SPS": run.sps(tb_step)}, tb_step)
+
+
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

@@ -33,11 +33,12 @@ import copy
 import math
 import sys
 from dataclasses import dataclass
+from types import SimpleNamespace
 from pathlib import Path
 from typing import Optional
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import aca_common as C  # noqa: E402
+from aca_common import checkpoints, cli, datasets, envs, replay, runs  # noqa: E402
 
 import torch  # noqa: E402
 import torch.nn as nn
@@ -46,8 +47,8 @@ import tyro  # noqa: E402
 
 
 @dataclass
-class Args(C.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+class Args(cli.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
 
     ckpt: str
     """offline checkpoint (baselines/cql.py's offline.pt; sac_ml.py's for the paper's Figure 3)"""
@@ -104,7 +105,7 @@ class Args(C.RunFlags):
     run_dir: Optional[str] = None
     """run directory (unset: runs/<env>-<level>__br_from_<algo>__<seed>)"""
     compile: bool = False
-    """capture the whole update in one graph (torch.compile fullgraph; no CUDA graphs: the online FIFO's size changes every step): same losses, faster"""
+    """run the update under torch.compile (each loss its own graph): same losses; on a CPU faster for CQL only (docs/speed.md)"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -125,15 +126,10 @@ class SquashedGaussian:
     def __init__(self, mu: torch.Tensor, log_std: torch.Tensor):
         self.mu, self.log_std = mu, log_std
 
-    def sample(self, noise: Optional[torch.Tensor] = None, with_u: bool = False):
-        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u (`with_u`: u too)."""
+    def sample(self, noise: Optional[torch.Tensor] = None):
+        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u."""
         u = self.mu + self.log_std.exp() * (torch.randn_like(self.mu) if noise is None else noise)
-        a, logp = torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
-        return (a, logp, u) if with_u else (a, logp)
-
-    def log_prob_u(self, u: torch.Tensor) -> torch.Tensor:
-        """log pi(tanh(u)|s) from the pre-tanh u (exact and differentiable in u)."""
-        return squashed_log_prob(self.mu, self.log_std, u)
+        return torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
 
     def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
         """log pi(a|s) of given actions in [-1, 1] (dataset actions, another policy's)."""
@@ -176,13 +172,12 @@ class Actor(nn.Module):
 class Twin(nn.Module):
     """Twin MLPs [in, 256, 256, 1] as one batched ensemble: each layer is one batched matmul over
     both members, with nn.Linear's default init per member. `detach=True` uses detached weights
-    (the actor's view of the critic). `bf16` runs the two hidden layers in bf16 (gradients reach
-    the fp32 weights; the output layer and all that follows stay fp32)."""
+    (the actor's view of the critic)."""
 
-    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2, bf16: bool = False):
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
         super().__init__()
         dims = [in_dim, hidden, hidden, 1]
-        self.n, self.hidden, self.bf16 = n, hidden, bf16
+        self.n, self.hidden = n, hidden
         self.w = nn.ParameterList()
         self.b = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:]):
@@ -190,16 +185,14 @@ class Twin(nn.Module):
             self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-    def forward(self, x: torch.Tensor, detach: bool = False, bf16: Optional[bool] = None) -> torch.Tensor:
-        """x: (B, in) -> (n, B); `bf16` overrides the module's choice for this call."""
+    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """x: (B, in) -> (n, B)."""
         w = [p.detach() for p in self.w] if detach else list(self.w)
         b = [p.detach() for p in self.b] if detach else list(self.b)
-        if self.bf16 if bf16 is None else bf16:
-            x, w[:2], b[:2] = x.bfloat16(), [p.bfloat16() for p in w[:2]], [p.bfloat16() for p in b[:2]]
         # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous
         h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
         h = torch.relu(torch.baddbmm(b[1], h, w[1]))
-        return torch.baddbmm(b[2], h.to(w[2].dtype), w[2]).squeeze(-1)
+        return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
 
 
 class DensityRatio(nn.Module):
@@ -282,40 +275,45 @@ class Prioritised:
 def update(net, opts, batch, off_fifo, on_fifo, args, target_entropy: float) -> dict:
     """One CQL->BR update: SAC on the prioritised minibatch (temperature (11), critic, actor,
     Polyak), then the density-ratio net on `batch_size` offline + `batch_size` online samples,
-    then the new priorities of the minibatch's rows (returned as `priorities`). Each
-    `opts.step(loss, role)` is one optimiser step of that loss."""
+    then the new priorities of the minibatch's rows (returned as `priorities`)."""
     s, a, r, s2, d = batch
-
-    def alpha_loss_fn():
-        with torch.no_grad():
-            _, logp_t = net.actor.dist(s).sample()
-        return -(net.log_alpha * (logp_t + target_entropy)).mean()
-    alpha_loss = opts.step(alpha_loss_fn, "temperature")
-    alpha = net.log_alpha.detach().exp()
     with torch.no_grad():
+        _, logp_t = net.actor.dist(s).sample()
+    alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()  # temperature (11)
+    opts["temperature"].zero_grad()
+    alpha_loss.backward()
+    opts["temperature"].step()
+    alpha = net.log_alpha.detach().exp()
+
+    with torch.no_grad():  # critic: SAC's target
         a2, logp2 = net.actor.dist(s2).sample()
         y = r + args.gamma * (1 - d) * (net.qf_target(torch.cat([s2, a2], -1)).min(0).values - alpha * logp2)
+    q = net.qf(torch.cat([s, a], -1))
+    qf_loss = (q - y).pow(2).mean(1).sum()
+    opts["critic"].zero_grad()
+    qf_loss.backward()
+    opts["critic"].step()
 
-    def critic_loss_fn():
-        q = net.qf(torch.cat([s, a], -1))
-        return (q - y).pow(2).mean(1).sum(), q
-    q_loss, q = opts.step(critic_loss_fn, "critic")
-
-    def actor_loss_fn():
-        pa, logp = net.actor.dist(s).sample()
-        return (alpha * logp - net.qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
-    actor_loss = opts.step(actor_loss_fn, "actor")
+    pa, logp = net.actor.dist(s).sample()  # actor: SAC's, Q weights detached
+    actor_loss = (alpha * logp - net.qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
+    opts["actor"].zero_grad()
+    actor_loss.backward()
+    opts["actor"].step()
     with torch.no_grad():
         for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
             t.lerp_(p, args.tau)
+
     # density-ratio net on offline + online samples, then the new priorities
     s_off, a_off = off_fifo.sample(args.batch_size)
     s_on, a_on = on_fifo.sample(args.batch_size)
-    w_loss = opts.step(lambda: density_loss(net.wnet(s_off, a_off), net.wnet(s_on, a_on)), "density")
+    w_loss = density_loss(net.wnet(s_off, a_off), net.wnet(s_on, a_on))
+    opts["density"].zero_grad()
+    w_loss.backward()
+    opts["density"].step()
     with torch.no_grad():
         new_p = priorities(net.wnet(s, a), net.wnet(s_off, a_off), args.temperature)
-    return dict(alpha_loss=alpha_loss, qf_loss=q_loss, q=q, y=y, actor_loss=actor_loss, alpha=alpha,
-                density_loss=w_loss, priorities=new_p)
+    return dict(alpha_loss=alpha_loss.detach(), qf_loss=qf_loss.detach(), q=q.detach(), y=y,
+                actor_loss=actor_loss.detach(), alpha=alpha, density_loss=w_loss.detach(), priorities=new_p)
 
 
 def diagnostics(net, batch, out: dict, online_frac: float, max_prio: float, diag_states, gen) -> dict:
@@ -323,103 +321,56 @@ def diagnostics(net, batch, out: dict, online_frac: float, max_prio: float, diag
     critics), alpha, the norm of the action-gradient of min Q at policy actions (w.r.t. the
     pre-tanh action), the minibatch's share of online rows, the running max priority, and the
     drift from the offline policy on dataset states, E ||(mu - mu0) / sigma0||^2 (pre-tanh)."""
-    diag = C.sac_critic_diagnostics(net.actor, lambda s, a: net.qf(torch.cat([s, a], -1), detach=True).min(0).values,
+    diag = replay.sac_critic_diagnostics(net.actor, lambda s, a: net.qf(torch.cat([s, a], -1), detach=True).min(0).values,
                                     batch[0], out, gen)
     return dict(diag, online_frac=online_frac, max_priority=max_prio,
-                drift=C.policy_drift(net.actor, net.actor0, diag_states))
+                drift=replay.policy_drift(net.actor, net.actor0, diag_states))
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
-    if args.no_offline_data:
-        raise C.UserError("balanced replay needs the offline dataset (it balances offline and online samples); "
-                          "drop --no-offline-data, or use baselines/sac.py --ckpt for SAC without it")
-    device = C.setup_torch(args.seed, args.threads, args.device)
-    blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("cql", "sac_ml"),
-                             instead="CQL->BR needs baselines/cql.py's offline.pt")
-    partial = C.require_finished(blob, args.ckpt, args.allow_partial, "train")
-    meta = dict(blob["meta"])
-    env_name, level = args.env or meta["env"], args.level or meta["level"]
-    ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
-    C.check_batch(ds, args.batch_size)
-    info = C.check_env_level(env_name, level)
-    env = C.make_env(ds.env_id)
+    args = cli.cli(Args, description=__doc__)
+    device = cli.setup_torch(args.seed, args.threads, args.device)
+    blob, partial, meta, env_name, level, ds, info = load_offline(args)
+    env = envs.make_env(ds.env_id)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
     script = f"br_from_{blob['algo']}"
-    run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps,
-                   data=ds.identity(), env_id=ds.env_id)
+    run = runs.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,), total_steps=args.total_steps,
+                      data=ds.identity(), env_id=ds.env_id)
     if partial:
         run.note(unfinished_offline=dict(step=partial[0], total_steps=partial[1]))
-
-    actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
-    actor0 = Actor.from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)  # for the drift
-    qf = Twin(obs_dim + act_dim).to(device)
-    qf.load_state_dict(blob["qf"])
-    qf_target = copy.deepcopy(qf).requires_grad_(False)
-    qf_target.load_state_dict(blob.get("qf_target", blob["qf"]))
-    log_alpha = blob["log_temperature"].clone().to(device)
-    if args.init_alpha is not None:  # Off2OnRL's restart of the temperature (theirs: 1)
-        log_alpha.fill_(math.log(args.init_alpha))
-    else:  # the record says what ran, not the unset flag
-        run.ran(init_alpha=log_alpha.exp().item())
-    log_alpha.requires_grad_(True)
-    wnet = DensityRatio(obs_dim + act_dim).to(device)
-    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
-                        critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
-                        temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True),
-                        density=torch.optim.Adam(wnet.parameters(), lr=args.density_lr, fused=True))
-    if not run.resuming:
-        carried = C.carry_optimizers(opts, blob.get("optimizers", {})) if args.carry_optimizers else []
-        C.say_carried(carried)
+    net, opts = networks(blob, args, obs_dim + act_dim, device, run)
     target_entropy = -float(act_dim)
-    net = C.Nets(actor=actor, actor0=actor0, qf=qf, qf_target=qf_target, log_alpha=log_alpha, wnet=wnet)
-
-    # the prioritised RL buffer: dataset (priority 1) followed by every online sample
-    cap = len(ds) + args.total_steps
-    rb = C.ReplayBuffer(obs_dim, act_dim, cap, device)
-    rb.add_dataset(ds)
-    pb = Prioritised(rb, len(ds), len(ds) * args.f / ((1.0 - args.f) * args.n_prior))
-    off_fifo = FIFO(obs_dim, act_dim, min(args.offline_cap, len(ds)), device)
-    off_fifo.add(rb.obs[:min(len(ds), args.offline_cap)], rb.act[:min(len(ds), args.offline_cap)])
-    on_fifo = FIFO(obs_dim, act_dim, args.online_cap, device)
+    rb, pb, off_fifo, on_fifo = buffers(ds, args, obs_dim, act_dim, device)
 
     ckpt_path = run.dir / "online.pt"
-    modules = dict(actor=actor, qf=qf, qf_target=qf_target, wnet=wnet, log_temperature=log_alpha)
-    st = run.restore(ckpt_path, "online", script, modules, opts, (obs_dim, act_dim, f"dataset {ds.source}"))
-    step0, n_updates = (st["step"], st["updates"]) if st else (0, 0)
-    if st:  # the online rows, their priorities and the running max (the dataset is read again)
-        rb.add_rows(st["online"])
-        on_fifo.add(rb.obs[len(ds):rb.size], rb.act[len(ds):rb.size])
-        pb.prio[:rb.size] = st["priorities"].to(device)
-        pb.max_prio.fill_(st["max_prio"])
+    modules = dict(actor=net.actor, qf=net.qf, qf_target=net.qf_target, wnet=net.wnet, log_temperature=net.log_alpha)
+    step0, n_updates = restore(run, ckpt_path, script, modules, opts, ds, rb, pb, on_fifo)
     meta.update(env=env_name, level=level, dataset=ds.source, seed=args.seed,
                 script="baselines/balanced_replay.py", offline_ckpt=str(args.ckpt),
                 offline_run_dir=str(Path(args.ckpt).resolve().parent))
     offline_evals = blob.get("evals", [])
-    diag_states = C.diagnostic_states(ds, device)
-    diag_gen = torch.Generator(device=device)
+    diag_states = replay.diagnostic_states(ds, device)
 
     def save(step):
-        run.save(ckpt_path, "online", script, meta, modules, opts, actor_config=actor.config, online=rb.rows(len(ds)),
+        run.save(ckpt_path, "online", script, meta, modules, opts, actor_config=net.actor.config, online=rb.rows(len(ds)),
                  priorities=pb.prio[:rb.size].clone().cpu(), max_prio=float(pb.max_prio), step=step, updates=n_updates,
                  offline_evals=offline_evals)
 
     def do_eval(step):
-        run.evaluate(actor, ds.env_id, "online", step, (info.ref_min, info.ref_max), (ds.own_ref_min, ds.own_ref_max),
+        run.evaluate(net.actor, ds.env_id, "online", step, (info.ref_min, info.ref_max), (ds.own_ref_min, ds.own_ref_max),
                      args.total_steps, device)
 
     if step0 == 0:
         do_eval(0)
-    episodes = C.Episodes(env, run, seed=args.seed + step0)
-    timer = C.Timer(device)
-    guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf, wnet))
-    step_fn = C.compiled(update, net, opts, device, cuda_graphs=False) if args.compile else update
+    episodes = runs.Episodes(env, run, seed=args.seed + step0)
+    timer = runs.Timer(device)
+    guard = runs.FiniteGuard(args.check_every, ckpt_path, (net.actor, net.qf, net.wnet))
+    step_fn = torch.compile(update) if args.compile else update
     for step in run.steps(step0, args.total_steps, save):
         obs = episodes.obs
-        action = actor.act(episodes.obs_tensor(device), deterministic=False)[0].cpu().numpy()  # the step's one sync
+        action = net.actor.act(episodes.obs_tensor(device), deterministic=False)[0].cpu().numpy()  # the step's one sync
         next_obs, reward, terminated, truncated = episodes.step(action, step)
-        # a time-limit truncation is not a terminal: the target bootstraps through it (only `terminated` ends it)
-        i_new = pb.add(obs, action, reward, next_obs, terminated)
+        i_new = pb.add(obs, action, reward, next_obs, terminated)  # a time-limit truncation is not a terminal
         on_fifo.add(rb.obs[i_new:i_new + 1], rb.act[i_new:i_new + 1])
         with timer:
             idx = pb.draw(args.batch_size)
@@ -429,29 +380,102 @@ def main():
             n_updates += 1
         guard.update(n_updates, out, {"balanced-replay priority": pb.finite})
         if n_updates % 1000 == 0 or n_updates <= 10:
-            run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
-                          "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
-                          "losses/density_loss": out["density_loss"].item(), "charts/max_priority": pb.max_prio.item(),
-                          "charts/online_fraction": float((idx >= len(ds)).float().mean()),
-                          "charts/SPS": run.sps(step + 1)}, step + 1)
+            log_losses(run, out, pb, float((idx >= len(ds)).float().mean()), step + 1)
         done = step + 1
-        if C.due(done, args.eval_every, args.total_steps):
-            diag_gen.manual_seed(args.seed * 1_000_003 + done)
+        if runs.due(done, args.eval_every, args.total_steps):
+            gen = torch.Generator(device=device).manual_seed(args.seed * 1_000_003 + done)  # the diagnostics' own stream
             run.log_diagnostics("online", done, diagnostics(net, batch, out, float((idx >= len(ds)).float().mean()),
-                                                            pb.max_prio.item(), diag_states, diag_gen))
+                                                            pb.max_prio.item(), diag_states, gen))
             do_eval(done)
         if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
             save(done)
     guard.check(n_updates)
     save(args.total_steps)
-    variants = C.transfer_variants(args, partial) + C.changed_flags(  # a changed setting names the run
-        args, ("actor_lr", "critic_lr", "alpha_lr", "density_lr", "batch_size", "gamma", "tau"))
-    method = {"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]] + (f" [{', '.join(variants)}]" if variants else "")
-    run.finish(script="baselines/balanced_replay.py", method=method, env=env_name, level=level,
+    run.finish(script="baselines/balanced_replay.py", method=method_label(args, blob, partial), env=env_name, level=level,
                env_id=ds.env_id, dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
                offline_normalized_score=offline_evals[-1]["normalized_score"] if offline_evals else None,
                offline_run_dir=meta["offline_run_dir"], updates_per_s=timer.rate(), checkpoint=str(ckpt_path))
 
 
+def load_offline(args):
+    """The offline checkpoint (an unfinished one only with --allow-partial), its dataset, env and level."""
+    if args.no_offline_data:
+        raise cli.UserError("balanced replay needs the offline dataset (it balances offline and online samples); "
+                            "drop --no-offline-data, or use baselines/sac.py --ckpt for SAC without it")
+    blob = checkpoints.load_checkpoint(args.ckpt, phases=("offline",), algos=("cql", "sac_ml"),
+                                       instead="CQL->BR needs baselines/cql.py's offline.pt")
+    partial = checkpoints.require_finished(blob, args.ckpt, args.allow_partial, "train")
+    meta = dict(blob["meta"])
+    env_name, level = args.env or meta["env"], args.level or meta["level"]
+    ds = datasets.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
+    datasets.check_batch(ds, args.batch_size)
+    return blob, partial, meta, env_name, level, ds, envs.check_env_level(env_name, level)
+
+
+def networks(blob, args, in_dim: int, device, run):
+    """The offline policy (also kept frozen for the drift), twin Q and its target, the temperature
+    (the offline one unless --init-alpha) and a new density-ratio net; their Adam optimisers, keyed by
+    role as checkpoints store them, fresh unless --carry-optimizers."""
+    actor = Actor.from_state(blob["actor_config"], blob["actor"], device)
+    actor0 = Actor.from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)  # for the drift
+    qf = Twin(in_dim).to(device)
+    qf.load_state_dict(blob["qf"])
+    qf_target = copy.deepcopy(qf).requires_grad_(False)
+    qf_target.load_state_dict(blob.get("qf_target", blob["qf"]))
+    log_alpha = blob["log_temperature"].clone().to(device)
+    if args.init_alpha is not None:  # Off2OnRL's restart of the temperature (theirs: 1)
+        log_alpha.fill_(math.log(args.init_alpha))
+    else:  # the record says what ran, not the unset flag
+        run.ran(init_alpha=log_alpha.exp().item())
+    log_alpha.requires_grad_(True)
+    wnet = DensityRatio(in_dim).to(device)
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),
+                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
+                temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True),
+                density=torch.optim.Adam(wnet.parameters(), lr=args.density_lr, fused=True))
+    if not run.resuming:
+        checkpoints.say_carried(checkpoints.carry_optimizers(opts, blob.get("optimizers", {})) if args.carry_optimizers
+                                else [])
+    return SimpleNamespace(actor=actor, actor0=actor0, qf=qf, qf_target=qf_target, log_alpha=log_alpha, wnet=wnet), opts
+
+
+def buffers(ds, args, obs_dim: int, act_dim: int, device):
+    """The prioritised RL buffer (the dataset at priority 1, then every online sample) and the density
+    net's two FIFO stores (offline rows, online rows)."""
+    rb = replay.ReplayBuffer(obs_dim, act_dim, len(ds) + args.total_steps, device)
+    rb.add_dataset(ds)
+    pb = Prioritised(rb, len(ds), len(ds) * args.f / ((1.0 - args.f) * args.n_prior))
+    off_fifo = FIFO(obs_dim, act_dim, min(args.offline_cap, len(ds)), device)
+    off_fifo.add(rb.obs[:min(len(ds), args.offline_cap)], rb.act[:min(len(ds), args.offline_cap)])
+    return rb, pb, off_fifo, FIFO(obs_dim, act_dim, args.online_cap, device)
+
+
+def restore(run, ckpt_path, script, modules, opts, ds, rb, pb, on_fifo):
+    """A --resume: the networks and optimisers, then the online rows, their priorities and the running
+    max (the dataset is read again). Returns the step and the update count to go on from."""
+    st = run.restore(ckpt_path, "online", script, modules, opts, (ds.obs_dim, ds.act_dim, f"dataset {ds.source}"))
+    if not st:
+        return 0, 0
+    rb.add_rows(st["online"])
+    on_fifo.add(rb.obs[len(ds):rb.size], rb.act[len(ds):rb.size])
+    pb.prio[:rb.size] = st["priorities"].to(pb.prio.device)
+    pb.max_prio.fill_(st["max_prio"])
+    return st["step"], st["updates"]
+
+
+def log_losses(run, out: dict, pb, online_frac: float, step: int) -> None:
+    run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
+                  "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
+                  "losses/density_loss": out["density_loss"].item(), "charts/max_priority": pb.max_prio.item(),
+                  "charts/online_fraction": online_frac, "charts/SPS": run.sps(step)}, step)
+
+
+def method_label(args, blob, partial) -> str:
+    """The method as the report names it; a changed setting names the run's variant."""
+    variants = cli.transfer_variants(args, partial) + cli.changed_flags(
+        args, ("actor_lr", "critic_lr", "alpha_lr", "density_lr", "batch_size", "gamma", "tau"))
+    return {"cql": "CQL->BR", "sac_ml": "SAC->BR"}[blob["algo"]] + (f" [{', '.join(variants)}]" if variants else "")
+
+
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

@@ -27,11 +27,12 @@ import math
 import shlex
 import sys
 from dataclasses import dataclass
+from types import SimpleNamespace
 from pathlib import Path
 from typing import Optional
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import aca_common as C  # noqa: E402
+from aca_common import cli, datasets, replay, runs  # noqa: E402
 
 import torch  # noqa: E402
 import torch.nn as nn
@@ -39,8 +40,8 @@ import torch.nn.functional as F  # noqa: E402
 
 
 @dataclass
-class Args(C.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+class Args(cli.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
 
     env: str = "hopper"
     """environment: hopper, halfcheetah or walker2d"""
@@ -89,7 +90,7 @@ class Args(C.RunFlags):
     run_dir: Optional[str] = None
     """run directory (unset: runs/<env>-<level>__cql__<seed>)"""
     compile: bool = False
-    """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
+    """run the update under torch.compile (each loss its own graph): same losses; on a CPU faster for CQL only (docs/speed.md)"""
     bf16: bool = False
     """score the penalty's sampled actions with bf16 hidden layers (fast on AMX CPUs and GPUs; see benchmarks/RESULTS.md)"""
     force_bf16: bool = False
@@ -114,15 +115,10 @@ class SquashedGaussian:
     def __init__(self, mu: torch.Tensor, log_std: torch.Tensor):
         self.mu, self.log_std = mu, log_std
 
-    def sample(self, noise: Optional[torch.Tensor] = None, with_u: bool = False):
-        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u (`with_u`: u too)."""
+    def sample(self, noise: Optional[torch.Tensor] = None):
+        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u."""
         u = self.mu + self.log_std.exp() * (torch.randn_like(self.mu) if noise is None else noise)
-        a, logp = torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
-        return (a, logp, u) if with_u else (a, logp)
-
-    def log_prob_u(self, u: torch.Tensor) -> torch.Tensor:
-        """log pi(tanh(u)|s) from the pre-tanh u (exact and differentiable in u)."""
-        return squashed_log_prob(self.mu, self.log_std, u)
+        return torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
 
     def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
         """log pi(a|s) of given actions in [-1, 1] (dataset actions, another policy's)."""
@@ -153,13 +149,6 @@ class Actor(nn.Module):
     def act(self, obs: torch.Tensor, deterministic: bool = True) -> torch.Tensor:
         mu, log_std = self(obs)
         return torch.tanh(mu if deterministic else mu + log_std.exp() * torch.randn_like(mu))
-
-    @staticmethod
-    def from_state(config: dict, state: dict, device) -> "Actor":
-        """An actor from a checkpoint's actor_config and actor entries."""
-        actor = Actor(**config).to(device)
-        actor.load_state_dict(state)
-        return actor
 
 
 class Twin(nn.Module):
@@ -228,56 +217,59 @@ def cql_penalty(qf, pi_s, pi_s2, s, a, n_samples: int, act_dim: int, bf16: bool 
 
 def update(net, opts, batch, args) -> dict:
     """One CQL iteration in d3rlpy 1.1's order: temperature, Lagrange multiplier, critic, actor, Polyak.
-    Each `opts.step(loss, role)` is one optimiser step of that loss. pi(.|s) and pi(.|s') are
-    computed once for the samples; the actor's loss makes its own forward."""
+    pi(.|s) and pi(.|s') are computed once for the samples; the actor's loss makes its own forward."""
     s, a, r, s2, d = batch
     qf = net.qf
     target_entropy = -float(a.shape[-1])  # -|A|, as every SAC temperature here
     with torch.no_grad():
         pi_s, pi_s2 = net.actor.dist(s), net.actor.dist(s2)
-
-    def temp_loss_fn():  # SAC temperature (11): -log_temp * (log pi(a~|s) + target_entropy)
-        with torch.no_grad():
-            _, logp_t = pi_s.sample()
-        return -(net.log_temp * (logp_t + target_entropy)).mean()
-    temp_loss = opts.step(temp_loss_fn, "temperature")
+        _, logp_t = pi_s.sample()
+    temp_loss = -(net.log_temp * (logp_t + target_entropy)).mean()  # SAC temperature (11)
+    opts["temperature"].zero_grad()
+    temp_loss.backward()
+    opts["temperature"].step()
     temp = net.log_temp.detach().exp()
+
     # critic: TD to the deterministic next action, no entropy term, plus the CQL penalty
     with torch.no_grad():
         a2 = torch.tanh(pi_s2.mu)
         y = r + args.gamma * (1.0 - d) * net.qf_target(torch.cat([s2, a2], -1)).min(0).values
-
-    def critic_loss_fn():
-        penalty, q_data = cql_penalty(qf, pi_s, pi_s2, s, a, args.n_action_samples, a.shape[-1], args.bf16)
-        td = (q_data - y).pow(2).mean(1).sum()
+    penalty, q_data = cql_penalty(qf, pi_s, pi_s2, s, a, args.n_action_samples, a.shape[-1], args.bf16)
+    td = (q_data - y).pow(2).mean(1).sum()
+    if args.lagrange_lr > 0:
         # Lagrange multiplier, between the critic's forward and its step as in d3rlpy: maximise
         # lagrange (w penalty - threshold). d3rlpy recomputes the penalty with fresh samples at the
         # same Q; we reuse this one (detached).
-        if args.lagrange_lr > 0:
-            opts.step(lambda: -(net.log_lagrange.exp().clamp(0.0, 1e6) *
-                                (args.conservative_weight * penalty.detach() - args.lagrange_threshold)), "lagrange")
-        lagrange = net.log_lagrange.detach().exp().clamp(0.0, 1e6)
-        return td + lagrange * (args.conservative_weight * penalty - args.lagrange_threshold), td, penalty, q_data, lagrange
-    q_loss, td, penalty, q_data, lagrange = opts.step(critic_loss_fn, "critic")
+        opts["lagrange"].zero_grad()  # first: under --compile its graph break keeps this loss out of the critic's graph
+        lagrange_loss = -(net.log_lagrange.exp().clamp(0.0, 1e6) *
+                          (args.conservative_weight * penalty.detach() - args.lagrange_threshold))
+        lagrange_loss.backward()
+        opts["lagrange"].step()
+    lagrange = net.log_lagrange.detach().exp().clamp(0.0, 1e6)
+    qf_loss = td + lagrange * (args.conservative_weight * penalty - args.lagrange_threshold)
+    opts["critic"].zero_grad()
+    qf_loss.backward()
+    opts["critic"].step()
 
-    def actor_loss_fn():  # actor: SAC's, Q weights detached
-        pa, logp = net.actor.dist(s).sample()
-        return (temp * logp - qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
-    actor_loss = opts.step(actor_loss_fn, "actor")
+    pa, logp = net.actor.dist(s).sample()  # actor: SAC's, Q weights detached
+    actor_loss = (temp * logp - qf(torch.cat([s, pa], -1), detach=True).min(0).values).mean()
+    opts["actor"].zero_grad()
+    actor_loss.backward()
+    opts["actor"].step()
     with torch.no_grad():
         for t, p in zip(net.qf_target.parameters(), qf.parameters()):
             t.lerp_(p, args.tau)
-    return dict(temp_loss=temp_loss, qf_loss=q_loss, td=td, penalty=penalty, q=q_data, actor_loss=actor_loss,
-                temp=temp, lagrange=lagrange)
+    return dict(temp_loss=temp_loss.detach(), qf_loss=qf_loss.detach(), td=td.detach(), penalty=penalty.detach(),
+                q=q_data.detach(), actor_loss=actor_loss.detach(), temp=temp, lagrange=lagrange)
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
-    device = C.setup_torch(args.seed, args.threads, args.device)
-    ds = C.resolve_dataset(args.env, args.level, args.dataset, args.download)
-    C.check_batch(ds, args.batch_size)
-    run = C.Run.of(args, "cql", args.env, ds.level, args.dataset, ckpts=("offline.pt",), total_steps=args.total_steps,
-                   data=ds.identity(), env_id=ds.env_id, later=C.ALIGN_OUTPUTS)
+    args = cli.cli(Args, description=__doc__)
+    device = cli.setup_torch(args.seed, args.threads, args.device)
+    ds = datasets.resolve_dataset(args.env, args.level, args.dataset, args.download)
+    datasets.check_batch(ds, args.batch_size)
+    run = runs.Run.of(args, "cql", args.env, ds.level, args.dataset, ckpts=("offline.pt",), total_steps=args.total_steps,
+                   data=ds.identity(), env_id=ds.env_id, later=runs.ALIGN_OUTPUTS)
     obs_dim, act_dim = ds.obs_dim, ds.act_dim
 
     actor = Actor(obs_dim, act_dim).to(device)
@@ -285,12 +277,12 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     log_temp = torch.tensor([math.log(args.init_temperature)], device=device, requires_grad=True)
     log_lagrange = torch.tensor([math.log(args.init_lagrange)], device=device, requires_grad=True)  # multiplier
-    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
-                        critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
-                        temperature=torch.optim.Adam([log_temp], lr=args.temp_lr, fused=True),
-                        lagrange=torch.optim.Adam([log_lagrange], lr=max(args.lagrange_lr, 1e-12), fused=True))
-    net = C.Nets(actor=actor, qf=qf, qf_target=qf_target, log_temp=log_temp, log_lagrange=log_lagrange)
-    rb = C.ReplayBuffer(obs_dim, act_dim, len(ds), device)
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
+                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
+                temperature=torch.optim.Adam([log_temp], lr=args.temp_lr, fused=True),
+                lagrange=torch.optim.Adam([log_lagrange], lr=max(args.lagrange_lr, 1e-12), fused=True))
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_target, log_temp=log_temp, log_lagrange=log_lagrange)
+    rb = replay.ReplayBuffer(obs_dim, act_dim, len(ds), device)
     rb.add_dataset(ds)
     ckpt_path = run.dir / "offline.pt"
     meta = dict(env=ds.env_name or args.env, env_id=ds.env_id, level=ds.level,
@@ -310,9 +302,9 @@ def main():
 
     if start == 0 and args.eval_every:
         do_eval(0)
-    step_fn = C.compiled(update, net, opts, device) if args.compile else update
-    timer = C.Timer(device)
-    guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf))
+    step_fn = torch.compile(update) if args.compile else update
+    timer = runs.Timer(device)
+    guard = runs.FiniteGuard(args.check_every, ckpt_path, (actor, qf))
     for it in run.steps(start, args.total_steps, save):
         with timer:
             out = step_fn(net, opts, rb.sample(args.batch_size), args)
@@ -323,7 +315,7 @@ def main():
                           "losses/qf_values": out["q"].mean().item(), "losses/actor_loss": out["actor_loss"].item(),
                           "losses/alpha": out["temp"].item(), "losses/lagrange": out["lagrange"].item(),
                           "charts/SPS": run.sps(done)}, done)
-        if C.due(done, args.eval_every, args.total_steps):
+        if runs.due(done, args.eval_every, args.total_steps):
             do_eval(done)
         if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
             save(done)
@@ -335,4 +327,4 @@ def main():
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

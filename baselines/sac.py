@@ -8,8 +8,8 @@ Adam states start fresh, as in every transfer of this project; --carry-optimizer
 offline actor's, critic's and temperature's states by role (as d3rlpy's load_model did), with
 the command line's learning rates.
 
-With --snapshot-dir it also keeps policy snapshots with their evaluation returns: these are the
-behaviour agents from which make_dataset.py builds the built-in D4RL-style datasets.
+The behaviour agents from which make_dataset.py builds the built-in datasets are trained by
+agents/train_agent.py (this SAC, with snapshots).
 
     python baselines/sac.py --env hopper --total-steps 100000
     python baselines/sac.py --ckpt runs/hopper-medium__sac_ml__1/offline.pt
@@ -21,11 +21,12 @@ import copy
 import math
 import sys
 from dataclasses import dataclass
+from types import SimpleNamespace
 from pathlib import Path
 from typing import Optional
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import aca_common as C  # noqa: E402
+from aca_common import checkpoints, cli, datasets, envs, replay, runs  # noqa: E402
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -34,8 +35,8 @@ import torch.nn.functional as F  # noqa: E402
 
 
 @dataclass
-class Args(C.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are C.RunFlags's."""
+class Args(cli.RunFlags):
+    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
 
     env: Optional[str] = None
     """environment: hopper, halfcheetah or walker2d (from scratch: default hopper; with --ckpt: the checkpoint's, which --env must agree with)"""
@@ -51,10 +52,6 @@ class Args(C.RunFlags):
     """random seed"""
     total_steps: int = 100_000
     """environment steps (one update each)"""
-    random_steps: int = 0
-    """uniform-random actions for the first N steps (0 as in the paper's SAC; behaviour agents use 5000)"""
-    learning_starts: int = 0
-    """no update until the replay buffer holds N transitions (0: from the first full batch); refills the empty buffer of a --continue-from agent before its critic trains"""
     eval_every: int = 1000
     """evaluate every N steps (0 = only at the end)"""
     eval_episodes: int = 10
@@ -77,14 +74,6 @@ class Args(C.RunFlags):
     """initial temperature (unset: 1 from scratch, the checkpoint's with --ckpt; SAC+ML's can fall to ~0 offline)"""
     carry_optimizers: bool = False
     """with --ckpt: carry the offline Adam states (actor, critic, temperature) as the authors' code did (off: fresh states)"""
-    snapshot_dir: Optional[str] = None
-    """keep policy snapshots + eval returns here (behaviour agents for make_dataset.py)"""
-    snapshot_every: int = 10_000
-    """steps between snapshots (with --snapshot-dir)"""
-    continue_from: Optional[str] = None
-    """a behaviour agent's agent_state.pt (its --snapshot-dir's): continue that agent in a new run dir, with an empty replay buffer"""
-    prefill: Optional[str] = None
-    """with --continue-from: a dataset put into the replay buffer first, the agent's buffer rebuilt from its snapshots (make_dataset.py --replay-until STEP)"""
     ckpt_every: int = 10_000
     """steps between resumable checkpoints (0 = only at the end)"""
     check_every: int = 1000
@@ -92,7 +81,7 @@ class Args(C.RunFlags):
     run_dir: Optional[str] = None
     """run directory (unset: runs/<env>-<level>__sac_from_<sac_ml or cql>__<seed>, or __sac_scratch__ without --ckpt)"""
     compile: bool = False
-    """capture the whole update in one graph (torch.compile fullgraph; CUDA graphs on CUDA): same losses, faster on a GPU"""
+    """run the update under torch.compile (each loss its own graph): same losses; on a CPU faster for CQL only (docs/speed.md)"""
 
 
 LOG_2, LOG_SQRT_2PI = math.log(2.0), 0.5 * math.log(2.0 * math.pi)
@@ -113,15 +102,10 @@ class SquashedGaussian:
     def __init__(self, mu: torch.Tensor, log_std: torch.Tensor):
         self.mu, self.log_std = mu, log_std
 
-    def sample(self, noise: Optional[torch.Tensor] = None, with_u: bool = False):
-        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u (`with_u`: u too)."""
+    def sample(self, noise: Optional[torch.Tensor] = None):
+        """Reparameterised a = tanh(mu + sigma eps) and log pi(a|s) from the raw u."""
         u = self.mu + self.log_std.exp() * (torch.randn_like(self.mu) if noise is None else noise)
-        a, logp = torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
-        return (a, logp, u) if with_u else (a, logp)
-
-    def log_prob_u(self, u: torch.Tensor) -> torch.Tensor:
-        """log pi(tanh(u)|s) from the pre-tanh u (exact and differentiable in u)."""
-        return squashed_log_prob(self.mu, self.log_std, u)
+        return torch.tanh(u), squashed_log_prob(self.mu, self.log_std, u)
 
     def log_prob(self, actions: torch.Tensor) -> torch.Tensor:
         """log pi(a|s) of given actions in [-1, 1] (dataset actions, another policy's)."""
@@ -164,13 +148,12 @@ class Actor(nn.Module):
 class Twin(nn.Module):
     """Twin MLPs [in, 256, 256, 1] as one batched ensemble: each layer is one batched matmul over
     both members, with nn.Linear's default init per member. `detach=True` uses detached weights
-    (the actor's view of the critic). `bf16` runs the two hidden layers in bf16 (gradients reach
-    the fp32 weights; the output layer and all that follows stay fp32)."""
+    (the actor's view of the critic)."""
 
-    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2, bf16: bool = False):
+    def __init__(self, in_dim: int, hidden: int = 256, n: int = 2):
         super().__init__()
         dims = [in_dim, hidden, hidden, 1]
-        self.n, self.hidden, self.bf16 = n, hidden, bf16
+        self.n, self.hidden = n, hidden
         self.w = nn.ParameterList()
         self.b = nn.ParameterList()
         for fan_in, fan_out in zip(dims[:-1], dims[1:]):
@@ -178,48 +161,50 @@ class Twin(nn.Module):
             self.w.append(nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)))
             self.b.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
-    def forward(self, x: torch.Tensor, detach: bool = False, bf16: Optional[bool] = None) -> torch.Tensor:
-        """x: (B, in) -> (n, B); `bf16` overrides the module's choice for this call."""
+    def forward(self, x: torch.Tensor, detach: bool = False) -> torch.Tensor:
+        """x: (B, in) -> (n, B)."""
         w = [p.detach() for p in self.w] if detach else list(self.w)
         b = [p.detach() for p in self.b] if detach else list(self.b)
-        if self.bf16 if bf16 is None else bf16:
-            x, w[:2], b[:2] = x.bfloat16(), [p.bfloat16() for p in w[:2]], [p.bfloat16() for p in b[:2]]
         # every member reads the same input; baddbmm keeps (n, B, hidden) contiguous
         h = torch.relu(torch.baddbmm(b[0], x.expand(self.n, *x.shape), w[0]))
         h = torch.relu(torch.baddbmm(b[1], h, w[1]))
-        return torch.baddbmm(b[2], h.to(w[2].dtype), w[2]).squeeze(-1)
+        return torch.baddbmm(b[2], h, w[2]).squeeze(-1)
 
 
 def update(net, opts, batch, args, target_entropy: float) -> dict:
-    """One SAC update: temperature (11), critic (9)-(10), actor, Polyak; returns the losses. Each
-    `opts.step(loss, role)` is one optimiser step of that loss."""
+    """One SAC update: temperature (11), critic (9)-(10), actor, Polyak; returns the losses."""
     s, a, r, s2, d = batch
-
-    def alpha_loss_fn():  # temperature (11): -log_alpha * (log pi(a~|s) - H_bar), H_bar = |A| (target_entropy = -H_bar)
-        with torch.no_grad():
-            _, logp_t = net.actor.dist(s).sample()
-        return -(net.log_alpha * (logp_t + target_entropy)).mean()
-    alpha_loss = opts.step(alpha_loss_fn, "temperature")
+    with torch.no_grad():
+        _, logp_t = net.actor.dist(s).sample()
+    # temperature (11): -log_alpha * (log pi(a~|s) - H_bar), H_bar = |A| (target_entropy = -H_bar)
+    alpha_loss = -(net.log_alpha * (logp_t + target_entropy)).mean()
+    opts["temperature"].zero_grad()
+    alpha_loss.backward()
+    opts["temperature"].step()
     alpha = net.log_alpha.detach().exp()
+
     # critic: y = r + gamma (1-d) (min_i Qbar_i(s',a') - alpha log pi(a'|s')), a' ~ pi(s')
     with torch.no_grad():
         next_a, next_logp = net.actor.dist(s2).sample()
         q_next = net.qf_target(torch.cat([s2, next_a], -1)).min(0).values - alpha * next_logp
         y = r + args.gamma * (1.0 - d) * q_next
+    q = net.qf(torch.cat([s, a], -1))
+    qf_loss = (q - y).pow(2).mean(1).sum()
+    opts["critic"].zero_grad()
+    qf_loss.backward()
+    opts["critic"].step()
 
-    def critic_loss_fn():
-        q = net.qf(torch.cat([s, a], -1))
-        return (q - y).pow(2).mean(1).sum(), q
-    q_loss, q = opts.step(critic_loss_fn, "critic")
-
-    def actor_loss_fn():  # actor: mean(alpha log pi(a|s) - min_i Q_i(s,a)), a ~ pi(s) reparameterised
-        pi_a, logp = net.actor.dist(s).sample()
-        return (alpha * logp - net.qf(torch.cat([s, pi_a], -1), detach=True).min(0).values).mean()
-    actor_loss = opts.step(actor_loss_fn, "actor")
+    # actor: mean(alpha log pi(a|s) - min_i Q_i(s,a)), a ~ pi(s) reparameterised
+    pi_a, logp = net.actor.dist(s).sample()
+    actor_loss = (alpha * logp - net.qf(torch.cat([s, pi_a], -1), detach=True).min(0).values).mean()
+    opts["actor"].zero_grad()
+    actor_loss.backward()
+    opts["actor"].step()
     with torch.no_grad():
         for t, p in zip(net.qf_target.parameters(), net.qf.parameters()):
             t.lerp_(p, args.tau)
-    return dict(alpha_loss=alpha_loss, qf_loss=q_loss, q=q, y=y, actor_loss=actor_loss, alpha=alpha)
+    return dict(alpha_loss=alpha_loss.detach(), qf_loss=qf_loss.detach(), q=q.detach(), y=y, actor_loss=actor_loss.detach(),
+                alpha=alpha)
 
 
 def diagnostics(net, batch, out: dict, diag_states, gen) -> dict:
@@ -227,49 +212,106 @@ def diagnostics(net, batch, out: dict, diag_states, gen) -> dict:
     critics), alpha, the norm of the action-gradient of min Q at policy actions (w.r.t. the
     pre-tanh action), and, from a checkpoint, the drift from the starting policy on dataset
     states, E ||(mu - mu0) / sigma0||^2 (pre-tanh)."""
-    diag = C.sac_critic_diagnostics(net.actor, lambda s, a: net.qf(torch.cat([s, a], -1), detach=True).min(0).values,
+    diag = replay.sac_critic_diagnostics(net.actor, lambda s, a: net.qf(torch.cat([s, a], -1), detach=True).min(0).values,
                                     batch[0], out, gen)
     if net.actor0 is not None:
-        diag["drift"] = C.policy_drift(net.actor, net.actor0, diag_states)
+        diag["drift"] = replay.policy_drift(net.actor, net.actor0, diag_states)
     return diag
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
-    device = C.setup_torch(args.seed, args.threads, args.device)
-    if args.continue_from is not None and (args.ckpt is not None or args.snapshot_dir is None):
-        raise C.UserError("--continue-from continues a behaviour agent: it needs --snapshot-dir and no --ckpt")
-    if args.init_alpha is not None and args.continue_from is not None:
-        raise C.UserError("--continue-from continues the agent's own temperature; drop --init-alpha")
-    if args.prefill is not None and args.continue_from is None:
-        raise C.UserError("--prefill refills a --continue-from agent's buffer; add --continue-from, or drop --prefill")
-    blob, partial = None, None
-    if args.allow_partial and args.ckpt is None:
-        raise C.UserError("--allow-partial takes an unfinished --ckpt; SAC from scratch has none: drop it")
-    if args.ckpt is not None:
-        blob = C.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
-                                 instead="SAC->SAC needs sac_ml.py's offline.pt, CQL->SAC baselines/cql.py's")
-        partial = C.require_finished(blob, args.ckpt, args.allow_partial, "train")
-        meta = blob["meta"]
-        env_name, level = args.env or meta["env"], args.level or meta["level"]
-        ds = C.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
-        env_id, ref_min, ref_max = ds.env_id, ds.ref_min, ds.ref_max
-        script = "sac_from_" + blob["algo"]
-    else:
-        env_name, level, ds = args.env or "hopper", args.level or "medium", None
-        info = C.check_env_level(env_name, level)
-        env_id, ref_min, ref_max = info.env_id, info.ref_min, info.ref_max
-        script = "sac_scratch"
-    env = C.make_env(env_id)
+    args = cli.cli(Args, description=__doc__)
+    device = cli.setup_torch(args.seed, args.threads, args.device)
+    blob, partial, script, env_name, level, ds, info = load_start(args)
+    env = envs.make_env(info.env_id)
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     if ds is not None and (ds.obs_dim, ds.act_dim) != (obs_dim, act_dim):
-        raise C.UserError(f"dataset {ds.source} dims {ds.obs_dim}/{ds.act_dim} do not match {env_id}")
-
-    run = C.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,) if args.ckpt else (),
-                   total_steps=args.total_steps, data=ds.identity() if ds is not None else None, env_id=env_id)
+        raise cli.UserError(f"dataset {ds.source} dims {ds.obs_dim}/{ds.act_dim} do not match {info.env_id}")
+    run = runs.Run.of(args, script, env_name, level, ckpts=("online.pt",), inputs=(args.ckpt,) if args.ckpt else (),
+                      total_steps=args.total_steps, data=ds.identity() if ds is not None else None, env_id=info.env_id)
     if partial:
         run.note(unfinished_offline=dict(step=partial[0], total_steps=partial[1]))
+    net, opts = networks(blob, args, obs_dim, act_dim, device, run)
+    target_entropy = -float(act_dim)
+    rb = replay.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) if ds is not None else 0), device)
+    if ds is not None:
+        rb.add_dataset(ds)  # SAC->SAC / CQL->SAC: prefill with ALL dataset transitions
+    ckpt_path = run.dir / "online.pt"
+    modules = dict(actor=net.actor, qf=net.qf, qf_target=net.qf_target, log_temperature=net.log_alpha, buffer=rb)
+    st = run.restore(ckpt_path, "online", script, modules, opts, (obs_dim, act_dim, info.env_id))
+    start_step, n_updates = (st["step"], st["updates"]) if st else (0, 0)
+    diag_states = replay.diagnostic_states(ds, device) if ds is not None else None
+    batch, out = None, None
+    meta = dict(env=env_name, env_id=info.env_id, level=level, dataset=ds.source if ds is not None else None,
+                seed=args.seed, script="baselines/sac.py")
 
+    def save(step):
+        run.save(ckpt_path, "online", script, meta, modules, opts, actor_config=net.actor.config, step=step,
+                 updates=n_updates)
+
+    def do_eval(step):
+        return run.evaluate(net.actor, info.env_id, "online", step, (info.ref_min, info.ref_max),
+                            None if ds is None else (ds.own_ref_min, ds.own_ref_max), args.total_steps, device)
+
+    if start_step == 0:
+        do_eval(0)
+    episodes = runs.Episodes(env, run, seed=args.seed + start_step)
+    step_fn = torch.compile(update) if args.compile else update
+    timer = runs.Timer(device)
+    guard = runs.FiniteGuard(args.check_every, ckpt_path, (net.actor, net.qf))
+    for step in run.steps(start_step, args.total_steps, save):
+        obs = episodes.obs
+        action = net.actor.act(episodes.obs_tensor(device), deterministic=False)[0].cpu().numpy()  # the step's one sync
+        next_obs, reward, terminated, truncated = episodes.step(action, step)
+        rb.add(obs, action, reward, next_obs, terminated)  # a time-limit truncation is not a terminal: bootstrap through it
+        if rb.size > args.batch_size:
+            with timer:
+                batch = rb.sample(args.batch_size)
+                out = step_fn(net, opts, batch, args, target_entropy)
+                n_updates += 1
+            guard.update(n_updates, out)
+            if n_updates % 1000 == 0 or n_updates <= 10:
+                run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
+                              "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
+                              "losses/alpha_loss": out["alpha_loss"].item(), "charts/SPS": run.sps(step + 1)}, step + 1)
+        done = step + 1
+        if runs.due(done, args.eval_every, args.total_steps):
+            if out is not None:  # policy actions from a generator of their own, seeded by the step
+                gen = torch.Generator(device=device).manual_seed(args.seed * 1_000_003 + done)
+                run.log_diagnostics("online", done, diagnostics(net, batch, out, diag_states, gen))
+            do_eval(done)
+        if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
+            save(done)
+    guard.check(n_updates)
+    save(args.total_steps)
+    offline_evals = blob.get("evals", []) if blob is not None else []
+    run.finish(script=f"baselines/sac.py ({script})", method=method_label(args, script, blob, partial), env=env_name,
+               level=level, env_id=info.env_id, dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
+               offline_normalized_score=offline_evals[-1]["normalized_score"] if offline_evals else None,
+               offline_run_dir=str(Path(args.ckpt).resolve().parent) if args.ckpt else None, updates_per_s=timer.rate())
+
+
+def load_start(args):
+    """What the run starts from: with --ckpt the offline checkpoint (an unfinished one only with
+    --allow-partial) and its dataset, else nothing (SAC from scratch); the run's name, env and level."""
+    if args.ckpt is None:
+        if args.allow_partial:
+            raise cli.UserError("--allow-partial takes an unfinished --ckpt; SAC from scratch has none: drop it")
+        env_name, level = args.env or "hopper", args.level or "medium"
+        return None, None, "sac_scratch", env_name, level, None, envs.check_env_level(env_name, level)
+    blob = checkpoints.load_checkpoint(args.ckpt, phases=("offline",), algos=("sac_ml", "cql"),
+                                       instead="SAC->SAC needs sac_ml.py's offline.pt, CQL->SAC baselines/cql.py's")
+    partial = checkpoints.require_finished(blob, args.ckpt, args.allow_partial, "train")
+    meta = blob["meta"]
+    ds = datasets.checkpoint_dataset(blob, args.ckpt, args.env, args.level, args.dataset)
+    info = SimpleNamespace(env_id=ds.env_id, ref_min=ds.ref_min, ref_max=ds.ref_max)
+    return blob, partial, "sac_from_" + blob["algo"], args.env or meta["env"], args.level or meta["level"], ds, info
+
+
+def networks(blob, args, obs_dim: int, act_dim: int, device, run):
+    """The policy, twin Q and its target, and the temperature: new (SAC from scratch), or the offline
+    checkpoint's (SAC->SAC, CQL->SAC; its temperature unless --init-alpha); the Adam optimisers,
+    keyed by role as checkpoints store them, fresh unless --carry-optimizers."""
     actor = Actor(obs_dim, act_dim).to(device)
     qf = Twin(obs_dim + act_dim).to(device)
     log_alpha = torch.tensor([float(np.log(1.0 if args.init_alpha is None else args.init_alpha))], device=device,
@@ -285,106 +327,22 @@ def main():
     qf_target = copy.deepcopy(qf).requires_grad_(False)
     if blob is not None and "qf_target" in blob:
         qf_target.load_state_dict(blob["qf_target"])
-    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),  # keyed by role, as checkpoints store them
-                        critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
-                        temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=args.actor_lr, fused=True),
+                critic=torch.optim.Adam(qf.parameters(), lr=args.critic_lr, fused=True),
+                temperature=torch.optim.Adam([log_alpha], lr=args.alpha_lr, fused=True))
     if blob is not None and not run.resuming:
-        carried = C.carry_optimizers(opts, blob.get("optimizers", {})) if args.carry_optimizers else []
-        C.say_carried(carried)
-    target_entropy = -float(act_dim)
-    net = C.Nets(actor=actor, actor0=actor0, qf=qf, qf_target=qf_target, log_alpha=log_alpha)
+        checkpoints.say_carried(checkpoints.carry_optimizers(opts, blob.get("optimizers", {})) if args.carry_optimizers
+                                else [])
+    return SimpleNamespace(actor=actor, actor0=actor0, qf=qf, qf_target=qf_target, log_alpha=log_alpha), opts
 
-    rb = C.ReplayBuffer(obs_dim, act_dim, max(args.buffer_size, len(ds) if ds is not None else 0), device)
-    if ds is not None:
-        rb.add_dataset(ds)  # SAC->SAC / CQL->SAC: prefill with ALL dataset transitions
 
-    snaps = None if args.snapshot_dir is None else C.PolicySnapshots(
-        args.snapshot_dir, args.resume or args.continue_from is not None, env_name, env_id, args.seed,
-        args.eval_episodes, args.random_steps)
-
-    ckpt_path = run.dir / "online.pt"
-    modules = dict(actor=actor, qf=qf, qf_target=qf_target, log_temperature=log_alpha, buffer=rb)
-    st = run.restore(ckpt_path, "online", script, modules, opts, (obs_dim, act_dim, env_id))
-    portable = {k: m for k, m in modules.items() if k != "buffer"}  # what another machine needs to continue
-    if st is None and args.continue_from is not None:  # an agent's state without its replay buffer
-        st = run.restore(args.continue_from, "online", script, portable, opts, (obs_dim, act_dim, env_id), carry=True)
-        if args.prefill is not None:  # its history in place of the lost buffer (a --resume restores its own instead)
-            pre = C.resolve_dataset(env_name, None, args.prefill)
-            if pre.env_id != env_id:
-                raise C.UserError(f"--prefill {args.prefill} holds {pre.env_id} data, the agent acts in {env_id}; "
-                                  "rebuild it from this agent's snapshots")
-            rb.add_dataset(pre)
-    start_step, global_update = (st["step"], st["updates"]) if st else (0, 0)
-    diag_states = C.diagnostic_states(ds, device) if ds is not None else None
-    diag_gen = torch.Generator(device=device)
-    batch, out = None, None
-
-    meta = dict(env=env_name, env_id=env_id, level=level, dataset=ds.source if ds is not None else None,
-                seed=args.seed, script="baselines/sac.py")
-
-    def save(step):
-        run.save(ckpt_path, "online", script, meta, modules, opts, actor_config=actor.config, step=step,
-                 updates=global_update)
-        if snaps is not None:  # beside the snapshots, to commit: --continue-from continues from it elsewhere
-            run.save(snaps.dir / "agent_state.pt", "online", script, meta, portable, opts, actor_config=actor.config,
-                     step=step, updates=global_update)
-
-    def do_eval(step):
-        return run.evaluate(actor, env_id, "online", step, (ref_min, ref_max),
-                            None if ds is None else (ds.own_ref_min, ds.own_ref_max), args.total_steps, device)
-
-    if start_step == 0:
-        row = do_eval(0)
-        if snaps is not None:
-            snaps.add(0, actor, row)
-
-    episodes = C.Episodes(env, run, seed=args.seed + start_step)
-    step_fn = C.compiled(update, net, opts, device) if args.compile else update
-    timer = C.Timer(device)
-    guard = C.FiniteGuard(args.check_every, ckpt_path, (actor, qf))
-    for step in run.steps(start_step, args.total_steps, save):
-        obs = episodes.obs
-        if step < args.random_steps:
-            action = np.random.uniform(-1, 1, act_dim).astype(np.float32)
-        else:
-            action = actor.act(episodes.obs_tensor(device), deterministic=False)[0].cpu().numpy()  # the step's one sync
-        next_obs, reward, terminated, truncated = episodes.step(action, step)
-        # a time-limit truncation is not a terminal: the target bootstraps through it (only `terminated` ends it)
-        rb.add(obs, action, reward, next_obs, terminated)
-        if rb.size > args.batch_size and rb.size >= args.learning_starts:
-            with timer:
-                batch = rb.sample(args.batch_size)
-                out = step_fn(net, opts, batch, args, target_entropy)
-                global_update += 1
-            guard.update(global_update, out)
-            if global_update % 1000 == 0 or global_update <= 10:
-                run.log_many({"losses/qf_loss": out["qf_loss"].item() / 2, "losses/qf_values": out["q"].mean().item(),
-                              "losses/actor_loss": out["actor_loss"].item(), "losses/alpha": out["alpha"].item(),
-                              "losses/alpha_loss": out["alpha_loss"].item(), "charts/SPS": run.sps(step + 1)}, step + 1)
-
-        done = step + 1
-        row = None
-        if C.due(done, args.eval_every, args.total_steps):
-            if out is not None:
-                diag_gen.manual_seed(args.seed * 1_000_003 + done)
-                run.log_diagnostics("online", done, diagnostics(net, batch, out, diag_states, diag_gen))
-            row = do_eval(done)
-        if snaps is not None and (done % args.snapshot_every == 0 or done == args.total_steps):
-            snaps.add(done, actor, row or do_eval(done))
-        if args.ckpt_every and done % args.ckpt_every == 0 and done < args.total_steps:  # resumable (the last: below)
-            save(done)
-    guard.check(global_update)
-    save(args.total_steps)
-    offline_evals = blob.get("evals", []) if blob is not None else []
+def method_label(args, script: str, blob, partial) -> str:
+    """The method as the report names it; a changed setting names the run's variant."""
     method = {"sac_scratch": "SAC", "sac_from_sac_ml": "SAC->SAC", "sac_from_cql": "CQL->SAC"}[script]
-    variants = (C.transfer_variants(args, partial) if blob is not None else []) + C.changed_flags(  # a changed setting names the run
+    variants = (cli.transfer_variants(args, partial) if blob is not None else []) + cli.changed_flags(
         args, ("actor_lr", "critic_lr", "alpha_lr", "batch_size", "gamma", "tau"))
-    method += f" [{', '.join(variants)}]" if variants else ""
-    run.finish(script=f"baselines/sac.py ({script})", method=method, env=env_name, level=level, env_id=env_id,
-               dataset=meta["dataset"], seed=args.seed, steps=args.total_steps,
-               offline_normalized_score=offline_evals[-1]["normalized_score"] if offline_evals else None,
-               offline_run_dir=str(Path(args.ckpt).resolve().parent) if args.ckpt else None, updates_per_s=timer.rate())
+    return method + (f" [{', '.join(variants)}]" if variants else "")
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

@@ -26,7 +26,7 @@ from typing import Literal
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-import aca_common as C  # noqa: E402
+from aca_common import cli  # noqa: E402
 
 # two-sided 95% quantiles of Student's t for 1-20 degrees of freedom (beyond: 2.09, that of 20, a little wide)
 T95 = {1: 12.706, 2: 4.303, 3: 3.182, 4: 2.776, 5: 2.571, 6: 2.447, 7: 2.365, 8: 2.306, 9: 2.262, 10: 2.228,
@@ -58,7 +58,7 @@ def run_throughput(tree: Path, args: Args) -> dict:
            str(args.repeats), "--threads", str(args.threads), no_loop, "0", "--no-eval-cost", "--json"]
     p = subprocess.run(cmd, cwd=str(tree), capture_output=True, text=True)
     if p.returncode != 0:
-        raise C.UserError(f"benchmarks/throughput.py failed in {tree}: {(p.stderr.strip().splitlines() or ['?'])[-1]}")
+        raise cli.UserError(f"benchmarks/throughput.py failed in {tree}: {(p.stderr.strip().splitlines() or ['?'])[-1]}")
     return json.loads(p.stdout.strip().splitlines()[-1])[args.which]
 
 
@@ -69,13 +69,13 @@ def interval(xs: list) -> tuple:
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
+    args = cli.cli(Args, description=__doc__)
     if args.pairs < 2:
-        raise C.UserError(f"--pairs {args.pairs}: the noise needs at least 2 pairs")
+        raise cli.UserError(f"--pairs {args.pairs}: the noise needs at least 2 pairs")
     rev = subprocess.run(["git", "rev-parse", "--verify", f"{args.old}^{{commit}}"], cwd=str(ROOT),
                          capture_output=True, text=True)
     if rev.returncode != 0:
-        raise C.UserError(f"--old {args.old} is not a commit of this repository; pass a revision `git log` shows")
+        raise cli.UserError(f"--old {args.old} is not a commit of this repository; pass a revision `git log` shows")
     tmp = Path(tempfile.mkdtemp(prefix="aca-old-")) / "tree"
     subprocess.run(["git", "worktree", "add", "--detach", str(tmp), rev.stdout.strip()], cwd=str(ROOT), check=True,
                    capture_output=True)
@@ -107,4 +107,4 @@ def main():
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

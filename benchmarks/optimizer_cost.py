@@ -24,7 +24,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import throughput as T  # noqa: E402
 
-import aca_common as C  # noqa: E402
+from aca_common import cli  # noqa: E402
 import torch  # noqa: E402
 
 
@@ -48,8 +48,8 @@ def per_call_ms(fn, n: int) -> float:
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
-    C.setup_torch(0, args.threads, "cpu")
+    args = cli.cli(Args, description=__doc__)
+    cli.setup_torch(0, args.threads, "cpu")
     net, update = T.fast_sac_ml(0)
     bs = T.batches(20 + args.updates, seed=1)
     for b in bs[:20]:
@@ -114,4 +114,4 @@ def main():
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

@@ -15,8 +15,8 @@ matmul peak measured in the same run, the time our update spends inside matmul k
 and the speedup ceiling it sets (plain ms / that: the ratio if all else took no time). Also:
 environment steps/s of a whole online ACA loop (env step, action, buffer, update), the cost of one
 evaluation (10 episodes, batched), of one minibatch draw, and from these the paper's protocol for
-one dataset and seed (fp32, --bf16 and --compile). The `_compile` cases capture the whole update
-in one graph (aca_common.compiled); their first updates, the compilation, fall in the warm-up.
+one dataset and seed (fp32, --bf16 and --compile). The `_compile` cases run the update under
+torch.compile, as the scripts' --compile does; their first updates, the compilation, fall in the warm-up.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ from typing import Literal
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path[:0] = [str(ROOT), str(ROOT / "baselines")]
-import aca_common as C  # noqa: E402
+from aca_common import agents, cli, envs, replay  # noqa: E402
 import make_dataset  # noqa: E402
 import sac_ml  # noqa: E402
 
@@ -275,14 +275,14 @@ def fast_sac_ml(seed=0, order="authors", bf16=False, compile=False):
     torch.manual_seed(seed)
     actor = sac_ml.Actor(OBS, ACT)
     qf = sac_ml.Twin(OBS + ACT, bf16=bf16)
-    net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=sac_ml.Twin(OBS, bf16=bf16),
-                 log_alpha=torch.zeros(1, requires_grad=True))
-    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
-                        critic=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
-                        z=torch.optim.Adam(net.zf.parameters(), lr=3e-4, fused=True),
-                        temperature=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=sac_ml.Twin(OBS, bf16=bf16),
+                          log_alpha=torch.zeros(1, requires_grad=True))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
+                critic=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
+                z=torch.optim.Adam(net.zf.parameters(), lr=3e-4, fused=True),
+                temperature=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
     args = sac_ml.Args(update_order=order)
-    update = C.compiled(sac_ml.update, net, opts, torch.get_default_device()) if compile else sac_ml.update
+    update = torch.compile(sac_ml.update) if compile else sac_ml.update
     return net, (lambda batch: update(net, opts, batch, args, -float(ACT)))
 
 
@@ -290,15 +290,15 @@ def fast_aca(seed=0, bf16=False, compile=False):
     import aca_online
 
     torch.manual_seed(seed)
-    actor = sac_ml.Actor(OBS, ACT)
+    actor = aca_online.Actor(OBS, ACT)
     rf = aca_online.Twin(OBS + ACT, bf16=bf16)
-    net = C.Nets(actor=actor, actor0=copy.deepcopy(actor).requires_grad_(False), rf=rf,
-                 rf_target=copy.deepcopy(rf).requires_grad_(False), log_alpha=torch.zeros(1, requires_grad=True))
-    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
-                        critic=torch.optim.Adam(rf.parameters(), lr=3e-4, fused=True),
-                        temperature=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
+    net = SimpleNamespace(actor=actor, actor0=copy.deepcopy(actor).requires_grad_(False), rf=rf,
+                          rf_target=copy.deepcopy(rf).requires_grad_(False), log_alpha=torch.zeros(1, requires_grad=True))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
+                critic=torch.optim.Adam(rf.parameters(), lr=3e-4, fused=True),
+                temperature=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True))
     args = aca_online.Args(ckpt="")
-    update = C.compiled(aca_online.update, net, opts, torch.get_default_device()) if compile else aca_online.update
+    update = torch.compile(aca_online.update) if compile else aca_online.update
     k = torch.ones(())  # as the script passes it: a device tensor
     return net, (lambda batch: update(net, opts, batch, k, 7.0, args, -float(ACT)))
 
@@ -310,14 +310,14 @@ def fast_cql(seed=0, bf16=False, compile=False):
     torch.manual_seed(seed)
     actor = sac_ml.Actor(OBS, ACT)
     qf = cql.Twin(OBS + ACT)
-    net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False),
-                 log_temp=torch.zeros(1, requires_grad=True), log_lagrange=torch.zeros(1, requires_grad=True))
-    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=1e-4, fused=True),
-                        critic=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
-                        temperature=torch.optim.Adam([net.log_temp], lr=1e-4, fused=True),
-                        lagrange=torch.optim.Adam([net.log_lagrange], lr=1e-4, fused=True))
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False),
+                          log_temp=torch.zeros(1, requires_grad=True), log_lagrange=torch.zeros(1, requires_grad=True))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=1e-4, fused=True),
+                critic=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
+                temperature=torch.optim.Adam([net.log_temp], lr=1e-4, fused=True),
+                lagrange=torch.optim.Adam([net.log_lagrange], lr=1e-4, fused=True))
     args = cql.Args(bf16=bf16)
-    update = C.compiled(cql.update, net, opts, torch.get_default_device()) if compile else cql.update
+    update = torch.compile(cql.update) if compile else cql.update
     return net, (lambda batch: update(net, opts, batch, args))
 
 
@@ -350,14 +350,14 @@ def fast_br(seed=0, compile=False):
 
     torch.manual_seed(seed)
     actor, qf, wnet = br.Actor(OBS, ACT), br.Twin(OBS + ACT), br.DensityRatio(OBS + ACT)
-    net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False),
-                 log_alpha=torch.zeros(1, requires_grad=True), wnet=wnet)
-    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
-                        critic=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
-                        temperature=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True),
-                        density=torch.optim.Adam(wnet.parameters(), lr=3e-4, fused=True))
+    net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False),
+                          log_alpha=torch.zeros(1, requires_grad=True), wnet=wnet)
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, fused=True),
+                critic=torch.optim.Adam(qf.parameters(), lr=3e-4, fused=True),
+                temperature=torch.optim.Adam([net.log_alpha], lr=3e-4, fused=True),
+                density=torch.optim.Adam(wnet.parameters(), lr=3e-4, fused=True))
     args = br.Args(ckpt="")
-    update = C.compiled(br.update, net, opts, torch.get_default_device(), cuda_graphs=False) if compile else br.update
+    update = torch.compile(br.update) if compile else br.update
     off, on = br_fifos()
 
     def step(batch):
@@ -406,7 +406,7 @@ CASES = {
     "sac_ml_joint": (lambda seed=0: fast_sac_ml(seed, "joint"), make_plain_sac_ml, plain_sac_ml_update),
     # --bf16: the twins' hidden layers in bf16 (output layers, losses and log-probs fp32)
     "sac_ml_bf16": (lambda seed=0: fast_sac_ml(seed, bf16=True), make_plain_sac_ml, plain_sac_ml_update),
-    # --compile: the whole update as one graph (torch.compile fullgraph; CUDA graphs on CUDA)
+    # --compile: the update under torch.compile (each loss its own graph)
     "sac_ml_compile": (lambda seed=0: fast_sac_ml(seed, compile=True), make_plain_sac_ml, plain_sac_ml_update),
     "aca_online": (fast_aca, make_plain_aca, plain_aca_update),
     "aca_online_compile": (lambda seed=0: fast_aca(seed, compile=True), make_plain_aca, plain_aca_update),
@@ -415,7 +415,7 @@ CASES = {
     # --bf16: the penalty's sampled actions through bf16 hidden layers (the fastest CQL option)
     "cql_bf16": (lambda seed=0: fast_cql(seed, bf16=True), make_plain_cql, plain_cql_update),
     "cql_compile": (lambda seed=0: fast_cql(seed, compile=True), make_plain_cql, plain_cql_update),
-    # CQL->BR's online update (SAC, density-ratio net, priorities); --compile without CUDA graphs
+    # CQL->BR's online update (SAC, density-ratio net, priorities)
     "br": (fast_br, make_plain_br, plain_br_update),
     "br_compile": (lambda seed=0: fast_br(seed, compile=True), make_plain_br, plain_br_update),
 }
@@ -503,8 +503,8 @@ def online_loop_rate(steps: int, bf16: bool = False, compile: bool = False) -> f
     """Environment steps/s of a whole online ACA loop: act, env step, buffer add, one update
     (`compile`: the compiled update, compiled before the timing starts)."""
     net, fast = fast_aca(0, bf16, compile)
-    env = C.make_env("Hopper-v4")
-    rb = C.ReplayBuffer(OBS, ACT, 100_000, torch.get_default_device())
+    env = envs.make_env("Hopper-v4")
+    rb = replay.ReplayBuffer(OBS, ACT, 100_000, torch.get_default_device())
     for b in batches(2):
         rb.add_batch(*(x.cpu().numpy() for x in b))
     for _ in range(3 if compile else 0):
@@ -523,12 +523,12 @@ def online_loop_rate(steps: int, bf16: bool = False, compile: bool = False) -> f
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
-    dev = C.setup_torch(0, args.threads, args.device)
+    args = cli.cli(Args, description=__doc__)
+    dev = cli.setup_torch(0, args.threads, args.device)
     torch.set_default_device(dev)  # every network, buffer and batch below is made there
-    res = dict(machine=dict(torch=torch.__version__, threads=args.threads, cpu=C.cpu_model(),
-                            capability=torch.backends.cpu.get_cpu_capability(), device=str(dev),
-                            gpu=torch.cuda.get_device_name(dev) if dev.type == "cuda" else None), updates=args.updates)
+    res = dict(machine=dict(torch=torch.__version__, threads=args.threads, cpu=cli.cpu_model(),
+               capability=torch.backends.cpu.get_cpu_capability(), device=str(dev),
+               gpu=torch.cuda.get_device_name(dev) if dev.type == "cuda" else None), updates=args.updates)
     peak = matmul_peak()
     res["matmul_peak_gflops"] = peak
     for name in (CASES if args.which == "all" else [args.which]):
@@ -611,7 +611,7 @@ def protocol_estimate(res: dict, offline_case: str, online_key: str) -> float:
 
 def sample_cost(n: int = 300) -> float:
     """ms per minibatch draw from a replay buffer holding 1M transitions (what sac_ml.py draws from)."""
-    rb = C.ReplayBuffer(OBS, ACT, 1_000_000, torch.get_default_device())
+    rb = replay.ReplayBuffer(OBS, ACT, 1_000_000, torch.get_default_device())
     g = np.random.default_rng(0)
     for _ in range(10):
         k = 100_000
@@ -632,14 +632,14 @@ def eval_cost():
     """One 10-episode evaluation with the committed hopper expert snapshot (long episodes) if any."""
     actor = sac_ml.Actor(OBS, ACT)
     try:
-        picks = C.pick_snapshots(C.agent_manifest("hopper"))
-        actor = make_dataset.load_snapshot_policy("hopper", picks["expert"], C.agents_dir() / "hopper")
-    except C.UserError:
+        picks = agents.pick_snapshots(agents.agent_manifest("hopper"))
+        actor = make_dataset.load_snapshot_policy("hopper", picks["expert"], agents.agents_dir() / "hopper")
+    except cli.UserError:
         pass
     t = time.perf_counter()
-    _, lens = C.evaluate(actor, "Hopper-v4", 10, seed=0)
+    _, lens = envs.evaluate(actor, "Hopper-v4", 10, seed=0)
     return time.perf_counter() - t, int(lens.sum())
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

@@ -32,7 +32,8 @@ from pathlib import Path
 from typing import List
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import aca_common as C  # noqa: E402
+from aca_common import checkpoints, cli, datasets, envs  # noqa: E402
+import aca_online  # noqa: E402  (its Actor.from_state: every phase's policy format)
 import sac_ml  # noqa: E402  (its Actor and Twin read every offline checkpoint's policy and critic)
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
@@ -78,7 +79,7 @@ def usable(n: int, terminated: bool, gamma: float, tail: float) -> np.ndarray:
 
 def rollout(actor, q_min, alpha: float, env_id: str, episodes: int, seed: int, gamma: float, tail: float) -> dict:
     """Per usable state of `episodes` sampled-action episodes: Q, G, and B (see the docstring)."""
-    env = C.make_env(env_id)
+    env = envs.make_env(env_id)
     qs, gs, bs, lens, sim = [], [], [], [], []
     for ep in range(episodes):
         obs, _ = env.reset(seed=seed + ep)
@@ -108,7 +109,7 @@ def branch_values(actor, q_min, env_id: str, sim: list, n: int, seed: int, gamma
     """At n evenly spaced simulator states of `sim`: Q and the realised return G of a first action
     a ~ pi(s) and of a uniform one, pi acting (sampled) after it, for at most the steps after which
     the unseen tail weighs <= tail."""
-    env, horizon = C.make_env(env_id), max(1, int(math.ceil(math.log(tail) / math.log(gamma))))
+    env, horizon = envs.make_env(env_id), max(1, int(math.ceil(math.log(tail) / math.log(gamma))))
     rng = np.random.default_rng(seed)
     out = {k: [] for k in ("q_pi", "g_pi", "q_uni", "g_uni")}
     for j, i in enumerate(np.linspace(0, len(sim) - 1, n).round().astype(int)):
@@ -134,7 +135,7 @@ def branch_values(actor, q_min, env_id: str, sim: list, n: int, seed: int, gamma
 
 def data_values(actor, q_min, blob: dict, path, n: int, seed: int) -> dict:
     """Mean min-Q on n dataset states at the data's action, at a ~ pi(s), at a uniform action."""
-    ds = C.checkpoint_dataset(blob, path)
+    ds = datasets.checkpoint_dataset(blob, path)
     g = torch.Generator().manual_seed(seed)
     idx = torch.randperm(len(ds), generator=g)[:n].numpy()
     s, a = torch.as_tensor(ds.observations[idx]), torch.as_tensor(ds.actions[idx])
@@ -145,20 +146,20 @@ def data_values(actor, q_min, blob: dict, path, n: int, seed: int) -> dict:
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
+    args = cli.cli(Args, description=__doc__)
     if not (0 < args.tail <= 1 and 0 < args.gamma < 1):
-        raise C.UserError(f"--tail {args.tail} / --gamma {args.gamma}: the tail weight must be in (0, 1] and the "
+        raise cli.UserError(f"--tail {args.tail} / --gamma {args.gamma}: the tail weight must be in (0, 1] and the "
                           "discount in (0, 1)")
-    C.setup_torch(args.seed, args.threads, "cpu")
+    cli.setup_torch(args.seed, args.threads, "cpu")
     print("| checkpoint | algo | alpha | episode lengths | states | Q on own rollout | return G | soft return G+B "
           "| Q - G | Q - (G+B) | data: Q(s, a_data) | Q(s, a~pi) | Q(s, uniform) |\n" + "|---" * 13 + "|")
     branch_rows = []
     for path in args.ckpts:
         torch.manual_seed(args.seed)  # each checkpoint's rollouts alike, wherever it stands in the list
-        blob = C.load_checkpoint(path, phases=("offline",), algos=("sac_ml", "cql"),
+        blob = checkpoints.load_checkpoint(path, phases=("offline",), algos=("sac_ml", "cql"),
                                  instead="the check reads an offline critic: sac_ml.py's or baselines/cql.py's offline.pt")
-        C.say_if_unfinished(blob, path)
-        actor = sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
+        checkpoints.say_if_unfinished(blob, path)
+        actor = aca_online.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
         cfg = blob["actor_config"]
         qf = sac_ml.Twin(cfg["obs_dim"] + cfg["act_dim"])
         qf.load_state_dict(blob["qf"])
@@ -168,7 +169,7 @@ def main():
             return qf(torch.cat([s, a], -1)).min(0).values
         ro = rollout(actor, q_min, alpha, blob["meta"]["env_id"], args.episodes, args.seed, args.gamma, args.tail)
         if not len(ro["q"]):
-            raise C.UserError(f"{path}: no rollout state has a known return (every episode was truncated before "
+            raise cli.UserError(f"{path}: no rollout state has a known return (every episode was truncated before "
                               f"its tail fell under --tail {args.tail}); raise --tail or --episodes")
         q, g, b = ro["q"].mean(), ro["g"].mean(), ro["b"].mean()
         dv = data_values(actor, q_min, blob, path, args.data_states, args.seed) if args.data_states else {}
@@ -189,4 +190,4 @@ def main():
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

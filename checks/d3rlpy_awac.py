@@ -24,7 +24,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 import tyro  # noqa: E402
 
-import aca_common as C  # noqa: E402
+from aca_common import cli, datasets, envs, runs  # noqa: E402
 
 
 @dataclass
@@ -71,16 +71,16 @@ def main(args: Args) -> None:
         from d3rlpy.dataset import MDPDataset
         from d3rlpy.models.optimizers import AdamFactory
     except ImportError as e:
-        raise C.UserError(f"this check needs d3rlpy 1.1 ({e}); install it as the module's docstring says") from None
+        raise cli.UserError(f"this check needs d3rlpy 1.1 ({e}); install it as the module's docstring says") from None
     if not d3rlpy.__version__.startswith("1.1"):
-        raise C.UserError(f"d3rlpy {d3rlpy.__version__} is installed; this check is written for 1.1 (pip install d3rlpy==1.1.1)")
+        raise cli.UserError(f"d3rlpy {d3rlpy.__version__} is installed; this check is written for 1.1 (pip install d3rlpy==1.1.1)")
     out = Path(args.out)
     if out.exists():
-        raise C.UserError(f"{out} exists; choose another --out (nothing is overwritten)")
+        raise cli.UserError(f"{out} exists; choose another --out (nothing is overwritten)")
     torch.set_num_threads(args.threads)
     d3rlpy.seed(args.seed)
-    info = C.check_env_level(args.env, args.level)
-    ds = C.load_builtin(args.env, args.level)
+    info = envs.check_env_level(args.env, args.level)
+    ds = datasets.load_builtin(args.env, args.level)
     ends = ds.terminals.astype(bool) | ds.timeouts.astype(bool)
     ends[-1] = True
     data = MDPDataset(ds.observations.astype(np.float32), ds.actions.astype(np.float32),
@@ -95,10 +95,10 @@ def main(args: Args) -> None:
     rows = []
 
     def evaluate(step):
-        rets, _ = C.evaluate(_Policy(algo), info.env_id, args.eval_episodes, seed=0)
+        rets, _ = envs.evaluate(_Policy(algo), info.env_id, args.eval_episodes, seed=0)
         q = float(np.mean(algo.predict_value(probe_obs, probe_act)))
         rows.append(dict(phase="offline", step=step, return_mean=rets.mean(), return_std=rets.std(),
-                         normalized_score=C.normalized_score(rets.mean(), info.ref_min, info.ref_max), qf_mean=q))
+                         normalized_score=envs.normalized_score(rets.mean(), info.ref_min, info.ref_max), qf_mean=q))
         print(f"step {step}: score {rows[-1]['normalized_score']:.1f}, mean Q {q:.4g}", flush=True)
 
     algo.build_with_dataset(data)
@@ -107,7 +107,7 @@ def main(args: Args) -> None:
                                 verbose=False, show_progress=False, save_interval=10 ** 9):
         evaluate(epoch * args.eval_every)
     with open(out / "evals.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=[*C.EVAL_FIELDS, "qf_mean"])
+        w = csv.DictWriter(f, fieldnames=[*runs.EVAL_FIELDS, "qf_mean"])
         w.writeheader()
         w.writerows(rows)
     print("| step | " + " | ".join(str(r["step"]) for r in rows) + " |")
@@ -115,4 +115,4 @@ def main(args: Args) -> None:
 
 
 if __name__ == "__main__":
-    C.run_main(lambda: main(tyro.cli(Args, description=__doc__)))
+    cli.run_main(lambda: main(tyro.cli(Args, description=__doc__)))

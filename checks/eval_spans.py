@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import List
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import aca_common as C  # noqa: E402
+from aca_common import cli, runs  # noqa: E402
 import tyro  # noqa: E402
 
 
@@ -39,9 +39,9 @@ def parse_span(text: str) -> tuple:
     try:
         a, b = (int(x) for x in text.split(":"))
     except ValueError:
-        raise C.UserError(f"--spans {text}: a span is two step numbers A:B, e.g. 1000:27000") from None
+        raise cli.UserError(f"--spans {text}: a span is two step numbers A:B, e.g. 1000:27000") from None
     if a > b:
-        raise C.UserError(f"--spans {text}: A must not exceed B")
+        raise cli.UserError(f"--spans {text}: A must not exceed B")
     return a, b
 
 
@@ -56,10 +56,10 @@ def summary(scores: list, below: float) -> str:
 def table(run_dirs, spans, below: float, last: int, phase: str) -> str:
     head = "| run | " + " | ".join(f"{a // 1000}k-{b // 1000}k" for a, b in spans) + (f" | last {last} |" if last else " |")
     lines = [head, "|---|" + "---|" * (len(spans) + bool(last))]
-    for d, label in zip(map(Path, run_dirs), C.run_labels(run_dirs)):
-        rows = [r for r in C.read_evals(d) if r["phase"] == phase]
+    for d, label in zip(map(Path, run_dirs), runs.run_labels(run_dirs)):
+        rows = [r for r in runs.read_evals(d) if r["phase"] == phase]
         if not rows:
-            raise C.UserError(f"{d}/evals.csv has no {phase} evaluations; pass --phase offline for an offline run")
+            raise cli.UserError(f"{d}/evals.csv has no {phase} evaluations; pass --phase offline for an offline run")
         cells = [summary([r["score"] for r in rows if a <= r["step"] <= b], below) for a, b in spans]
         if last:
             tail = [r["score"] for r in rows[-last:]]
@@ -69,10 +69,10 @@ def table(run_dirs, spans, below: float, last: int, phase: str) -> str:
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
-    C.require_evals(args.run_dirs)
+    args = cli.cli(Args, description=__doc__)
+    runs.require_evals(args.run_dirs)
     print(table(args.run_dirs, [parse_span(s) for s in args.spans], args.below, args.last, args.phase), end="")
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

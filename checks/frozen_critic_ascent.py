@@ -22,7 +22,8 @@ from pathlib import Path
 from typing import List
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import aca_common as C  # noqa: E402
+from aca_common import checkpoints, cli, datasets, envs, replay  # noqa: E402
+import aca_online  # noqa: E402  (its Actor.from_state: every phase's policy format)
 import sac_ml  # noqa: E402  (its Actor and Twin read every offline checkpoint)
 import torch  # noqa: E402
 import tyro  # noqa: E402
@@ -62,21 +63,21 @@ def actor_step(actor, qf, alpha, s, opt) -> torch.Tensor:
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
+    args = cli.cli(Args, description=__doc__)
     if sorted(set(args.steps)) != args.steps or args.steps[0] < 0:
-        raise C.UserError(f"--steps {' '.join(map(str, args.steps))}: give increasing step counts from 0 or more")
-    device = C.setup_torch(args.seed, args.threads, args.device)
+        raise cli.UserError(f"--steps {' '.join(map(str, args.steps))}: give increasing step counts from 0 or more")
+    device = cli.setup_torch(args.seed, args.threads, args.device)
     print("| checkpoint | actor steps | score | drift | critic's min Q at tanh mu (step 0: its value) |\n"
           "|---|---|---|---|---|")
     for path in args.ckpts:
-        blob = C.load_checkpoint(path, phases=("offline",), algos=("sac_ml", "cql"),
+        blob = checkpoints.load_checkpoint(path, phases=("offline",), algos=("sac_ml", "cql"),
                                  instead="pass an offline.pt of sac_ml.py or baselines/cql.py")
-        C.say_if_unfinished(blob, path)
+        checkpoints.say_if_unfinished(blob, path)
         meta = blob["meta"]
-        info = C.check_env_level(meta["env"], meta["level"])
-        ds = C.checkpoint_dataset(blob, path, None, None, None)
-        actor = sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], device)
-        actor0 = sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)
+        info = envs.check_env_level(meta["env"], meta["level"])
+        ds = datasets.checkpoint_dataset(blob, path, None, None, None)
+        actor = aca_online.Actor.from_state(blob["actor_config"], blob["actor"], device)
+        actor0 = aca_online.Actor.from_state(blob["actor_config"], blob["actor"], device).requires_grad_(False)
         qf = sac_ml.Twin(actor.config["obs_dim"] + actor.config["act_dim"]).to(device)
         qf.load_state_dict(blob["qf"])
         qf.requires_grad_(False)
@@ -96,11 +97,11 @@ def main():
             while done < target:
                 actor_step(actor, qf, alpha, obs[torch.randint(len(obs), (args.batch_size,), generator=g, device=device)], opt)
                 done += 1
-            rets, _ = C.evaluate(actor, meta["env_id"], args.episodes, seed=args.seed, device=device)
-            score = C.normalized_score(float(rets.mean()), info.ref_min, info.ref_max)
-            print(f"| {name} | {done} | {score:.1f} | {C.policy_drift(actor, actor0, fixed):.3g} | {q_at_mean():.1f} |",
+            rets, _ = envs.evaluate(actor, meta["env_id"], args.episodes, seed=args.seed, device=device)
+            score = envs.normalized_score(float(rets.mean()), info.ref_min, info.ref_max)
+            print(f"| {name} | {done} | {score:.1f} | {replay.policy_drift(actor, actor0, fixed):.3g} | {q_at_mean():.1f} |",
                   flush=True)
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

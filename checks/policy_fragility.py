@@ -16,8 +16,8 @@ from pathlib import Path
 from typing import List
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import aca_common as C  # noqa: E402
-import sac_ml  # noqa: E402  (its Actor reads every phase's policy checkpoint)
+from aca_common import checkpoints, cli, envs  # noqa: E402
+import aca_online  # noqa: E402  (its Actor.from_state: every phase's policy format)
 import torch  # noqa: E402
 import torch.nn as nn  # noqa: E402
 import tyro  # noqa: E402
@@ -63,26 +63,26 @@ def labels(paths) -> list:
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
-    C.setup_torch(args.seed, args.threads, "cpu")
+    args = cli.cli(Args, description=__doc__)
+    cli.setup_torch(args.seed, args.threads, "cpu")
     print("| checkpoint | d | mean score | min | max |\n|---|---|---|---|---|")
     for path, name in zip(args.ckpts, labels(args.ckpts)):
-        blob = C.load_checkpoint(path)
-        C.say_if_unfinished(blob, path)
+        blob = checkpoints.load_checkpoint(path)
+        checkpoints.say_if_unfinished(blob, path)
         meta = blob["meta"]
-        info = C.check_env_level(meta["env"], meta["level"])
-        actor = sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
+        info = envs.check_env_level(meta["env"], meta["level"])
+        actor = aca_online.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
         g = torch.Generator().manual_seed(args.seed)
         dirs = torch.randn(args.directions, actor.config["act_dim"], generator=g)
         dirs = dirs / dirs.norm(dim=1, keepdim=True)
         for d in args.drifts:
             scores = []
             for z in (dirs[:1] * 0 if d == 0 else dirs):
-                rets, _ = C.evaluate(Shifted(actor, z * d ** 0.5), meta["env_id"], args.episodes, seed=args.seed)
-                scores.append(C.normalized_score(float(rets.mean()), info.ref_min, info.ref_max))
+                rets, _ = envs.evaluate(Shifted(actor, z * d ** 0.5), meta["env_id"], args.episodes, seed=args.seed)
+                scores.append(envs.normalized_score(float(rets.mean()), info.ref_min, info.ref_max))
             print(f"| {name} | {d:g} | {sum(scores) / len(scores):.1f} | {min(scores):.1f} | {max(scores):.1f} |",
                   flush=True)
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

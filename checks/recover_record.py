@@ -30,7 +30,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import aca_common as C  # noqa: E402
+from aca_common import checkpoints, cli, datasets, runs  # noqa: E402
 from tyro.conf import Positional  # noqa: E402
 
 RECORD = "run.recovered.json"
@@ -66,9 +66,9 @@ def recover(d: Path) -> dict:
     ckpts = {}
     meta = {}
     for f in sorted(d.glob("*.pt")):
-        blob = C.load_checkpoint(f)
+        blob = checkpoints.load_checkpoint(f)
         ckpts[f.name] = dict(phase=blob.get("phase"), algo=blob.get("algo"), step=blob.get("step"),
-                             sha256=C.file_sha256(f))
+                             sha256=runs.file_sha256(f))
         meta = meta or dict(blob.get("meta") or {})
     flags = summary.get("args") or meta.get("args")
     rec = dict(recovered=True, recovered_by="checks/recover_record.py",
@@ -79,17 +79,17 @@ def recover(d: Path) -> dict:
     if src:
         copy = local_copy(src, d)
         inputs.append(dict(path=src, found_at=str(copy) if copy else None,
-                           sha256=C.file_sha256(copy) if copy else None))
+                           sha256=runs.file_sha256(copy) if copy else None))
     rec["inputs"] = inputs
     data = summary.get("data")
     if not data:  # the data of the checkpoint the run trained on (its own, or its offline phase's)
         if not meta and inputs and inputs[0]["found_at"]:
-            meta = dict(C.load_checkpoint(inputs[0]["found_at"]).get("meta") or {})
-        data = C.trained_data(meta)
+            meta = dict(checkpoints.load_checkpoint(inputs[0]["found_at"]).get("meta") or {})
+        data = datasets.trained_data(meta)
     rec["data"] = data
     method = summary.get("method") or ""
     if carries_temperature(method) and inputs and inputs[0]["found_at"]:
-        start = C.load_checkpoint(inputs[0]["found_at"])
+        start = checkpoints.load_checkpoint(inputs[0]["found_at"])
         rec["ran"] = dict(init_alpha=start["log_temperature"].exp().item())
     return rec
 
@@ -100,9 +100,9 @@ def carries_temperature(method: str) -> bool:
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
+    args = cli.cli(Args, description=__doc__)
     if not args.run_dirs:
-        raise C.UserError("name the run directories: python checks/recover_record.py results/hopper-protocol/runs/*")
+        raise cli.UserError("name the run directories: python checks/recover_record.py results/hopper-protocol/runs/*")
     for name in args.run_dirs:
         d = Path(name)
         if not d.is_dir() or not any((d / f).is_file() for f in ("summary.json", "evals.csv", "offline.pt", "online.pt")):
@@ -116,7 +116,7 @@ def main():
                 print(f"{d}: its run.json names its data and what ran; nothing to recover", flush=True)
                 continue
         if (d / RECORD).is_file() and not args.overwrite:
-            raise C.UserError(f"{d / RECORD} exists; pass --overwrite to rewrite it")
+            raise cli.UserError(f"{d / RECORD} exists; pass --overwrite to rewrite it")
         rec = recover(d)
         (d / RECORD).write_text(json.dumps(rec, indent=2) + "\n")
         print(f"{d / RECORD}: {rec['script']}, data {(rec['data'] or {}).get('file')}, "
@@ -124,4 +124,4 @@ def main():
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import List
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-import aca_common as C  # noqa: E402
+from aca_common import cli, runs  # noqa: E402
 import tyro  # noqa: E402
 
 
@@ -52,7 +52,7 @@ def scalars(run_dir: Path, tag: str) -> dict:
 
 def evaluations(run_dir: Path) -> dict:
     """step -> normalised score of the run's first phase (offline for an offline+online script)."""
-    rows = C.read_evals(run_dir)
+    rows = runs.read_evals(run_dir)
     return {r["step"]: r["score"] for r in rows if r["phase"] == rows[0]["phase"]}
 
 
@@ -60,7 +60,7 @@ def table(run_dirs, tag: str, steps) -> str:
     fmt = lambda v, spec: "-" if v is None else format(v, spec)  # noqa: E731
     head = "| run | " + " | ".join(f"{s // 1000}k" for s in steps) + " |"
     lines = [f"{tag} (evaluation score in brackets)", "", head, "|---|" + "---|" * len(steps)]
-    for d, label in zip(map(Path, run_dirs), C.run_labels(run_dirs)):
+    for d, label in zip(map(Path, run_dirs), runs.run_labels(run_dirs)):
         vals, ev = scalars(d, tag), evaluations(d)
         cells = [f"{fmt(vals.get(s), '.4g')} ({fmt(ev.get(s), '.1f')})" for s in steps]
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
@@ -68,10 +68,10 @@ def table(run_dirs, tag: str, steps) -> str:
 
 
 def main():
-    args = C.cli(Args, description=__doc__)
-    C.require_evals(args.run_dirs)
+    args = cli.cli(Args, description=__doc__)
+    runs.require_evals(args.run_dirs)
     print(table(args.run_dirs, args.tag, list(args.steps)), end="")
 
 
 if __name__ == "__main__":
-    C.run_main(main)
+    cli.run_main(main)

@@ -10,7 +10,7 @@ once in this working tree, each into its own run directory. Then every tensor in
 checkpoint it wrote (networks, Adam's moments and steps, the temperature, the replay buffer,
 RNG states) and every scalar it logged (`losses/*`, `charts/*` but the timing ones, the
 evaluations, the diagnostics) must be equal bit for bit. A case may give the old tree another
-command (a flag that moved to another script). Prints one line per case and exits 1 if any
+command, used where the old tree lacks the new command's script (a trainer that moved). Prints one line per case and exits 1 if any
 differs.
 """
 
@@ -60,8 +60,8 @@ def write_data(path: Path, n=1200, obs_dim=11, act_dim=3, ep_len=100, seed=0) ->
 
 
 def cases(u: int):
-    """(name, new argv, old argv or None for the same) in run order; {data}, {run:<case>} and
-    {ckpt:<case>/<file>} are filled in per tree."""
+    """(name, new argv, old argv or None for the same[, what only the old run logs]) in run order;
+    {data}, {run:<case>}[/<dir>] and {ckpt:<case>/<file>} are filled in per tree."""
     ds = ["--env", "hopper", "--level", "medium", "--dataset", "{data}"]
     off = ["--total-steps", str(u), "--eval-every", "0", "--eval-episodes", "1", "--batch-size", "64", "--threads", "1"]
     on = ["--total-steps", str(64 + u), "--eval-every", "0", "--eval-episodes", "1", "--batch-size", "64", "--threads", "1"]
@@ -83,8 +83,10 @@ def cases(u: int):
                                                "--run-dir", "{run:aca_online_no_offline_data}"], None))
     out.append(("aca_online_from_cql", ["aca_online.py", "--ckpt", "{ckpt:align_cql/aligned.pt}", *on, "--top-n", "3",
                                         "--run-dir", "{run:aca_online_from_cql}"], None))
-    out.append(("sac_scratch", ["baselines/sac.py", "--env", "hopper", *on, "--random-steps", "64",
-                                "--run-dir", "{run:sac_scratch}"], None))
+    out.append(("sac_scratch", ["baselines/sac.py", "--env", "hopper", *on, "--run-dir", "{run:sac_scratch}"], None))
+    agent = ["--env", "hopper", "--level", "medium", *on, "--random-steps", "64", "--snapshot-every", "32",
+             "--snapshot-dir", "{run:agent}/snapshots", "--run-dir", "{run:agent}"]
+    out.append(("agent", ["agents/train_agent.py", *agent], ["baselines/sac.py", *agent], ("diagnostics",)))
     out.append(("sac_from_sac_ml", ["baselines/sac.py", "--ckpt", "{ckpt:sac_ml_authors/offline.pt}", *on,
                                     "--run-dir", "{run:sac_from_sac_ml}"], None))
     out.append(("sac_from_cql", ["baselines/sac.py", "--ckpt", "{ckpt:cql/offline.pt}", *on, "--run-dir", "{run:sac_from_cql}"], None))
@@ -100,7 +102,8 @@ def fill(argv, data: Path, runs: Path):
         if a == "{data}":
             a = str(data)
         elif a.startswith("{run:"):
-            a = str(runs / a[5:-1])
+            name, _, rest = a[5:].partition("}")
+            a = str(runs / name) + rest
         elif a.startswith("{ckpt:"):
             a = str(runs / a[6:-1])
         out.append(a)
@@ -143,7 +146,7 @@ def scalars(run: Path) -> dict:
     return out
 
 
-def compare(old: Path, new: Path) -> list[str]:
+def compare(old: Path, new: Path, only_old=()) -> list[str]:
     diffs = []
     for p_old in sorted(old.rglob("*.pt")):
         p_new = new / p_old.relative_to(old)
@@ -161,6 +164,8 @@ def compare(old: Path, new: Path) -> list[str]:
                     diffs.append(f"{p_old.name}{k} differs")
     s_old, s_new = scalars(old), scalars(new)
     for k in sorted(set(s_old) | set(s_new)):
+        if k not in s_new and any(k.startswith(o) for o in only_old):
+            continue
         if s_old.get(k) != s_new.get(k):
             diffs.append(f"logged {k} differs")
     return diffs
@@ -177,14 +182,16 @@ def main():
     failed = 0
     try:
         todo = cases(args.updates)
-        wanted = {n for n, _, _ in todo if not args.only or any(n.startswith(o) for o in args.only)}
-        for name, new_argv, _ in reversed(todo):  # and the cases whose checkpoints they start from
+        wanted = {n for n, *_ in todo if not args.only or any(n.startswith(o) for o in args.only)}
+        for name, new_argv, *_ in reversed(todo):  # and the cases whose checkpoints they start from
             if name in wanted:
                 wanted |= {a[6:].split("/")[0] for a in new_argv if a.startswith("{ckpt:")}
-        for name, new_argv, old_argv in todo:
+        for name, new_argv, old_argv, *only_old in todo:
             if name not in wanted:
                 continue
             results = []
+            if old_argv is not None and (old_tree / new_argv[0]).is_file():
+                old_argv = None  # the old tree already has the new command
             for tree, argv, runs in ((old_tree, old_argv or new_argv, tmp / "old-runs"), (ROOT, new_argv, tmp / "new-runs")):
                 cmd = [sys.executable, *fill(argv, data, runs)]
                 cmd[1] = str(tree / cmd[1])
@@ -197,7 +204,7 @@ def main():
                         print(f"{name}: the {label} tree's run failed ({p.returncode}): {p.stderr.strip().splitlines()[-1:]}")
                 continue
             run_dir = Path(fill([new_argv[new_argv.index("--run-dir") + 1]], data, Path("."))[0])
-            diffs = compare(tmp / "old-runs" / run_dir, tmp / "new-runs" / run_dir)
+            diffs = compare(tmp / "old-runs" / run_dir, tmp / "new-runs" / run_dir, *only_old)
             failed += bool(diffs)
             print(f"{name}: " + ("bitwise the same" if not diffs else f"{len(diffs)} differences: " + "; ".join(diffs[:6])),
                   flush=True)

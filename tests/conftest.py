@@ -16,7 +16,6 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-import aca_common as C  # noqa: E402
 import sac_ml  # noqa: E402  (its Actor: the policy format every phase shares)
 
 torch.set_num_threads(1)

@@ -10,7 +10,8 @@ import torch
 from torch.distributions import Normal, TransformedDistribution
 from torch.distributions.transforms import TanhTransform
 
-from conftest import C, assert_user_error, run_script
+from conftest import assert_user_error, run_script
+from aca_common import checkpoints, envs
 
 import align
 import aca_online
@@ -19,7 +20,7 @@ import sac_ml
 
 def test_squashed_log_prob_matches_torch_distributions():
     torch.manual_seed(0)
-    actor = sac_ml.Actor(11, 3)
+    actor = aca_online.Actor(11, 3)
     s = torch.randn(64, 11)
     a = torch.rand(64, 3) * 1.9 - 0.95
     mu, log_std = actor(s)
@@ -58,7 +59,7 @@ def test_r_of_aca_online_loads_r_of_align():
 
 def test_c_beta_and_clip_beta_formulas():
     torch.manual_seed(2)
-    actor0 = sac_ml.Actor(11, 3)
+    actor0 = aca_online.Actor(11, 3)
     s = torch.randn(32, 11)
     beta = 7.0
     cb = aca_online.c_beta(actor0.dist(s), beta)
@@ -98,14 +99,14 @@ def test_k_schedule(level, steps, expect):
 def test_align_beta_column_is_table_8s():
     """align.py keeps its own copy of Table 8's beta column; it must be aca_online.py's."""
     assert align.TABLE_8_BETA == {level: row.beta for level, row in aca_online.TABLE_8.items()}
-    assert list(align.TABLE_8_BETA) == list(C.LEVELS)
+    assert list(align.TABLE_8_BETA) == list(envs.LEVELS)
 
 
 def test_actor_gradient_flows_through_log_pi0():
     """Eq. 29: with R constant, the actor's gradient comes from k CLIP(log pi0(a|s)) through a."""
     torch.manual_seed(3)
-    actor = sac_ml.Actor(11, 3)
-    actor0 = sac_ml.Actor(11, 3).requires_grad_(False)
+    actor = aca_online.Actor(11, 3)
+    actor0 = aca_online.Actor(11, 3).requires_grad_(False)
     s = torch.randn(16, 11)
     _, _, u = actor.dist(s).sample(with_u=True)
     q = aca_online.clip_beta(actor0.dist(s).log_prob_u(u), aca_online.c_beta(actor0.dist(s), 7.0))
@@ -142,7 +143,7 @@ def test_chain_sac_ml_align_online(tiny_data, tmp_path):
     p = run_script("sac_ml.py", "--dataset", d, "--env", "hopper", "--level", "medium-replay", "--total-steps", 300,
                    "--eval-every", 150, "--eval-episodes", 2, "--run-dir", off)
     assert p.returncode == 0, p.stderr[-3000:]
-    blob = C.load_checkpoint(off / "offline.pt", phases=("offline",))
+    blob = checkpoints.load_checkpoint(off / "offline.pt", phases=("offline",))
     assert blob["step"] == 300 and "zf" in blob and "qf" in blob
     assert (off / "summary.json").is_file() and (off / "evals.csv").read_text().count("offline,") == 3
     assert list(off.glob("events.out.tfevents.*"))
@@ -153,13 +154,13 @@ def test_chain_sac_ml_align_online(tiny_data, tmp_path):
     for key in ("max_abs_R_minus_Z", "bellman_residual_t0", "C_beta_abs_median", "Z_abs_median"):
         assert np.isfinite(rep[key])
     assert rep["max_abs_R_minus_Z"] <= 1e-4 and (off / "align_figure1.png").stat().st_size > 10_000
-    al = C.load_checkpoint(off / "aligned.pt", phases=("aligned",))
+    al = checkpoints.load_checkpoint(off / "aligned.pt", phases=("aligned",))
     assert float(al["log_temperature"]) == 0.0 and "qf_offline" in al
     on = tmp_path / "on"
     p = run_script("aca_online.py", "--ckpt", off / "aligned.pt", "--total-steps", 300, "--eval-every", 150,
                    "--eval-episodes", 2, "--run-dir", on, "--top-n", 2)
     assert p.returncode == 0, p.stderr[-3000:]
-    ob = C.load_checkpoint(on / "online.pt", phases=("online",))
+    ob = checkpoints.load_checkpoint(on / "online.pt", phases=("online",))
     assert ob["step"] == 300 and ob["buffer"]["size"] > 300
     summ = json.loads((on / "summary.json").read_text())
     assert summ["updates_per_s"] > 0 and summ["offline_normalized_score"] is not None
@@ -190,7 +191,7 @@ def test_wrong_phase_and_wrong_dims(tiny_data, tmp_path):
 
 @pytest.mark.parametrize("script", ["sac_ml.py", "align.py", "aca_online.py", "make_dataset.py", "sweep.py",
                                     "report.py", "baselines/sac.py", "baselines/cql.py", "baselines/awac.py",
-                                    "baselines/balanced_replay.py", "benchmarks/throughput.py"])
+                                    "baselines/balanced_replay.py", "agents/train_agent.py", "benchmarks/throughput.py"])
 def test_help_lists_every_flag_with_its_docstring(script):
     """Every Args field is a flag, and its one-line docstring is its help."""
     import ast
@@ -200,7 +201,7 @@ def test_help_lists_every_flag_with_its_docstring(script):
 
     def fields_of(path, name):
         cls = next(n for n in ast.parse(path.read_text()).body if isinstance(n, ast.ClassDef) and n.name == name)
-        out = [f for b in cls.bases if ast.unparse(b) == "C.RunFlags"  # the shared run flags' own class body
+        out = [f for b in cls.bases if ast.unparse(b) == "cli.RunFlags"  # the shared run flags' own class body
                for f in fields_of(ROOT / "aca_common/cli.py", "RunFlags")]
         for i, node in enumerate(cls.body):
             if isinstance(node, ast.AnnAssign):
@@ -244,8 +245,8 @@ def test_align_t0_td_error_is_the_first_online_updates(tmp_path):
     rf_on.load_state_dict(rf.state_dict())
     log_alpha = torch.zeros(1, requires_grad=True)
     net = SimpleNamespace(actor=online, actor0=online0, rf=rf_on, rf_target=copy.deepcopy(rf_on), log_alpha=log_alpha)
-    opts = C.Optimisers(actor=torch.optim.Adam(online.parameters(), lr=3e-4), critic=torch.optim.Adam(rf_on.parameters()),
-                        temperature=torch.optim.Adam([log_alpha], lr=0.0))  # alpha stays 1 through the first step
+    opts = dict(actor=torch.optim.Adam(online.parameters(), lr=3e-4), critic=torch.optim.Adam(rf_on.parameters()),
+                temperature=torch.optim.Adam([log_alpha], lr=0.0))  # alpha stays 1 through the first step
     args = aca_online.Args(ckpt="")
     torch.manual_seed(5)
     out = aca_online.update(net, opts, (s, a, r, s2, d), 1.0, beta, args, -3.0)

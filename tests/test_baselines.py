@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import C, ROOT, assert_user_error, run_script, sac_ml, write_d4rl
+from conftest import ROOT, assert_user_error, run_script, sac_ml, write_d4rl
+from aca_common import checkpoints
 
 sys.path.insert(0, str(ROOT / "baselines"))
 import awac  # noqa: E402
@@ -121,29 +122,29 @@ def test_cql_chain(tiny_data, tmp_path):
     d = tiny_data / "hopper-medium.hdf5"
     off = tmp_path / "cql"
     _ok(run_script("baselines/cql.py", "--dataset", d, "--env", "hopper", "--total-steps", 30, *STEPS, "--run-dir", off))
-    blob = C.load_checkpoint(off / "offline.pt", phases=("offline",), algos=("cql",))
+    blob = checkpoints.load_checkpoint(off / "offline.pt", phases=("offline",), algos=("cql",))
     assert "zf" not in blob
     # ACA from CQL: align fits Z (section 6.3), then online ACA
     _ok(run_script("align.py", "--ckpt", off / "offline.pt", "--z-steps", 50, "--diag-samples", 200, "--no-figure"))
-    al = C.load_checkpoint(off / "aligned.pt", phases=("aligned",))
+    al = checkpoints.load_checkpoint(off / "aligned.pt", phases=("aligned",))
     assert al["report"]["z_fit_steps"] == 50 and al["report"]["max_abs_R_minus_Z"] <= 1e-4
     _ok(run_script("aca_online.py", "--ckpt", off / "aligned.pt", "--total-steps", 30, *STEPS,
                    "--run-dir", tmp_path / "aca"))
     # CQL->SAC and CQL->BR
     _ok(run_script("baselines/sac.py", "--ckpt", off / "offline.pt", "--total-steps", 30, *STEPS,
                    "--run-dir", tmp_path / "cqlsac"))
-    C.load_checkpoint(tmp_path / "cqlsac" / "online.pt", phases=("online",), algos=("sac_from_cql",))
+    checkpoints.load_checkpoint(tmp_path / "cqlsac" / "online.pt", phases=("online",), algos=("sac_from_cql",))
     _ok(run_script("baselines/balanced_replay.py", "--ckpt", off / "offline.pt", "--total-steps", 30, *STEPS,
                    "--run-dir", tmp_path / "br"))
     # with --init-alpha unset both keep the offline temperature, and their records say so, not the flag's None
-    carried = C.load_checkpoint(off / "offline.pt")["log_temperature"].exp().item()
+    carried = checkpoints.load_checkpoint(off / "offline.pt")["log_temperature"].exp().item()
     for d in ("cqlsac", "br"):
         for name in ("run.json", "summary.json"):
             rec = json.loads((tmp_path / d / name).read_text())
             assert rec["ran"]["init_alpha"] == pytest.approx(carried, rel=1e-6), (d, name)
     diag = (tmp_path / "br" / "diagnostics.csv").read_text().splitlines()  # one row, at the one evaluation (the end)
     assert len(diag) == 2 and diag[0].split(",")[:2] == ["phase", "step"] and "drift" in diag[0] and "online_frac" in diag[0]
-    st = C.load_checkpoint(tmp_path / "br" / "online.pt", phases=("online",), algos=("br_from_cql",))
+    st = checkpoints.load_checkpoint(tmp_path / "br" / "online.pt", phases=("online",), algos=("br_from_cql",))
     prio = st["priorities"]
     assert prio.shape[0] == 800 + 30
     assert (prio[:800] != 1.0).any()  # drawn dataset rows got their priorities written back
@@ -162,13 +163,13 @@ def test_sac_ml_to_sac_and_ablations(tiny_data, tmp_path):
     # --bf16 here (the fp32 path runs in test_aca's chain): its checkpoint holds fp32 weights as usual
     _ok(run_script("sac_ml.py", "--dataset", d, "--env", "hopper", "--total-steps", 30, *STEPS, "--bf16", "--force-bf16",
                    "--run-dir", off))
-    blob = C.load_checkpoint(off / "offline.pt", phases=("offline",))
+    blob = checkpoints.load_checkpoint(off / "offline.pt", phases=("offline",))
     assert all(v.dtype == torch.float32 for k in ("qf", "zf", "actor") for v in blob[k].values())
     _ok(run_script("baselines/sac.py", "--ckpt", off / "offline.pt", "--total-steps", 30, *STEPS,
                    "--run-dir", tmp_path / "sacsac"))
     summ = json.loads((tmp_path / "sacsac" / "summary.json").read_text())
     assert summ["method"] == "SAC->SAC" and summ["offline_normalized_score"] is not None
-    st = C.load_checkpoint(tmp_path / "sacsac" / "online.pt", phases=("online",))
+    st = checkpoints.load_checkpoint(tmp_path / "sacsac" / "online.pt", phases=("online",))
     assert st["buffer"]["size"] == 800 + 30  # ALL dataset transitions prefilled
     _ok(run_script("align.py", "--ckpt", off / "offline.pt", "--diag-samples", 200, "--no-figure"))
     for abl, name in (("bc-only", "SAC->ACA (BC only)"), ("r-init-by-q", "SAC->ACA (R init by Q)")):
@@ -189,8 +190,8 @@ def test_awac_offline_then_online(tiny_data, tmp_path):
         evals = [(r["phase"], int(r["step"])) for r in csv.DictReader(f)]
     assert evals == [("offline", 0), ("offline", 15), ("offline", 30),
                      ("online", 0), ("online", 10), ("online", 20), ("online", 30)], evals
-    C.load_checkpoint(run / "offline.pt", phases=("offline",), algos=("awac",))
-    C.load_checkpoint(run / "online.pt", phases=("online",), algos=("awac",))
+    checkpoints.load_checkpoint(run / "offline.pt", phases=("offline",), algos=("awac",))
+    checkpoints.load_checkpoint(run / "online.pt", phases=("online",), algos=("awac",))
     # its policy is not a squashed Gaussian: align.py says so
     assert_user_error(run_script("align.py", "--ckpt", run / "offline.pt"), "sac_ml")
 

@@ -1,5 +1,5 @@
-"""--compile: the whole update captured as one graph (torch.compile fullgraph=True, which raises on
-any graph break) computes what the eager update computes. Both run the same updates from the same
+"""--compile: the update under torch.compile (torch 2.13 compiles each loss as its own graph: it breaks
+the graph at every zero_grad and backward) computes what the eager update computes. Both run the same updates from the same
 parameters on the same batches, with the policy's noise fixed per shape (a compiled update draws
 from the compiled generator otherwise); then every loss, every parameter and every Adam moment are
 compared. Tolerance: losses and outputs to 1e-4 relative (1e-5 absolute); parameters to 2e-4
@@ -12,11 +12,12 @@ import json
 import math
 import sys
 import types
+from types import SimpleNamespace
 
 import pytest
 import torch
 
-from conftest import C, ROOT
+from conftest import ROOT
 
 sys.path.insert(0, str(ROOT / "baselines"))
 import aca_online  # noqa: E402
@@ -43,8 +44,8 @@ def fixed_noise(monkeypatch):
     def patch(mod):
         orig = mod.SquashedGaussian.sample
 
-        def sample(self, noise=None, with_u=False):
-            return orig(self, NOISE[tuple(self.mu.shape)], with_u)
+        def sample(self, noise=None, **kw):  # with_u=, where the script's copy has it
+            return orig(self, NOISE[tuple(self.mu.shape)], **kw)
         monkeypatch.setattr(mod.SquashedGaussian, "sample", sample)
     return patch
 
@@ -59,12 +60,21 @@ def adam(params):
     return torch.optim.Adam(params, lr=3e-4, fused=True)
 
 
+def named_parameters(net):
+    """Every parameter and learned scalar of an update's networks (a SimpleNamespace), by name."""
+    for name, m in vars(net).items():
+        if isinstance(m, torch.nn.Module):
+            yield from ((f"{name}.{n}", p) for n, p in m.named_parameters())
+        else:
+            yield name, m
+
+
 def compare(eager, comp):
     (net_e, opts_e, outs_e), (net_c, opts_c, outs_c) = eager, comp
     for oe, oc in zip(outs_e, outs_c):
         for k in oe:
             torch.testing.assert_close(oc[k].detach(), oe[k].detach(), rtol=1e-4, atol=1e-5, msg=lambda m, k=k: f"{k}: {m}")
-    for (name, pe), pc in zip(net_e.named_parameters(), net_c.parameters()):
+    for (name, pe), (_, pc) in zip(named_parameters(net_e), named_parameters(net_c)):
         torch.testing.assert_close(pc, pe, rtol=0, atol=2e-4, msg=lambda m, name=name: f"{name}: {m}")
     for role in opts_e:
         se, sc = opts_e[role].state_dict()["state"], opts_c[role].state_dict()["state"]
@@ -80,9 +90,9 @@ def sac_ml_nets():
     torch.manual_seed(0)
     actor, qf, zf = sac_ml.Actor(OD, AD), sac_ml.Twin(OD + AD), sac_ml.Twin(OD)
     la = torch.tensor([math.log(0.5)], requires_grad=True)
-    opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), z=adam(zf.parameters()),
-                        temperature=adam([la]))
-    return C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=zf, log_alpha=la), opts
+    opts = dict(actor=adam(actor.parameters()), critic=adam(qf.parameters()), z=adam(zf.parameters()),
+                temperature=adam([la]))
+    return SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), zf=zf, log_alpha=la), opts
 
 
 @pytest.mark.parametrize("order", ["authors", "joint"])
@@ -92,7 +102,7 @@ def test_sac_ml_compiled_equals_eager(fixed_noise, order):
     runs = []
     for compiled in (False, True):
         net, opts = sac_ml_nets()
-        fn = C.compiled(sac_ml.update, net, opts, "cpu") if compiled else sac_ml.update
+        fn = torch.compile(sac_ml.update) if compiled else sac_ml.update
         runs.append((net, opts, [fn(net, opts, b, args, -float(AD)) for b in batches()]))
     compare(*runs)
 
@@ -110,9 +120,9 @@ def test_aca_online_compiled_equals_eager(fixed_noise):
             for p in actor.parameters():
                 p.add_(0.05 * torch.randn_like(p))
         rf, la = aca_online.Twin(OD + AD), torch.tensor([0.0], requires_grad=True)
-        net = C.Nets(actor=actor, actor0=actor0, rf=rf, rf_target=copy.deepcopy(rf).requires_grad_(False), log_alpha=la)
-        opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(rf.parameters()), temperature=adam([la]))
-        fn = C.compiled(aca_online.update, net, opts, "cpu") if compiled else aca_online.update
+        net = SimpleNamespace(actor=actor, actor0=actor0, rf=rf, rf_target=copy.deepcopy(rf).requires_grad_(False), log_alpha=la)
+        opts = dict(actor=adam(actor.parameters()), critic=adam(rf.parameters()), temperature=adam([la]))
+        fn = torch.compile(aca_online.update) if compiled else aca_online.update
         k, outs = torch.zeros(()), []
         for i, b in enumerate(batches()):
             outs.append(fn(net, opts, b, k.fill_(0.9 - 0.01 * i), 5.0, args, -float(AD)))
@@ -129,15 +139,15 @@ def test_sac_compiled_equals_eager(fixed_noise):
         torch.manual_seed(0)
         actor, qf = sac.Actor(OD, AD), sac.Twin(OD + AD)
         la = torch.tensor([0.0], requires_grad=True)
-        net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), log_alpha=la)
-        opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([la]))
-        fn = C.compiled(sac.update, net, opts, "cpu") if compiled else sac.update
+        net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), log_alpha=la)
+        opts = dict(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([la]))
+        fn = torch.compile(sac.update) if compiled else sac.update
         runs.append((net, opts, [fn(net, opts, b, args, -float(AD)) for b in batches()]))
     compare(*runs)
 
 
 def test_cql_compiled_equals_eager(fixed_noise, monkeypatch):
-    """CQL's Lagrange step runs inside the critic's loss (between its forward and its step)."""
+    """CQL's Lagrange step runs between the critic's forward and its step."""
     fixed_noise(cql)
     fixed_torch = types.ModuleType("torch_with_fixed_rand")  # torch, with torch.rand fixed per shape
     fixed_torch.__dict__.update(torch.__dict__)
@@ -149,10 +159,10 @@ def test_cql_compiled_equals_eager(fixed_noise, monkeypatch):
         torch.manual_seed(0)
         actor, qf = cql.Actor(OD, AD), cql.Twin(OD + AD)
         lt, ll = torch.tensor([0.0], requires_grad=True), torch.tensor([0.3], requires_grad=True)
-        net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), log_temp=lt, log_lagrange=ll)
-        opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([lt]),
-                            lagrange=adam([ll]))
-        fn = C.compiled(cql.update, net, opts, "cpu") if compiled else cql.update
+        net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), log_temp=lt, log_lagrange=ll)
+        opts = dict(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([lt]),
+                    lagrange=adam([ll]))
+        fn = torch.compile(cql.update) if compiled else cql.update
         runs.append((net, opts, [fn(net, opts, b, args) for b in batches()]))
     assert runs[0][0].log_lagrange.item() != 0.3  # the multiplier moved
     torch.testing.assert_close(runs[1][0].log_lagrange, runs[0][0].log_lagrange, rtol=0, atol=2e-4)
@@ -173,10 +183,10 @@ def test_awac_compiled_equals_eager(monkeypatch):
     for compiled in (False, True):
         torch.manual_seed(0)
         actor, qf = awac.AWACPolicy(OD, AD), awac.Twin(OD + AD)
-        net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False))
-        opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, weight_decay=actor_wd, fused=True),
-                            critic=adam(qf.parameters()))
-        fn = C.compiled(awac.update, net, opts, "cpu") if compiled else awac.update
+        net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False))
+        opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=3e-4, weight_decay=actor_wd, fused=True),
+                    critic=adam(qf.parameters()))
+        fn = torch.compile(awac.update) if compiled else awac.update
         runs.append((net, opts, [fn(net, opts, b, args) for b in batches()]))
     compare(*runs)
 
@@ -197,12 +207,12 @@ def test_balanced_replay_compiled_equals_eager(fixed_noise, monkeypatch):
         torch.manual_seed(0)
         actor, qf, wnet = br.Actor(OD, AD), br.Twin(OD + AD), br.DensityRatio(OD + AD)
         la = torch.tensor([0.0], requires_grad=True)
-        net = C.Nets(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), log_alpha=la, wnet=wnet)
-        opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([la]),
-                            density=adam(wnet.parameters()))
+        net = SimpleNamespace(actor=actor, qf=qf, qf_target=copy.deepcopy(qf).requires_grad_(False), log_alpha=la, wnet=wnet)
+        opts = dict(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([la]),
+                    density=adam(wnet.parameters()))
         off, on = br.FIFO(OD, AD, 40, "cpu"), br.FIFO(OD, AD, 40, "cpu")
         off.add(rows[0][:40], rows[1][:40])
-        fn = C.compiled(br.update, net, opts, "cpu", cuda_graphs=False) if compiled else br.update
+        fn = torch.compile(br.update) if compiled else br.update
         outs = []
         for i, b in enumerate(batches()):
             on.add(rows[0][40 + i:41 + i], rows[1][40 + i:41 + i])
@@ -211,13 +221,6 @@ def test_balanced_replay_compiled_equals_eager(fixed_noise, monkeypatch):
         runs.append((net, opts, outs))
     assert not torch.equal(runs[0][2][0]["priorities"], runs[0][2][-1]["priorities"])  # the density net moved them
     compare(*runs)
-
-
-def test_compile_refuses_an_optimiser_it_does_not_implement():
-    w = torch.nn.Linear(2, 2)
-    opts = C.Optimisers(critic=torch.optim.SGD(w.parameters(), lr=0.1))
-    with pytest.raises(ValueError, match="only torch.optim.Adam"):
-        C.compiled(lambda: None, C.Nets(w=w), opts, "cpu")
 
 
 def test_compiled_runs_checkpoint_resume_and_hand_over(tmp_path):

@@ -7,14 +7,19 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import C, assert_user_error, run_script, sac_ml, write_d4rl
+from conftest import assert_user_error, run_script, sac_ml, write_d4rl
+from aca_common.agents import load_manifest, pick_snapshots
+from aca_common.checkpoints import load_checkpoint
+from aca_common.cli import UserError
+from aca_common.datasets import level_from_name, read_d4rl_hdf5, resolve_dataset, trained_data
+from aca_common.envs import LEVELS, evaluate, gym_module, normalized_score
 
 import aca_online
 
 
 def test_d4rl_float32_roundtrip(tmp_path):
     p = write_d4rl(tmp_path / "hopper_medium-v2.hdf5")
-    ds = C.read_d4rl_hdf5(p, "hopper", "medium")
+    ds = read_d4rl_hdf5(p, "hopper", "medium")
     assert len(ds) == 600 and ds.observations.dtype == np.float32
     assert ds.env_id == "Hopper-v4"
     # timeouts are not terminals, and episodes split at both
@@ -26,15 +31,15 @@ def test_d4rl_float32_roundtrip(tmp_path):
 def test_a_file_datasets_source_names_the_same_file(tmp_path):
     """A checkpoint records a file dataset as its `source` (file:<path>); read back, it is that file."""
     p = write_d4rl(tmp_path / "hopper_medium-v2.hdf5")
-    a = C.resolve_dataset("hopper", None, str(p), quiet=True)
-    b = C.resolve_dataset("hopper", None, a.source, quiet=True)
+    a = resolve_dataset("hopper", None, str(p), quiet=True)
+    b = resolve_dataset("hopper", None, a.source, quiet=True)
     assert a.source == f"file:{p}" and b.source == a.source and b.level == a.level == "medium"
     assert np.array_equal(a.observations, b.observations) and np.array_equal(a.rewards, b.rewards)
 
 
 def test_d4rl_float64_medium_replay(tmp_path):
     p = write_d4rl(tmp_path / "hopper_medium_replay-v2.hdf5", dtype=np.float64)
-    ds = C.read_d4rl_hdf5(p, "hopper", "medium-replay")
+    ds = read_d4rl_hdf5(p, "hopper", "medium-replay")
     assert ds.observations.dtype == np.float32 and ds.rewards.dtype == np.float32
     with h5py.File(p) as f:
         np.testing.assert_allclose(ds.rewards, f["rewards"][()].astype(np.float32))
@@ -44,7 +49,7 @@ def test_d4rl_without_next_observations_uses_next_row(tmp_path):
     p = write_d4rl(tmp_path / "hopper_medium-v2.hdf5", drop=("next_observations",))
     with h5py.File(p) as f:
         obs, tout = f["observations"][()], f["timeouts"][()]
-    ds = C.read_d4rl_hdf5(p, "hopper", "medium")
+    ds = read_d4rl_hdf5(p, "hopper", "medium")
     assert len(ds) == 600 - tout.sum()  # timeout rows dropped (d4rl.qlearning_dataset), last row too
     np.testing.assert_array_equal(ds.next_observations[0], obs[1])
 
@@ -52,15 +57,15 @@ def test_d4rl_without_next_observations_uses_next_row(tmp_path):
 def test_d4rl_dir_lookup_and_default_resolution(tmp_path, monkeypatch, capsys):
     write_d4rl(tmp_path / "hopper_medium-v2.hdf5")
     monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path))
-    ds = C.resolve_dataset(dataset="d4rl:hopper-medium-v2")
+    ds = resolve_dataset(dataset="d4rl:hopper-medium-v2")
     assert ds.source == "d4rl:hopper-medium-v2" and len(ds) == 600
-    ds2 = C.resolve_dataset("hopper", "medium")  # a local D4RL file wins over built-in
+    ds2 = resolve_dataset("hopper", "medium")  # a local D4RL file wins over built-in
     assert ds2.source == "d4rl:hopper-medium-v2"
     assert "dataset: d4rl:hopper-medium-v2" in capsys.readouterr().out
 
 
 def test_top_episodes_by_return(tmp_path):
-    ds = C.read_d4rl_hdf5(write_d4rl(tmp_path / "hopper_medium-v2.hdf5"), "hopper", "medium")
+    ds = read_d4rl_hdf5(write_d4rl(tmp_path / "hopper_medium-v2.hdf5"), "hopper", "medium")
     rets = ds.episode_returns()
     rows = aca_online.top_episodes(ds, 2)
     best = np.argsort(-rets)[:2]
@@ -81,14 +86,14 @@ def test_minari_dataset_made_with_minari_api(tmp_path, monkeypatch):
             id=ep, observations=list(rng.normal(size=(t + 1, 11))), actions=list(rng.uniform(-1, 1, (t, 3))),
             rewards=list(rng.normal(size=t)), terminations=[False] * (t - 1) + [term],
             truncations=[False] * (t - 1) + [not term]))
-    env = C.gym_module().make("Hopper-v4")
+    env = gym_module().make("Hopper-v4")
     minari.create_dataset_from_buffers("mujoco/hopper/test-v0", buffers, env=env, ref_min_score=-1.0,
                                        ref_max_score=99.0, algorithm_name="test")
-    ds = C.resolve_dataset(dataset="minari:mujoco/hopper/test-v0")
+    ds = resolve_dataset(dataset="minari:mujoco/hopper/test-v0")
     assert len(ds) == 70 and ds.env_id == "Hopper-v4" and ds.env_name == "hopper"
     assert ds.level == ""  # "test" is no D4RL level: the per-level settings will ask for --level
     minari.create_dataset_from_buffers("mujoco/hopper/medium-v0", buffers, env=env, algorithm_name="test")
-    med = C.resolve_dataset(dataset="minari:mujoco/hopper/medium-v0")
+    med = resolve_dataset(dataset="minari:mujoco/hopper/medium-v0")
     assert med.level == "medium" and med.source == "minari:mujoco/hopper/medium-v0"
     assert ds.terminals.sum() == 1 and ds.timeouts.sum() == 1
     assert (ds.own_ref_min, ds.own_ref_max) == (-1.0, 99.0)
@@ -102,8 +107,8 @@ def test_missing_minari_dataset_is_one_line_error(tmp_path):
 
 
 def test_builtin_build_all_levels(tiny_data, tiny_agent):
-    for level in C.LEVELS:
-        ds = C.read_d4rl_hdf5(tiny_data / f"hopper-{level}.hdf5", "hopper", level)
+    for level in LEVELS:
+        ds = read_d4rl_hdf5(tiny_data / f"hopper-{level}.hdf5", "hopper", level)
         assert len(ds) == (1600 if level == "medium-expert" else 800)
         assert (ds.own_ref_min, ds.own_ref_max) == (18.0, 2700.0)
         with h5py.File(tiny_data / f"hopper-{level}.hdf5") as f:
@@ -117,13 +122,13 @@ def test_builtin_build_all_levels(tiny_data, tiny_agent):
         lp = f["infos/action_log_probs"][()]
     assert np.isfinite(lp).all() and lp.std() > 0
     # medium-expert is medium followed by expert
-    mx = C.read_d4rl_hdf5(tiny_data / "hopper-medium-expert.hdf5", "hopper", "medium-expert")
-    med = C.read_d4rl_hdf5(tiny_data / "hopper-medium.hdf5", "hopper", "medium")
+    mx = read_d4rl_hdf5(tiny_data / "hopper-medium-expert.hdf5", "hopper", "medium-expert")
+    med = read_d4rl_hdf5(tiny_data / "hopper-medium.hdf5", "hopper", "medium")
     np.testing.assert_array_equal(mx.observations[:800], med.observations)
 
 
 def test_pick_snapshots(tiny_agent):
-    picks = C.pick_snapshots(json.loads((tiny_agent / "manifest.json").read_text()))
+    picks = pick_snapshots(json.loads((tiny_agent / "manifest.json").read_text()))
     assert picks["expert"]["step"] == 3000
     assert picks["medium"]["step"] == 2000  # 900 is closest to 18 + (2700 - 18) / 3
     assert [s["step"] for s in picks["replay"]] == [0, 1000, 2000]
@@ -135,19 +140,19 @@ def test_builtin_source_builds_once_and_caches(tmp_path, tiny_agent, monkeypatch
     monkeypatch.setenv("ACA_AGENTS_DIR", str(tiny_agent.parent))
     monkeypatch.setenv("ACA_BUILTIN_STEPS", "500")
     monkeypatch.setenv("ACA_DATA_DIR", str(tmp_path / "cache"))
-    ds = C.resolve_dataset(dataset="builtin:hopper-medium")
+    ds = resolve_dataset(dataset="builtin:hopper-medium")
     assert len(ds) == 500 and ds.source == "builtin:hopper-medium"
     files = list((tmp_path / "cache").glob("hopper-medium-*.hdf5"))
     assert len(files) == 1
     mtime = files[0].stat().st_mtime
-    C.resolve_dataset(dataset="builtin:hopper-medium")
+    resolve_dataset(dataset="builtin:hopper-medium")
     assert files[0].stat().st_mtime == mtime
 
 
 def test_builtin_without_agent_names_the_command(tmp_path):
     p = run_script("sac_ml.py", "--env", "walker2d", "--run-dir", tmp_path / "r",
                    env={"ACA_AGENTS_DIR": str(tmp_path / "none"), "ACA_DATA_DIR": str(tmp_path)})
-    assert_user_error(p, "baselines/sac.py --env walker2d")
+    assert_user_error(p, "agents/train_agent.py --env walker2d")
 
 
 @pytest.mark.parametrize("kind,needle", [
@@ -185,13 +190,13 @@ def test_evaluate_batched_is_deterministic():
     from aca_common.envs import _EVAL_ENVS
 
     _EVAL_ENVS.clear()
-    r1, l1 = C.evaluate(actor, "Hopper-v4", 3, seed=5)  # freshly made environments
-    r2, l2 = C.evaluate(actor, "Hopper-v4", 3, seed=5)  # the same ones, reused
+    r1, l1 = evaluate(actor, "Hopper-v4", 3, seed=5)  # freshly made environments
+    r2, l2 = evaluate(actor, "Hopper-v4", 3, seed=5)  # the same ones, reused
     np.testing.assert_array_equal(r1, r2)
     assert len(r1) == 3 and (l1 > 0).all()
-    r3, _ = C.evaluate(actor, "Hopper-v4", 2, seed=5)  # fewer episodes: a prefix of the pool
+    r3, _ = evaluate(actor, "Hopper-v4", 2, seed=5)  # fewer episodes: a prefix of the pool
     np.testing.assert_allclose(r3, r1[:2], rtol=1e-6)  # a batch of 2 rounds the forward differently
-    assert not np.array_equal(C.evaluate(actor, "Hopper-v4", 3, seed=6)[0], r1)
+    assert not np.array_equal(evaluate(actor, "Hopper-v4", 3, seed=6)[0], r1)
 
 
 def test_levels_json_pins_medium(tiny_agent, tmp_path):
@@ -200,11 +205,11 @@ def test_levels_json_pins_medium(tiny_agent, tmp_path):
     d = tmp_path / "hopper"
     shutil.copytree(tiny_agent, d)
     (d / "levels.json").write_text(json.dumps({"medium": "policy_0001000.pt"}))
-    picks = C.pick_snapshots(C.load_manifest(d))
+    picks = pick_snapshots(load_manifest(d))
     assert picks["medium"]["step"] == 1000 and [s["step"] for s in picks["replay"]] == [0, 1000]
     (d / "levels.json").write_text(json.dumps({"medium": "policy_9.pt"}))
-    with pytest.raises(C.UserError, match="policy_9.pt"):
-        C.pick_snapshots(C.load_manifest(d))
+    with pytest.raises(UserError, match="policy_9.pt"):
+        pick_snapshots(load_manifest(d))
 
 
 def test_a_pin_into_another_agent_takes_medium_and_its_replay_from_that_agent(tiny_agent, tmp_path):
@@ -224,7 +229,7 @@ def test_a_pin_into_another_agent_takes_medium_and_its_replay_from_that_agent(ti
     (other / "levels.json").write_text(json.dumps({"medium": "policy_0001000.pt"}))
     (own / "levels.json").write_text(json.dumps({"medium": "../hopper-s1/policy_0001000.pt",
                                                  "expert": "policy_0003000.pt"}))
-    picks = C.pick_snapshots(C.load_manifest(own))
+    picks = pick_snapshots(load_manifest(own))
     assert picks["medium"]["file"] == "../hopper-s1/policy_0001000.pt" and picks["expert"]["file"] == "policy_0003000.pt"
     assert [s["file"] for s in picks["replay"]] == ["../hopper-s1/policy_0000000.pt", "../hopper-s1/policy_0001000.pt"]
     assert picks["replay_random_steps"] == 300
@@ -238,12 +243,12 @@ def test_a_pin_into_another_agent_takes_medium_and_its_replay_from_that_agent(ti
         prov = json.loads(f["metadata"].attrs["provenance"])
     assert prov["snapshots"] == [None, "../hopper-s1/policy_0000000.pt"] and prov["steps"] == [60, 140]
     (own / "levels.json").write_text(json.dumps({"medium": "../nowhere/policy_0001000.pt"}))
-    with pytest.raises(C.UserError, match="holds no manifest"):
-        C.load_manifest(own)
+    with pytest.raises(UserError, match="holds no manifest"):
+        load_manifest(own)
     (other / "manifest.json").write_text(json.dumps(dict(m, env="walker2d")))
     (own / "levels.json").write_text(json.dumps({"medium": "../hopper-s1/policy_0001000.pt"}))
-    with pytest.raises(C.UserError, match="walker2d, not hopper"):
-        C.load_manifest(own)
+    with pytest.raises(UserError, match="walker2d, not hopper"):
+        load_manifest(own)
 
 
 @pytest.mark.parametrize("name,level", [("hopper_medium_replay-v2.hdf5", "medium-replay"),
@@ -252,7 +257,7 @@ def test_a_pin_into_another_agent_takes_medium_and_its_replay_from_that_agent(ti
                                         ("mujoco/hopper/medium-v0", "medium"), ("mujoco/hopper/expert-v0", "expert"),
                                         ("mujoco/hopper/simple-v0", None), ("data.hdf5", None)])
 def test_level_read_from_the_datasets_name(name, level):
-    assert C.level_from_name(name) == level
+    assert level_from_name(name) == level
 
 
 def test_level_comes_from_the_data_through_every_phase(tmp_path):
@@ -264,7 +269,7 @@ def test_level_comes_from_the_data_through_every_phase(tmp_path):
     r = run_script("sac_ml.py", "--dataset", p, "--env", "hopper", "--total-steps", 10, "--eval-every", 0,
                    "--eval-episodes", 1, "--run-dir", off)
     assert r.returncode == 0, r.stderr[-2000:]
-    blob = C.load_checkpoint(off / "offline.pt")
+    blob = load_checkpoint(off / "offline.pt")
     assert blob["meta"]["level"] == "expert"
     assert_user_error(run_script("sac_ml.py", "--dataset", p, "--env", "hopper", "--level", "medium",
                                  "--run-dir", tmp_path / "x"), "expert data")
@@ -294,21 +299,21 @@ def test_level_selection_prefers_sampled_returns_and_steady_neighbours():
     counted against it (p2 at 1000 between 300 and 350 loses to p5 at 850 between 800 and 900)."""
     det = [20, 300, 1000, 350, 800, 850, 900, 2900, 3100]
     sampled = [20, 300, 1000, 350, 800, 850, 900, 2800, 2500]
-    picks = C.pick_snapshots(_manifest(det, sampled))
+    picks = pick_snapshots(_manifest(det, sampled))
     assert picks["expert"]["file"] == "p7.pt"  # 2800 sampled; p8 is the best deterministic one
     # target 20 + (2800 - 20) / 3 = 946.7; scores: p2 53 + 675, p4 147 + 200, p5 97 + 0, p6 47 + 925
     assert picks["medium"]["file"] == "p5.pt"
     assert [s["file"] for s in picks["replay"]] == [f"p{i}.pt" for i in range(6)]
     # without sampled returns the deterministic ones are used; pins win over the rule
-    assert C.pick_snapshots(_manifest(det))["expert"]["file"] == "p8.pt"
+    assert pick_snapshots(_manifest(det))["expert"]["file"] == "p8.pt"
     m = _manifest(det, sampled)
     m["pinned"] = {"medium": "p2.pt"}
-    assert C.pick_snapshots(m)["medium"]["file"] == "p2.pt"
+    assert pick_snapshots(m)["medium"]["file"] == "p2.pt"
 
 
 def test_level_selection_keeps_medium_in_its_band():
     """Medium comes from 0.2-0.55 of the expert's return where any snapshot lies there."""
-    picks = C.pick_snapshots(_manifest([20, 100, 700, 1500, 3000]))
+    picks = pick_snapshots(_manifest([20, 100, 700, 1500, 3000]))
     assert picks["medium"]["file"] == "p2.pt"  # 700 is in [600, 1650]; 100 is nearer no band
 
 
@@ -326,11 +331,11 @@ def test_measure_snapshots_writes_sampled_returns(tiny_agent, tmp_path):
 
 
 def test_a_behaviour_agent_records_what_make_dataset_needs(tmp_path):
-    """baselines/sac.py --snapshot-dir writes a snapshot and its evaluation every --snapshot-every
+    """agents/train_agent.py writes a snapshot and its evaluation every --snapshot-every
     steps, and the manifest keeps the uniform-random warm-up length (medium-replay rolls it out
     first) and the command that trained the agent."""
     snaps = tmp_path / "agent"
-    p = run_script("baselines/sac.py", "--env", "hopper", "--total-steps", 300, "--random-steps", 100, "--batch-size", 32,
+    p = run_script("agents/train_agent.py", "--env", "hopper", "--total-steps", 300, "--random-steps", 100, "--batch-size", 32,
                    "--eval-every", 150, "--eval-episodes", 1, "--snapshot-dir", snaps, "--snapshot-every", 150,
                    "--run-dir", tmp_path / "run")
     assert p.returncode == 0, p.stderr[-2000:]
@@ -356,20 +361,20 @@ def test_complete_episodes_leave_out_the_budget_cut(tmp_path):
         rew[:1000], rew[1000:1300], rew[1300:] = 2.0, 1.0, 4.0
         f["terminals"][...], f["timeouts"][...], f["rewards"][...] = term, tout, rew
         f["observations"][1:] = f["next_observations"][:-1]  # rows continue each other
-    ds = C.read_d4rl_hdf5(path, "hopper", "medium")
+    ds = read_d4rl_hdf5(path, "hopper", "medium")
     assert [e for _, e in ds.episode_bounds()] == ends
     assert make_dataset.complete_episodes(ds).tolist() == [True, True, False]
     line = make_dataset.describe(path, "hopper", "medium")
     whole = (2000.0 + 300.0) / 2  # the two whole episodes' returns; the cut one (1000) is left out
     assert "3 episodes (2 complete)" in line and f"mean return {whole:.1f} over the complete ones" in line
-    assert f"D4RL score {C.normalized_score(whole, ds.ref_min, ds.ref_max):.1f}" in line
+    assert f"D4RL score {normalized_score(whole, ds.ref_min, ds.ref_max):.1f}" in line
     # medium-replay (many short rollouts, whose complete episodes are mostly early failures): over all
     mr = tmp_path / "hopper_medium-replay-v2.hdf5"
     mr.write_bytes(path.read_bytes())
     line = make_dataset.describe(mr, "hopper", "medium-replay")
     every = (2000.0 + 300.0 + 1000.0) / 3
     assert f"mean return {every:.1f} over all ({whole:.1f} over the complete ones)" in line
-    assert f"D4RL score {C.normalized_score(every, ds.ref_min, ds.ref_max):.1f}" in line
+    assert f"D4RL score {normalized_score(every, ds.ref_min, ds.ref_max):.1f}" in line
 
 
 def test_describe_prints_the_same_line_for_any_file(tmp_path):
@@ -405,11 +410,11 @@ def test_medium_aims_at_d4rls_medium_return_for_a_d4rl_env():
     1300 and 900 (8 + 330); p2 at 1200 is outside the band."""
     m = _manifest([20, 600, 1200, 1250, 1300, 1430, 900, 2900, 3100])
     m["env"] = "hopper"
-    picks = C.pick_snapshots(m)
+    picks = pick_snapshots(m)
     assert picks["medium"]["file"] == "p4.pt", picks["medium"]
     # an env without a D4RL file: a third of the expert's return (20 + 3080 / 3 = 1046.7) within 0.2-0.55 of
     # 3100: p3 1250 (203 + 0) beats p4 (253 + 40), p2 1200 (153 + 275), p5 (383 + 330), p6 900 (147 + 1265)
-    assert C.pick_snapshots(dict(m, env="no-d4rl-env"))["medium"]["file"] == "p3.pt"
+    assert pick_snapshots(dict(m, env="no-d4rl-env"))["medium"]["file"] == "p3.pt"
 
 
 def test_an_online_phase_refuses_a_builtin_level_repinned_since_its_offline_phase(tmp_path, tiny_agent):
@@ -432,8 +437,8 @@ def test_an_online_phase_refuses_a_builtin_level_repinned_since_its_offline_phas
                    "--run-dir", tmp_path / "on1", env=env)
     assert p.returncode == 0, p.stderr[-2000:]
     assert json.loads((tmp_path / "on1" / "summary.json").read_text())["data"]["file"] == built[0]
-    medium = C.pick_snapshots(C.load_manifest(agents / "hopper"))["medium"]["file"]
-    other = next(s["file"] for s in C.load_manifest(agents / "hopper")["snapshots"] if s["file"] != medium)
+    medium = pick_snapshots(load_manifest(agents / "hopper"))["medium"]["file"]
+    other = next(s["file"] for s in load_manifest(agents / "hopper")["snapshots"] if s["file"] != medium)
     (agents / "hopper" / "levels.json").write_text(json.dumps({"medium": other}))
     p = run_script("baselines/sac.py", "--ckpt", ckpt, "--total-steps", 5, "--eval-every", 0, "--eval-episodes", 1,
                    "--run-dir", tmp_path / "on2", env=env)
@@ -446,9 +451,9 @@ def test_trained_data_is_the_checkpoints_data_record():
     snapshots from the checkpoint's dataset_info; nothing where the checkpoint names no data."""
     meta = dict(dataset_info=dict(source="builtin:hopper-medium", path="/c/hopper-medium-0123456789.hdf5",
                                   transitions=1000, snapshots=["policy_0200000.pt"], ref_min=0.0))
-    assert C.trained_data(meta) == dict(source="builtin:hopper-medium", file="hopper-medium-0123456789.hdf5",
+    assert trained_data(meta) == dict(source="builtin:hopper-medium", file="hopper-medium-0123456789.hdf5",
                                         transitions=1000, snapshots=["policy_0200000.pt"])
-    assert C.trained_data({}) is None
+    assert trained_data({}) is None
 
 
 def test_every_committed_agent_pins_snapshots_it_has():
@@ -458,8 +463,8 @@ def test_every_committed_agent_pins_snapshots_it_has():
     dirs = sorted(p.parent for p in root.glob("*/manifest.json"))
     assert {d.name for d in dirs} >= {"hopper", "walker2d", "halfcheetah"}
     for d in dirs:
-        man = C.load_manifest(d)
-        picks = C.pick_snapshots(man)
+        man = load_manifest(d)
+        picks = pick_snapshots(man)
         for snap in [picks["medium"], picks["expert"], *picks["replay"]]:
             assert (d / snap["file"]).is_file(), f"{d.name}: {snap['file']} is not committed"
         if (d / "levels.json").is_file():

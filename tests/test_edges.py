@@ -18,7 +18,12 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import C, ROOT, assert_user_error, run_script
+from conftest import ROOT, assert_user_error, run_script
+from aca_common.checkpoints import save_checkpoint
+from aca_common.cli import UserError, check_bf16
+from aca_common.plots import plot_q_vs_action
+from aca_common.replay import ReplayBuffer
+from aca_common.runs import Run
 
 QUICK = ("--eval-episodes", "1")
 
@@ -36,12 +41,11 @@ def test_flags_out_of_range_are_refused_before_a_run_dir_exists(data, tmp_path, 
 
 
 @pytest.mark.parametrize("flags, needle", [
-    (("--continue-from", "agent_state.pt"), "needs --snapshot-dir"),
     (("--continue-from", "agent_state.pt", "--snapshot-dir", "s", "--init-alpha", "0.5"), "drop --init-alpha"),
-    (("--prefill", "d.hdf5"), "add --continue-from")])
-def test_sac_flags_that_contradict_each_other_are_refused_before_a_run_dir_exists(tmp_path, flags, needle):
+    (("--prefill", "d.hdf5", "--snapshot-dir", "s"), "add --continue-from")])
+def test_agent_flags_that_contradict_each_other_are_refused_before_a_run_dir_exists(tmp_path, flags, needle):
     run = tmp_path / "r"
-    p = run_script("baselines/sac.py", *flags, "--run-dir", run)
+    p = run_script("agents/train_agent.py", *flags, "--run-dir", run)
     assert_user_error(p, needle)
     assert not run.exists()
 
@@ -145,12 +149,12 @@ def test_bf16_is_refused_where_the_cpu_has_no_native_bf16(monkeypatch):
     monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX2")
     monkeypatch.setattr(sys.modules["aca_common.cli"], "_cpuinfo", lambda field: None)  # no bf16 instructions
     args = SimpleNamespace(bf16=True, force_bf16=False, device="cpu")
-    with pytest.raises(C.UserError, match="AVX2.*drop it"):
-        C.check_bf16(args)
-    C.check_bf16(SimpleNamespace(bf16=True, force_bf16=True, device="cpu"))  # forced
-    C.check_bf16(SimpleNamespace(bf16=False, force_bf16=False, device="cpu"))
+    with pytest.raises(UserError, match="AVX2.*drop it"):
+        check_bf16(args)
+    check_bf16(SimpleNamespace(bf16=True, force_bf16=True, device="cpu"))  # forced
+    check_bf16(SimpleNamespace(bf16=False, force_bf16=False, device="cpu"))
     monkeypatch.setattr(torch.backends.cpu, "get_cpu_capability", lambda: "AVX512")
-    C.check_bf16(args)  # native there
+    check_bf16(args)  # native there
 
 
 def test_capture_video_is_checked_before_training(data, tmp_path):
@@ -169,19 +173,19 @@ def test_a_failed_checkpoint_write_is_one_line_and_leaves_no_partial_file(tmp_pa
         raise RuntimeError("PytorchStreamWriter failed writing file data/0: file write failed")
 
     monkeypatch.setattr(torch, "save", full_disk)
-    with pytest.raises(C.UserError, match="cannot write checkpoint.*--resume"):
-        C.save_checkpoint(tmp_path / "offline.pt", "offline", "sac_ml", {}, actor={})
+    with pytest.raises(UserError, match="cannot write checkpoint.*--resume"):
+        save_checkpoint(tmp_path / "offline.pt", "offline", "sac_ml", {}, actor={})
     assert list(tmp_path.iterdir()) == []
-    with pytest.raises(C.UserError, match="cannot write checkpoint"):  # a directory that cannot be made
+    with pytest.raises(UserError, match="cannot write checkpoint"):  # a directory that cannot be made
         (tmp_path / "file").write_text("")
-        C.save_checkpoint(tmp_path / "file" / "offline.pt", "offline", "sac_ml", {}, actor={})
+        save_checkpoint(tmp_path / "file" / "offline.pt", "offline", "sac_ml", {}, actor={})
 
 
 def test_resume_with_a_smaller_buffer_is_one_line():
-    rb = C.ReplayBuffer(2, 1, 10, "cpu")
+    rb = ReplayBuffer(2, 1, 10, "cpu")
     rb.add_batch(np.zeros((6, 2)), np.zeros((6, 1)), np.zeros(6), np.zeros((6, 2)), np.zeros(6))
-    small = C.ReplayBuffer(2, 1, 4, "cpu")
-    with pytest.raises(C.UserError, match="--buffer-size 6 or more"):
+    small = ReplayBuffer(2, 1, 4, "cpu")
+    with pytest.raises(UserError, match="--buffer-size 6 or more"):
         small.load_state_dict(rb.state_dict())
 
 
@@ -190,8 +194,8 @@ def test_a_run_dir_without_room_for_a_checkpoint_is_refused_before_work(tmp_path
     from types import SimpleNamespace as NS
 
     monkeypatch.setattr(shutil, "disk_usage", lambda p: NS(total=1 << 30, used=(1 << 30) - (10 << 20), free=10 << 20))
-    with pytest.raises(C.UserError, match="MiB free"):
-        C.Run(tmp_path / "r", dict(seed=1), "sac_ml")
+    with pytest.raises(UserError, match="MiB free"):
+        Run(tmp_path / "r", dict(seed=1), "sac_ml")
     assert not (tmp_path / "r").exists()
 
 
@@ -327,7 +331,7 @@ def test_a_dataset_smaller_than_a_batch_is_refused(tmp_path, script):
 
 def test_figure_1_names_its_axes(tmp_path):
     x = np.linspace(-1, 1, 5)
-    names = C.plot_q_vs_action(tmp_path / "f.png", x, [("dataset", [(x, x, 0.0), (None, x, 0.1)])])
+    names = plot_q_vs_action(tmp_path / "f.png", x, [("dataset", [(x, x, 0.0), (None, x, 0.1)])])
     assert names == [("offline Q", "aligned Q"), ("", "aligned Q")] and (tmp_path / "f.png").stat().st_size > 1000
 
 
@@ -378,7 +382,7 @@ def test_a_failed_csv_write_leaves_the_old_file_and_no_temporary_one(tmp_path, m
         raise OSError(28, "No space left on device")
 
     monkeypatch.setattr(runs.os, "replace", full_disk)
-    with pytest.raises(C.UserError, match="cannot write .*evals.csv: No space left on device; free disk space"):
+    with pytest.raises(UserError, match="cannot write .*evals.csv: No space left on device; free disk space"):
         runs.write_csv(f, ["a"], [{"a": 2}])
     monkeypatch.setattr(runs.os, "replace", real_replace)
     assert f.read_text() == before and [p.name for p in tmp_path.iterdir()] == ["evals.csv"]
@@ -410,7 +414,7 @@ def test_capture_video_without_an_mp4_writer_is_one_line_with_its_install_comman
 
     monkeypatch.setattr(envs, "gym_module", lambda: SimpleNamespace(make=lambda *a, **k: Frames()))
     monkeypatch.setattr(iio, "imwrite", no_writer)
-    with pytest.raises(C.UserError) as e:
+    with pytest.raises(UserError) as e:
         envs.record_video(None, "Hopper-v4", tmp_path / "v.mp4", max_steps=1)
     msg = str(e.value)
     assert "\n" not in msg and "pip install 'imageio[ffmpeg]'" in msg and "drop --capture-video" in msg

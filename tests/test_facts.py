@@ -12,7 +12,11 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import C, ROOT, assert_user_error, run_script, sac_ml
+from conftest import ROOT, assert_user_error, run_script, sac_ml
+from aca_common.checkpoints import load_checkpoint
+from aca_common.datasets import Dataset, checkpoint_dataset, read_d4rl_hdf5
+from aca_common.envs import check_env_level, evaluate, normalized_score
+from aca_common.runs import EVAL_FIELDS
 
 import aca_online
 
@@ -22,17 +26,17 @@ D4RL_REFS = {"hopper": (-20.272305, 3234.3), "halfcheetah": (-280.178953, 12135.
 
 @pytest.mark.parametrize("env", sorted(D4RL_REFS))
 def test_reference_returns_and_normalised_score(env):
-    info = C.check_env_level(env, "medium")
+    info = check_env_level(env, "medium")
     lo, hi = D4RL_REFS[env]
     assert (info.ref_min, info.ref_max) == (lo, hi)
     ret = 1234.5
-    assert C.normalized_score(ret, info.ref_min, info.ref_max) == pytest.approx(100 * (ret - lo) / (hi - lo))
-    assert C.normalized_score(hi, lo, hi) == pytest.approx(100.0) and C.normalized_score(lo, lo, hi) == 0.0
+    assert normalized_score(ret, info.ref_min, info.ref_max) == pytest.approx(100 * (ret - lo) / (hi - lo))
+    assert normalized_score(hi, lo, hi) == pytest.approx(100.0) and normalized_score(lo, lo, hi) == 0.0
 
 
 def _dataset(obs, nxt, term, tout, rew):
     n = len(obs)
-    return C.Dataset(observations=np.asarray(obs, np.float32), actions=np.zeros((n, 1), np.float32),
+    return Dataset(observations=np.asarray(obs, np.float32), actions=np.zeros((n, 1), np.float32),
                      rewards=np.asarray(rew, np.float32), next_observations=np.asarray(nxt, np.float32),
                      terminals=np.asarray(term, bool), timeouts=np.asarray(tout, bool), env_id="Hopper-v4",
                      ref_min=0.0, ref_max=1.0, source="test", path="")
@@ -89,7 +93,7 @@ def test_medium_replay_holds_whole_episodes(tiny_data):
     import h5py
 
     path = tiny_data / "hopper-medium-replay.hdf5"
-    ds = C.read_d4rl_hdf5(path, "hopper", "medium-replay")
+    ds = read_d4rl_hdf5(path, "hopper", "medium-replay")
     bounds = ds.episode_bounds()
     assert len(bounds) > 5
     for s, e in bounds[:-1]:
@@ -119,7 +123,7 @@ def test_k_decays_once_per_update_in_the_loop(aligned, tmp_path):
     # defaults names the run's method
     assert json.loads((tmp_path / "on" / "summary.json").read_text())["method"] == (
         "SAC->ACA [K=1, k_min=0, top_n=3, alpha_lr=0.0001]")  # and a changed rate
-    st = C.load_checkpoint(tmp_path / "on" / "online.pt")
+    st = load_checkpoint(tmp_path / "on" / "online.pt")
     u = st["updates"]
     assert 0 < u <= 300
     assert st["k"] == pytest.approx(1.0 - u * 1.0 / 1000.0, abs=1e-9)
@@ -158,7 +162,7 @@ def _fake_run(root, name, method, seed, offline, online, level="medium", offline
                 w.writerow(["online", (i + 1) * 1000, *vals])
     with (d / "evals.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(C.EVAL_FIELDS)
+        w.writerow(EVAL_FIELDS)
         for i, v in enumerate(offline_curve):  # AWAC's layout: both phases in one file
             w.writerow(["offline", i * 5000, v * 10, 0.0, v])
         for i, v in enumerate(online):
@@ -374,7 +378,7 @@ def test_report_finds_a_moved_offline_run_in_offline_dirs(tmp_path):
     offline.mkdir(parents=True)
     with (offline / "evals.csv").open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(C.EVAL_FIELDS)
+        w.writerow(EVAL_FIELDS)
         for i, v in enumerate([0, 10] + [40] * 10):
             w.writerow(["offline", i * 5000, v * 10, 0.0, v])
     p = run_script("report.py", runs, "--out", tmp_path / "rep0", "--first-evals", 3)
@@ -416,7 +420,7 @@ def test_online_critic_starts_from_z_or_from_the_offline_q(aligned, tmp_path, ab
     p = run_script("aca_online.py", "--ckpt", aligned, "--ablation", ablation, "--no-offline-data", "--total-steps", 1,
                    "--eval-every", 0, "--eval-episodes", 1, "--run-dir", tmp_path / "on")
     assert p.returncode == 0, p.stderr[-2000:]
-    st, al = C.load_checkpoint(tmp_path / "on" / "online.pt"), C.load_checkpoint(aligned)
+    st, al = load_checkpoint(tmp_path / "on" / "online.pt"), load_checkpoint(aligned)
     assert st["updates"] == 0
     for k, v in al[source].items():
         assert torch.equal(st["rf"][k], v), k
@@ -526,8 +530,8 @@ def test_policy_fragility_check_shifts_the_mean_by_sigma_times_delta(aligned):
     pf = importlib.util.module_from_spec(spec)
     sys.modules["policy_fragility"] = pf  # its dataclass looks its module up there
     spec.loader.exec_module(pf)
-    blob = C.load_checkpoint(aligned)
-    actor = sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
+    blob = load_checkpoint(aligned)
+    actor = aca_online.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
     obs = torch.randn(7, blob["actor_config"]["obs_dim"])
     delta = torch.tensor([0.3, -0.4, 0.0])
     mu, log_std = actor(obs)
@@ -536,9 +540,9 @@ def test_policy_fragility_check_shifts_the_mean_by_sigma_times_delta(aligned):
     assert p.returncode == 0, p.stderr[-2000:]
     rows = [ln.split("|")[1:-1] for ln in p.stdout.splitlines() if "aligned.pt" in ln]
     assert [float(r[1]) for r in rows] == [0.0, 0.25]
-    info = C.check_env_level(blob["meta"]["env"], blob["meta"]["level"])
-    rets, _ = C.evaluate(actor, blob["meta"]["env_id"], 2, seed=0)
-    assert float(rows[0][2]) == pytest.approx(C.normalized_score(float(rets.mean()), info.ref_min, info.ref_max), abs=0.06)
+    info = check_env_level(blob["meta"]["env"], blob["meta"]["level"])
+    rets, _ = evaluate(actor, blob["meta"]["env_id"], 2, seed=0)
+    assert float(rows[0][2]) == pytest.approx(normalized_score(float(rets.mean()), info.ref_min, info.ref_max), abs=0.06)
     # two checkpoints of one name in different folders are told apart in the table
     assert pf.labels(["/x/a/r/offline.pt", "/y/b/r/offline.pt", "/y/b/s/offline.pt"]) == [
         "a/r/offline.pt", "b/r/offline.pt", "b/s/offline.pt"]
@@ -557,8 +561,8 @@ def test_frozen_critic_ascent_takes_sacs_actor_step_and_starts_from_the_offline_
     sys.modules["frozen_critic_ascent"] = fca  # its dataclass looks its module up there
     spec.loader.exec_module(fca)
     off = aligned.parent / "offline.pt"
-    blob = C.load_checkpoint(off)
-    actor = sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
+    blob = load_checkpoint(off)
+    actor = aca_online.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
     ref = copy.deepcopy(actor)
     qf = sac_ml.Twin(blob["actor_config"]["obs_dim"] + blob["actor_config"]["act_dim"])
     qf.load_state_dict(blob["qf"])
@@ -586,9 +590,9 @@ def test_frozen_critic_ascent_takes_sacs_actor_step_and_starts_from_the_offline_
     assert p.returncode == 0, p.stderr[-2000:]
     rows = [[c.strip() for c in ln.split("|")[1:-1]] for ln in p.stdout.splitlines() if "offline.pt" in ln]
     assert [r[1] for r in rows] == ["0", "20"] and float(rows[0][3]) == 0 and float(rows[1][3]) > 0
-    info = C.check_env_level(blob["meta"]["env"], blob["meta"]["level"])
-    rets, _ = C.evaluate(sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], "cpu"), blob["meta"]["env_id"], 2, seed=0)
-    assert float(rows[0][2]) == pytest.approx(C.normalized_score(float(rets.mean()), info.ref_min, info.ref_max), abs=0.06)
+    info = check_env_level(blob["meta"]["env"], blob["meta"]["level"])
+    rets, _ = evaluate(aca_online.Actor.from_state(blob["actor_config"], blob["actor"], "cpu"), blob["meta"]["env_id"], 2, seed=0)
+    assert float(rows[0][2]) == pytest.approx(normalized_score(float(rets.mean()), info.ref_min, info.ref_max), abs=0.06)
     assert_user_error(run_script("checks/frozen_critic_ascent.py", off, "--steps", 20, 0), "increasing step counts")
     assert_user_error(run_script("checks/frozen_critic_ascent.py", aligned), "offline.pt")
 
@@ -610,11 +614,11 @@ def test_critic_calibration_check_returns_and_values_against_direct_formulas(ali
     # step t's unseen tail starts n - t steps on: 0.5^6, 0.5^5, 0.5^4 = 0.0625 <= 0.1 < 0.5^3
     assert cc.usable(6, False, 0.5, 0.1).tolist() == [True, True, True, False, False, False]
     off = aligned.parent / "offline.pt"
-    blob = C.load_checkpoint(off)
-    actor = sac_ml.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
+    blob = load_checkpoint(off)
+    actor = aca_online.Actor.from_state(blob["actor_config"], blob["actor"], "cpu")
     qf = sac_ml.Twin(blob["actor_config"]["obs_dim"] + blob["actor_config"]["act_dim"])
     qf.load_state_dict(blob["qf"])
-    ds = C.checkpoint_dataset(blob, off)
+    ds = checkpoint_dataset(blob, off)
     idx = torch.randperm(len(ds), generator=torch.Generator().manual_seed(3))[:100].numpy()
     with torch.no_grad():
         q_data = qf(torch.cat([torch.as_tensor(ds.observations[idx]), torch.as_tensor(ds.actions[idx])], -1)).min(0).values
@@ -638,7 +642,7 @@ def test_an_aligned_checkpoint_of_unknown_level_asks_for_level(aligned, tmp_path
     """The per-level settings need a level: an aligned checkpoint whose dataset has none (a file
     named neither by D4RL's nor by our scheme, no metadata) is a one-line error asking for --level,
     and --level makes it run."""
-    blob = C.load_checkpoint(aligned)
+    blob = load_checkpoint(aligned)
     blob["meta"]["level"] = unknown
     bad = tmp_path / "aligned.pt"
     torch.save(blob, bad)

@@ -5,7 +5,8 @@ import json
 
 import pytest
 
-from conftest import C, assert_user_error, run_script, write_d4rl
+from conftest import assert_user_error, run_script, write_d4rl
+from aca_common import runs
 
 
 @pytest.fixture(scope="module")
@@ -41,7 +42,7 @@ def test_summary_carries_every_flag(online_run):
 
 
 def test_progress_lines_for_logs(capsys):
-    bar = C.LineProgress(1000, 0, "sac_ml", every_s=0.0)
+    bar = runs.LineProgress(1000, 0, "sac_ml", every_s=0.0)
     bar.set_postfix(score="12.5")
     bar.update(250)
     out = capsys.readouterr().out
@@ -93,7 +94,7 @@ def test_episodes_log_each_finished_episode_and_keep_truncation_non_terminal():
             self.rows.append((step, values))
 
     env, log = Scripted(), Log()
-    ep = C.Episodes(env, log, seed=7, log_offset=100)
+    ep = runs.Episodes(env, log, seed=7, log_offset=100)
     before, out = [], []
     for i in range(5):
         before.append(ep.obs)

@@ -10,7 +10,8 @@ import time
 import h5py
 import pytest
 
-from conftest import C, ROOT, assert_user_error, run_script, wait_until, write_d4rl
+from conftest import ROOT, assert_user_error, run_script, wait_until, write_d4rl
+from aca_common import checkpoints, cli, replay, runs
 
 QUICK = ("--eval-episodes", "1")
 
@@ -71,7 +72,7 @@ def test_kill9_then_resume(phase, tiny_data, offline_ckpts, tmp_path):
     env = dict(os.environ, ACA_NO_PROGRESS="1", PYTHONWARNINGS="ignore")
     cmd = [sys.executable, str(ROOT / script), *map(str, args), *QUICK, "--run-dir", str(run)]
     kill_when(cmd, run / ckpt_name, env)
-    killed_at = C.load_checkpoint(run / ckpt_name)["step"]
+    killed_at = checkpoints.load_checkpoint(run / ckpt_name)["step"]
     if ckpt_phase == "online":  # the checkpoint the resume starts from, kept to look into below
         import shutil
 
@@ -88,7 +89,7 @@ def test_kill9_then_resume(phase, tiny_data, offline_ckpts, tmp_path):
     if phase == "aca_online":  # the start-up line gives the prefill, and the resumed buffer apart from it
         line = next(ln for ln in p.stdout.splitlines() if ln.startswith("ACA online"))
         assert "top-2 episodes prefilled" in line and f"resumed at step {killed_at}, the buffer holds" in line
-    final = C.load_checkpoint(run / ckpt_name, phases=(ckpt_phase,))
+    final = checkpoints.load_checkpoint(run / ckpt_name, phases=(ckpt_phase,))
     total = int(args[args.index("--total-steps") + 1])
     assert final["step"] == total and killed_at < total
     rows = evals(run)
@@ -98,7 +99,7 @@ def test_kill9_then_resume(phase, tiny_data, offline_ckpts, tmp_path):
         n = total if ph == ckpt_phase or phase != "awac" else int(args[args.index("--offline-steps") + 1])
         assert steps == list(range(0, n + 1, every)), (ph, steps)  # no duplicates, no gaps
     if ckpt_phase == "online":  # exact online resume: the same evaluations, row for row, as a run never stopped
-        killed = C.load_checkpoint(run / "resume_point.pt") if (run / "resume_point.pt").is_file() else None
+        killed = checkpoints.load_checkpoint(run / "resume_point.pt") if (run / "resume_point.pt").is_file() else None
         ref = tmp_path / "uninterrupted"
         ref_cmd = [sys.executable, str(ROOT / script), *map(str, args), *QUICK, "--run-dir", str(ref)]
         p = subprocess.run(ref_cmd, cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=600)
@@ -141,7 +142,7 @@ def test_kill9_before_first_checkpoint_then_resume_starts_over(phase, tiny_data,
     p = subprocess.run(cmd, cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "starting again from step 0" in p.stdout, p.stdout
-    assert C.load_checkpoint(run / ckpt_name, phases=(ckpt_phase,))["step"] == total
+    assert checkpoints.load_checkpoint(run / ckpt_name, phases=(ckpt_phase,))["step"] == total
     every = int(args[args.index("--eval-every") + 1])
     rows = evals(run)
     for ph in {r[0] for r in rows}:
@@ -161,7 +162,7 @@ def test_align_zfit_kill9_then_resume(offline_ckpts, tmp_path):
     p = subprocess.run(cmd + ["--resume"], cwd=str(ROOT), env=env, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     assert "resumed the Z fit" in p.stdout and not (tmp_path / "align_zfit.pt").exists()
-    C.load_checkpoint(tmp_path / "aligned.pt", phases=("aligned",))
+    checkpoints.load_checkpoint(tmp_path / "aligned.pt", phases=("aligned",))
 
 
 def test_non_finite_guard_names_loss_and_step(tmp_path):
@@ -179,9 +180,9 @@ def test_non_finite_guard_names_loss_and_step(tmp_path):
 def test_non_finite_guard_reads_only_losses(tmp_path):
     """The guard checks the entries of an update's dict named *_loss, and names the first bad one."""
     import torch
-    g = C.FiniteGuard(1, tmp_path / "none.pt")
+    g = runs.FiniteGuard(1, tmp_path / "none.pt")
     g.update(1, dict(qf_loss=torch.tensor(1.0), actor_loss=torch.tensor(0.0), q=torch.tensor(float("nan"))))  # q: no loss
-    with pytest.raises(C.NonFiniteError, match=r"non-finite actor_loss at step 2; .*none written yet"):
+    with pytest.raises(cli.NonFiniteError, match=r"non-finite actor_loss at step 2; .*none written yet"):
         g.update(2, dict(qf_loss=torch.tensor(1.0), actor_loss=torch.tensor(float("inf"))))
 
 
@@ -197,7 +198,7 @@ def test_non_finite_guard_keeps_last_good_checkpoint(tmp_path):
     proc = run_script("sac_ml.py", "--dataset", p, "--env", "hopper", "--total-steps", 40, "--check-every", 1,
                       "--eval-every", 0, *QUICK, "--run-dir", run, "--resume")
     assert proc.returncode == 3 and str(run / "offline.pt") in proc.stderr
-    assert C.load_checkpoint(run / "offline.pt")["step"] == 20
+    assert checkpoints.load_checkpoint(run / "offline.pt")["step"] == 20
 
 
 def test_same_seed_same_evaluations(tiny_data, offline_ckpts, tmp_path):
@@ -249,7 +250,7 @@ def test_resume_without_a_run(tiny_data, tmp_path):
 def test_buffer_checkpoint_holds_only_its_contents(tmp_path):
     import torch
 
-    rb = C.ReplayBuffer(11, 3, 100_000, "cpu")
+    rb = replay.ReplayBuffer(11, 3, 100_000, "cpu")
     rb.add_batch(*(torch.randn(10, d).numpy() for d in (11, 3)), torch.randn(10).numpy(), torch.randn(10, 11).numpy(),
                  torch.zeros(10).numpy())
     torch.save(rb.state_dict(), tmp_path / "b.pt")

@@ -6,7 +6,8 @@ import json
 
 import pytest
 
-from conftest import C, ROOT, assert_user_error, run_script
+from conftest import ROOT, assert_user_error, run_script
+from aca_common import checkpoints, runs
 
 QUICK = ("--eval-episodes", "1")
 
@@ -154,7 +155,7 @@ def test_record_names_script_inputs_data_and_flags(data, aligned_offline):
     assert rec["script"] == "sac_ml" and rec["checkpoints"] == ["offline.pt"] and rec["inputs"] == []
     assert rec["data"]["file"] == data.name and rec["data"]["transitions"] == 600
     assert rec["flags"]["total_steps"] == 20 and rec["flags"]["seed"] == 1
-    assert set(C.SAFE_ON_RESUME) >= {"total_steps", "eval_episodes", "threads", "device"}
+    assert set(runs.SAFE_ON_RESUME) >= {"total_steps", "eval_episodes", "threads", "device"}
 
 
 def test_record_and_summary_name_the_commit_versions_and_device(data, aligned_offline):
@@ -179,7 +180,7 @@ def test_record_and_summary_name_the_commit_versions_and_device(data, aligned_of
 def test_align_refuses_an_unfinished_offline_checkpoint_unless_told(data, tmp_path):
     run = tmp_path / "off"
     assert sac_ml(data, run, "--total-steps", 20, "--ckpt-every", 10).returncode == 0
-    blob = C.load_checkpoint(run / "offline.pt")
+    blob = checkpoints.load_checkpoint(run / "offline.pt")
     blob["step"] = 10  # as a run stopped at its step-10 checkpoint
     import torch
 
@@ -212,7 +213,7 @@ def test_align_z_fit_stops_on_sigterm_with_a_checkpoint_and_resumes_only_its_own
     stdout, stderr = proc.communicate(timeout=120)
     assert proc.returncode == 128 + signal.SIGTERM and "SIGTERM: stopped at step" in stdout, (stdout, stderr[-2000:])
     said = int(stdout.split("SIGTERM: stopped at step ")[1].split(";")[0])
-    step = C.load_checkpoint(out / "align_zfit.pt", phases=("zfit",))["step"]
+    step = checkpoints.load_checkpoint(out / "align_zfit.pt", phases=("zfit",))["step"]
     assert step == said >= 200  # the checkpoint is the one the signal wrote, not the periodic one
     # another offline checkpoint into the same Z fit: refused, the fit kept
     p = run_script("align.py", "--ckpt", b / "offline.pt", "--refine-steps", step + 20, "--diag-samples", 100,

@@ -13,7 +13,8 @@ import h5py
 import numpy as np
 import pytest
 
-from conftest import C, ROOT, assert_user_error, run_script, wait_until, write_d4rl
+from conftest import ROOT, assert_user_error, run_script, wait_until, write_d4rl
+from aca_common import checkpoints, cli, runs
 
 QUICK = ("--eval-episodes", "1")
 ENV = dict(os.environ, ACA_NO_PROGRESS="1", PYTHONWARNINGS="ignore")
@@ -76,7 +77,7 @@ def test_signal_writes_a_checkpoint_then_resume_continues(data, tmp_path, sig):
     out, err = proc.communicate(timeout=120)
     assert proc.returncode == 128 + sig, (out[-1000:], err[-1000:])
     assert "Traceback" not in err and f"{signal.Signals(sig).name}: stopped at step" in out
-    st = C.load_checkpoint(run / "offline.pt")
+    st = checkpoints.load_checkpoint(run / "offline.pt")
     assert st["step"] > 0
     p = run_script("sac_ml.py", "--dataset", data, "--env", "hopper", "--total-steps", st["step"] + 10,
                    "--eval-every", 20, *QUICK, "--run-dir", run, "--resume")
@@ -178,16 +179,16 @@ def test_a_read_only_run_dir_is_a_one_line_error(tmp_path, monkeypatch):
         raise PermissionError(13, "Permission denied", str(self))
 
     monkeypatch.setattr(Path, "mkdir", denied)
-    with pytest.raises(C.UserError, match=r"cannot use run dir .*PermissionError: Permission denied"):
-        C.Run(tmp_path / "ro" / "r", dict(a=1), "x")
+    with pytest.raises(cli.UserError, match=r"cannot use run dir .*PermissionError: Permission denied"):
+        runs.Run(tmp_path / "ro" / "r", dict(a=1), "x")
 
 
 def test_a_multi_line_library_message_is_printed_as_one_line(capsys):
     def main():  # e.g. imageio's "no backend" text, which lists plugins on several lines
-        raise C.UserError("cannot write x.mp4 (no backend.\n  FFMPEG:  pip install imageio[ffmpeg]\n\n)")
+        raise cli.UserError("cannot write x.mp4 (no backend.\n  FFMPEG:  pip install imageio[ffmpeg]\n\n)")
 
     with pytest.raises(SystemExit) as e:
-        C.run_main(main)
+        cli.run_main(main)
     assert e.value.code == 2
     err = capsys.readouterr().err
     assert err == "error: cannot write x.mp4 (no backend. FFMPEG: pip install imageio[ffmpeg] )\n"
@@ -244,7 +245,7 @@ def test_stopping_the_sweep_stops_its_training_processes(tiny_data, tmp_path, si
     assert sweep.returncode == 128 + sig
     with pytest.raises(ProcessLookupError):
         os.kill(child, 0)  # the training process is gone, not left writing beside a re-run
-    step = C.load_checkpoint(run / "offline.pt")["step"]
+    step = checkpoints.load_checkpoint(run / "offline.pt")["step"]
     assert step > 0
     assert "SIGTERM: stopped at step" in "".join(p.read_text() for p in (root / "logs").glob("*.log"))
 
@@ -271,7 +272,7 @@ def test_a_slurm_requeue_checkpoints_the_running_step_and_the_requeued_job_resum
     assert first.returncode == 0 and "requeued" in out, (out, err[-2000:])
     log = (logs / "j.log").read_text()
     assert "SIGUSR2: stopped at step" in log, log[-2000:]
-    done = C.load_checkpoint(run / "offline.pt")["step"]
+    done = checkpoints.load_checkpoint(run / "offline.pt")["step"]
     from aca_common import jobs
 
     jobs.run_job("j", [(step + ["--total-steps", str(done + 40)], run / "summary.json", run, "offline.pt")], logs)

@@ -7,7 +7,8 @@ import shutil
 
 import pytest
 
-from conftest import C, assert_user_error, run_script
+from conftest import assert_user_error, run_script
+from aca_common import checkpoints, cli, runs
 
 GRID = ("--envs", "hopper", "--levels", "medium", "--seeds", "1", "--offline-steps", "20", "--online-steps", "100",
         "--eval-every", "50", "--eval-episodes", "1", "--z-steps", "20")
@@ -147,10 +148,10 @@ def test_slurm_script_has_account_memory_array_and_requeue_signal(tmp_path):
     assert "#SBATCH --signal=USR2@30" in short
     flag = sweep.slurm_parameters(sweep.Args(slurm_time=2, slurm_signal_delay=50))
     assert flag["signal_delay_s"] == 50
-    with pytest.raises(C.UserError):
+    with pytest.raises(cli.UserError):
         sweep.slurm_parameters(sweep.Args(slurm_time=1, slurm_signal_delay=60))
     assert sweep.still_queued("PENDING") and sweep.still_queued("REQUEUED") and not sweep.still_queued("COMPLETED")
-    with pytest.raises(C.UserError):
+    with pytest.raises(cli.UserError):
         sweep.slurm_parameters(sweep.Args(slurm_additional_parameters=("noequals",)))
 
 
@@ -259,16 +260,16 @@ def test_a_longer_offline_phase_remakes_the_alignment_and_the_online_runs_from_i
     d = root / "hopper-medium"
     p = run_script("sweep.py", *base, "--offline-steps", 40, "--resume-changed")
     assert p.returncode == 0, p.stderr[-3000:] + p.stdout[-3000:]
-    assert C.load_checkpoint(d / "sac_ml__1" / "offline.pt")["step"] == 40
-    offline, aligned = C.file_sha256(d / "sac_ml__1" / "offline.pt"), C.file_sha256(d / "sac_ml__1" / "aligned.pt")
+    assert checkpoints.load_checkpoint(d / "sac_ml__1" / "offline.pt")["step"] == 40
+    offline, aligned = runs.file_sha256(d / "sac_ml__1" / "offline.pt"), runs.file_sha256(d / "sac_ml__1" / "aligned.pt")
     assert json.loads((d / "sac_ml__1" / "align.json").read_text())["inputs"][0]["sha256"] == offline
     assert json.loads((d / "sac_ml_aca__1" / "run.json").read_text())["inputs"][0]["sha256"] == aligned
     assert json.loads((d / "sac_ml_sac__1" / "run.json").read_text())["inputs"][0]["sha256"] == offline
-    last_offline = [e for e in C.read_evals(d / "sac_ml__1") if e["phase"] == "offline"][-1]["score"]
+    last_offline = [e for e in runs.read_evals(d / "sac_ml__1") if e["phase"] == "offline"][-1]["score"]
     for run in ("sac_ml_aca__1", "sac_ml_sac__1"):  # the online runs start from the 40-step policy
         assert json.loads((d / run / "summary.json").read_text())["offline_normalized_score"] == last_offline
     # an offline.pt replaced behind the sweep's back is named, and nothing is redone without --resume-changed
-    blob = C.load_checkpoint(d / "sac_ml__1" / "offline.pt")
+    blob = checkpoints.load_checkpoint(d / "sac_ml__1" / "offline.pt")
     blob["meta"]["note"] = "changed"
     import torch
 
@@ -308,4 +309,4 @@ def test_the_dry_run_prices_the_z_fit_only_where_one_runs_and_at_this_cpus_rates
     avx512 = torch.backends.cpu.get_cpu_capability().startswith("AVX512")
     expect = 80.0 * (1.0 if avx512 else 29.5 / 52.3)
     assert sweep.rate("sac_ml.py", args) == pytest.approx(expect)
-    assert sweep.rate("sac_ml.py", sweep.Args(compile=True)) == pytest.approx(expect * 1.42)
+    assert sweep.rate("sac_ml.py", sweep.Args(compile=True)) == pytest.approx(expect * 0.75)  # run 10: the compiled textbook update at 0.75x of eager

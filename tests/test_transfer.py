@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import C, ROOT, run_script
+from conftest import ROOT, run_script
+from aca_common import checkpoints, runs
 
 sys.path.insert(0, str(ROOT / "baselines"))
 import aca_online  # noqa: E402
@@ -43,7 +44,7 @@ def test_carry_optimizers_by_role_keeps_command_line_rates():
     states = {r: o.state_dict() for r, o in src_opts.items()}
     dst = {r: torch.zeros(3, requires_grad=True) for r in ("actor", "critic", "temperature")}
     dst_opts = {r: _opt(p, 3e-4) for r, p in dst.items()}
-    carried = C.carry_optimizers(dst_opts, states)
+    carried = checkpoints.carry_optimizers(dst_opts, states)
     assert carried == ["actor", "critic", "temperature"]
     for r in carried:
         m = dst_opts[r].state[dst[r]]["exp_avg"]
@@ -56,14 +57,14 @@ def test_carry_optimizers_by_role_keeps_command_line_rates():
 def test_version1_cql_checkpoint_maps_optimisers_by_role():
     """In version 1 a CQL checkpoint's optimiser `alpha` was the Lagrange multiplier's and `temp` the
     temperature's; elsewhere `alpha` was the temperature's."""
-    v1 = dict(format=C.CKPT_FORMAT, version=1, phase="offline", algo="cql", log_alpha=torch.tensor([0.5]),
+    v1 = dict(format=checkpoints.CKPT_FORMAT, version=1, phase="offline", algo="cql", log_alpha=torch.tensor([0.5]),
               log_cql_alpha=torch.tensor([2.0]), optimizers=dict(actor="A", qf="Q", temp="T", alpha="L"))
-    up = C.upgrade_v1(v1)
+    up = checkpoints.upgrade_v1(v1)
     assert up["optimizers"] == dict(actor="A", critic="Q", temperature="T", lagrange="L")
     assert float(up["log_temperature"]) == 0.5 and float(up["log_lagrange"]) == 2.0 and up["version"] == 2
     v1s = dict(v1, algo="sac_ml", optimizers=dict(actor="A", qf="Q", zf="Z", alpha="T"))
     v1s.pop("log_cql_alpha")
-    assert C.upgrade_v1(v1s)["optimizers"] == dict(actor="A", critic="Q", z="Z", temperature="T")
+    assert checkpoints.upgrade_v1(v1s)["optimizers"] == dict(actor="A", critic="Q", z="Z", temperature="T")
 
 
 def test_balanced_replay_priorities_all_zero_density_stay_finite():
@@ -137,7 +138,7 @@ def test_lambda_as_used_against_direct_formula():
 
 def _aca_net(seed=0):
     torch.manual_seed(seed)
-    actor0 = sac_ml.Actor(OD, AD).double()
+    actor0 = aca_online.Actor(OD, AD).double()
     actor = copy.deepcopy(actor0)
     with torch.no_grad():
         for p in actor.parameters():
@@ -240,14 +241,14 @@ def test_sac_and_balanced_replay_diagnostics_against_direct_computation(script):
 
 
 def test_run_log_diagnostics_writes_csv_and_truncates_on_resume(tmp_path):
-    run = C.Run(tmp_path / "r", dict(a=1), "x")
+    run = runs.Run(tmp_path / "r", dict(a=1), "x")
     for step in (10, 20, 30):
         run.log_diagnostics("online", step, dict(td_mean=step / 10, k=1.0))
     run.close()
     lines = (tmp_path / "r" / "diagnostics.csv").read_text().splitlines()
     assert lines[0] == "phase,step,td_mean,k" and lines[2] == "online,20,2.0,1.0" and len(lines) == 4
     (tmp_path / "r" / "online.pt").write_bytes(b"x")  # a checkpoint exists: --resume continues
-    run = C.Run(tmp_path / "r", dict(a=1), "x", resume=True, ckpts=("online.pt",))
+    run = runs.Run(tmp_path / "r", dict(a=1), "x", resume=True, ckpts=("online.pt",))
     assert run.resuming
     run.truncate_evals("online", 20)
     run.close()
@@ -263,7 +264,7 @@ def test_transfer_scripts_say_which_states_they_carry(tiny_data, tmp_path):
     p = run_script("baselines/cql.py", "--dataset", d, "--env", "hopper", "--level", "medium-replay",
                    "--total-steps", 20, "--eval-every", 0, "--eval-episodes", 1, "--run-dir", off)
     assert p.returncode == 0, p.stderr[-2000:]
-    blob = C.load_checkpoint(off / "offline.pt")
+    blob = checkpoints.load_checkpoint(off / "offline.pt")
     assert set(blob["optimizers"]) == {"actor", "critic", "temperature", "lagrange"}
     assert "log_temperature" in blob and "log_lagrange" in blob
     for flag, needle in ((["--carry-optimizers"], "carried the offline Adam states of: actor, critic, temperature"),
@@ -288,7 +289,7 @@ def test_sac_from_a_checkpoint_keeps_its_temperature_unless_init_alpha_restarts_
     p = run_script("sac_ml.py", "--dataset", d, "--env", "hopper", "--level", "medium-replay", "--total-steps", 20,
                    "--init-alpha", "0.5", "--eval-every", 0, "--eval-episodes", 1, "--run-dir", off)
     assert p.returncode == 0, p.stderr[-2000:]
-    log_t0 = float(C.load_checkpoint(off / "offline.pt")["log_temperature"].reshape(-1)[0])
+    log_t0 = float(checkpoints.load_checkpoint(off / "offline.pt")["log_temperature"].reshape(-1)[0])
     assert min(abs(log_t0 - math.log(0.25)), abs(log_t0)) > 0.1  # neither start is the other, nor the default alpha 1
     for i, (flag, start, method) in enumerate((([], log_t0, "SAC->SAC"),
                                                (["--init-alpha", "0.25"], math.log(0.25), "SAC->SAC [alpha0=0.25]"),
@@ -319,7 +320,7 @@ def test_align_reports_t0_td_error_mean_and_std(tiny_data, tmp_path):
     mean, std = rep["td_error_t0_mean"], rep["td_error_t0_std"]
     assert rep["bellman_residual_t0"] == pytest.approx(mean ** 2 + std ** 2 * (n - 1) / n, rel=1e-4)
     assert rep["z_target"] == "consistent" and rep["z_fit_steps"] == 30
-    al = C.load_checkpoint(off / "aligned.pt")
+    al = checkpoints.load_checkpoint(off / "aligned.pt")
     assert set(al["optimizers"]) == {"actor", "critic", "temperature"}
     assert al["diag_states"].shape[1] == 11 and 0 < al["diag_states"].shape[0] <= 2048
     p = run_script("aca_online.py", "--ckpt", off / "aligned.pt", "--total-steps", 300, "--eval-every", 150,

@@ -20,7 +20,8 @@ import torch
 import torch.nn.functional as F
 from torch.overrides import TorchFunctionMode
 
-from conftest import C, ROOT
+from conftest import ROOT
+from aca_common import replay
 
 sys.path.insert(0, str(ROOT / "baselines"))
 import aca_online  # noqa: E402
@@ -160,9 +161,10 @@ def no_host_read(fn, *args):
     assert reads.n == 0, f"{fn.__module__}.{fn.__name__} read {reads.n} value(s) back to the host"
     return out
 
-def make_actor(seed=0):
+def make_actor(seed=0, mod=sac_ml):
+    """The policy of script `mod` (every copy makes the same initial weights from the same seed)."""
     torch.manual_seed(seed)
-    return sac_ml.Actor(OD, AD).to(DT)
+    return mod.Actor(OD, AD).to(DT)
 
 
 def make_twin(mod, in_dim, seed):
@@ -184,8 +186,8 @@ def test_sac_ml_update(noise, z_target, lambda_form):
             p.mul_(0.9)
     log_alpha = torch.tensor([math.log(0.5)], dtype=DT, requires_grad=True)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_t, zf=zf, log_alpha=log_alpha)
-    opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), z=adam(zf.parameters()),
-                        temperature=adam([log_alpha]))
+    opts = dict(actor=adam(actor.parameters()), critic=adam(qf.parameters()), z=adam(zf.parameters()),
+                temperature=adam([log_alpha]))
     P, Q, Qt, Z = (leaves(m.state_dict()) for m in (actor, qf, qf_t, zf))
     la = log_alpha.detach().clone().requires_grad_(True)
     b_ = batch()
@@ -254,8 +256,8 @@ def reduce_ref(q, rho):
 
 @pytest.mark.parametrize("ablation", ["none", "bc-only"])
 def test_aca_online_update(noise, ablation):
-    actor0 = make_actor(0).requires_grad_(False)
-    actor = make_actor(0)
+    actor0 = make_actor(0, aca_online).requires_grad_(False)
+    actor = make_actor(0, aca_online)
     with torch.no_grad():  # pi != pi0
         for p in actor.parameters():
             p.add_(0.1 * torch.randn(p.shape, dtype=DT))
@@ -266,7 +268,7 @@ def test_aca_online_update(noise, ablation):
             p.mul_(1.1)
     log_alpha = torch.tensor([math.log(0.4)], dtype=DT, requires_grad=True)
     net = SimpleNamespace(actor=actor, actor0=actor0, rf=rf, rf_target=rf_t, log_alpha=log_alpha)
-    opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(rf.parameters()), temperature=adam([log_alpha]))
+    opts = dict(actor=adam(actor.parameters()), critic=adam(rf.parameters()), temperature=adam([log_alpha]))
     P, P0, R, Rt = (leaves(m.state_dict()) for m in (actor, actor0, rf, rf_t))
     la = log_alpha.detach().clone().requires_grad_(True)
     b_ = batch(2)
@@ -334,14 +336,14 @@ def sac_reference(P, Q, Qt, la, b_, E):
 
 
 def test_sac_update(noise):
-    actor, qf = make_actor(0), make_twin(sac, OD + AD, 4)
+    actor, qf = make_actor(0, sac), make_twin(sac, OD + AD, 4)
     qf_t = copy.deepcopy(qf).requires_grad_(False)
     with torch.no_grad():
         for p in qf_t.parameters():
             p.mul_(0.8)
     log_alpha = torch.tensor([math.log(2.0)], dtype=DT, requires_grad=True)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_t, log_alpha=log_alpha)
-    opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([log_alpha]))
+    opts = dict(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([log_alpha]))
     P, Q, Qt = (leaves(m.state_dict()) for m in (actor, qf, qf_t))
     la = log_alpha.detach().clone().requires_grad_(True)
     b_ = batch(3)
@@ -359,13 +361,13 @@ def test_sac_update(noise):
 # ---- CQL (d3rlpy 1.1) --------------------------------------------------------------------------
 def test_cql_update(noise):
     n = 3
-    actor, qf = make_actor(0), make_twin(cql, OD + AD, 5)
+    actor, qf = make_actor(0, cql), make_twin(cql, OD + AD, 5)
     qf_t = copy.deepcopy(qf).requires_grad_(False)
     log_temp = torch.tensor([math.log(0.7)], dtype=DT, requires_grad=True)
     log_lag = torch.tensor([math.log(1.5)], dtype=DT, requires_grad=True)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_t, log_temp=log_temp, log_lagrange=log_lag)
-    opts = C.Optimisers(actor=torch.optim.Adam(actor.parameters(), lr=1e-4, fused=True), critic=adam(qf.parameters()),
-                        temperature=torch.optim.Adam([log_temp], lr=1e-4, fused=True), lagrange=torch.optim.Adam([log_lag], lr=1e-4, fused=True))
+    opts = dict(actor=torch.optim.Adam(actor.parameters(), lr=1e-4, fused=True), critic=adam(qf.parameters()),
+                temperature=torch.optim.Adam([log_temp], lr=1e-4, fused=True), lagrange=torch.optim.Adam([log_lag], lr=1e-4, fused=True))
     P, Q, Qt = (leaves(m.state_dict()) for m in (actor, qf, qf_t))
     lt, ll = (x.detach().clone().requires_grad_(True) for x in (log_temp, log_lag))
     b_ = batch(4)
@@ -431,7 +433,7 @@ def test_awac_update(noise):
     qf = make_twin(awac, OD + AD, 6)
     qf_t = copy.deepcopy(qf).requires_grad_(False)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_t)
-    opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()))
+    opts = dict(actor=adam(actor.parameters()), critic=adam(qf.parameters()))
     P, Q, Qt = (leaves(m.state_dict()) for m in (actor, qf, qf_t))
     b_ = batch(5)
     s, a, r, s2, d = b_
@@ -474,14 +476,14 @@ class StubFIFO:
 
 
 def test_balanced_replay_update(noise):
-    actor, qf = make_actor(0), make_twin(br, OD + AD, 7)
+    actor, qf = make_actor(0, br), make_twin(br, OD + AD, 7)
     qf_t = copy.deepcopy(qf).requires_grad_(False)
     torch.manual_seed(8)
     wnet = br.DensityRatio(OD + AD).to(DT)
     log_alpha = torch.tensor([math.log(0.3)], dtype=DT, requires_grad=True)
     net = SimpleNamespace(actor=actor, qf=qf, qf_target=qf_t, log_alpha=log_alpha, wnet=wnet)
-    opts = C.Optimisers(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([log_alpha]),
-                        density=adam(wnet.parameters()))
+    opts = dict(actor=adam(actor.parameters()), critic=adam(qf.parameters()), temperature=adam([log_alpha]),
+                density=adam(wnet.parameters()))
     P, Q, Qt, W = (leaves(m.state_dict()) for m in (actor, qf, qf_t, wnet))
     la = log_alpha.detach().clone().requires_grad_(True)
     b_ = batch(6)
@@ -513,7 +515,7 @@ def test_balanced_replay_update(noise):
 
 
 def test_balanced_replay_sampler_entry_write_back_and_fifo():
-    rb = C.ReplayBuffer(OD, AD, 10, "cpu")
+    rb = replay.ReplayBuffer(OD, AD, 10, "cpu")
     rb.add_batch(*(torch.zeros(4, *sh).numpy() for sh in ((OD,), (AD,), (), (OD,), ())))
     pb = br.Prioritised(rb, 4, max_prio=2.0)
     assert pb.prio[:4].tolist() == [1.0] * 4
@@ -559,7 +561,7 @@ def test_replay_add_stores_what_add_batch_stores_without_a_host_read():
     values add_batch keeps, wraps around at capacity, and reads nothing back to the host."""
     import numpy as np
 
-    one, many = C.ReplayBuffer(OD, AD, 5, "cpu"), C.ReplayBuffer(OD, AD, 5, "cpu")
+    one, many = replay.ReplayBuffer(OD, AD, 5, "cpu"), replay.ReplayBuffer(OD, AD, 5, "cpu")
     rng = np.random.default_rng(0)
     for i in range(7):
         t = (rng.normal(size=OD), rng.normal(size=AD).astype(np.float32), float(rng.normal()), rng.normal(size=OD),
@@ -568,5 +570,5 @@ def test_replay_add_stores_what_add_batch_stores_without_a_host_read():
         many.add_batch(*(np.asarray(x, dtype=np.float64)[None] for x in t[:2]), np.asarray([t[2]]),
                        np.asarray(t[3])[None], np.asarray([float(t[4])]))
     assert (one.ptr, one.size) == (many.ptr, many.size) == (2, 5)
-    for k in C.TRANSITION_FIELDS:
+    for k in replay.TRANSITION_FIELDS:
         assert torch.equal(getattr(one, k), getattr(many, k)), k

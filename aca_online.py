@@ -40,24 +40,13 @@ import torch.nn.functional as F
 
 @dataclass
 class Args(cli.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
+    """This script's flags. --help lists the method's (below) apart from the run flags: cli.RunFlags's
+    (--resume, --overwrite, --device, --threads, --track, ...) and those named in cli.RUN_FLAG_NAMES."""
 
+    # the input
     ckpt: str
     """aligned checkpoint (aligned.pt from align.py)"""
-    env: Optional[str] = None
-    """override the checkpoint's env"""
-    level: Optional[str] = None
-    """override the checkpoint's level (and so the per-level defaults)"""
-    dataset: Optional[str] = None
-    """override the dataset whose top-N episodes prefill the buffer"""
-    seed: int = 1
-    """random seed"""
-    total_steps: int = 100_000
-    """environment steps (one update each)"""
-    eval_every: int = 1000
-    """evaluate every N steps (0 = only at the end)"""
-    eval_episodes: int = 10
-    """evaluation episodes"""
+    # the paper's hyper-parameters
     beta: Optional[float] = None
     """beta of CLIP_beta (unset: the level's, x1.5 with --no-offline-data where App. F says)"""
     k0: Optional[float] = None
@@ -90,6 +79,22 @@ class Args(cli.RunFlags):
     """R learning rate"""
     alpha_lr: float = 3e-4
     """temperature learning rate"""
+    # the data and the protocol
+    env: Optional[str] = None
+    """override the checkpoint's env"""
+    level: Optional[str] = None
+    """override the checkpoint's level (and so the per-level defaults)"""
+    dataset: Optional[str] = None
+    """override the dataset whose top-N episodes prefill the buffer"""
+    seed: int = 1
+    """random seed"""
+    total_steps: int = 100_000
+    """environment steps (one update each)"""
+    eval_every: int = 1000
+    """evaluate every N steps (0 = only at the end)"""
+    eval_episodes: int = 10
+    """evaluation episodes"""
+    # run flags (--help lists them under run options)
     ckpt_every: int = 10_000
     """steps between resumable checkpoints, replay buffer included (0 = only at the end)"""
     check_every: int = 1000

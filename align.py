@@ -41,24 +41,19 @@ import torch.nn.functional as F
 
 @dataclass
 class Args(cli.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
+    """This script's flags. --help lists the method's (below) apart from the run flags: cli.RunFlags's
+    (--resume, --overwrite, --device, --threads, --track, ...) and those named in cli.RUN_FLAG_NAMES."""
 
+    # the input
     ckpt: str
     """offline checkpoint (offline.pt of sac_ml.py or baselines/cql.py)"""
-    env: Optional[str] = None
-    """override the checkpoint's env"""
-    level: Optional[str] = None
-    """override the checkpoint's dataset level"""
-    dataset: Optional[str] = None
-    """override the checkpoint's dataset (a .hdf5 path, d4rl:..., minari:..., builtin:...)"""
-    seed: int = 1
-    """random seed"""
+    # the paper's hyper-parameters
+    z_target: Literal["paper", "code", "consistent"] = "paper"
+    """Z target when fitting here: paper (Eq. 14), code (also subtracts alpha log pi0(a'|s')), consistent (r + g(1-d) min Z(s'), Eq. 31 at t=0)"""
     z_steps: int = 100_000
     """steps to fit Z from scratch when the checkpoint has none (CQL, section 6.3)"""
     refine_steps: int = 0
     """extra standalone steps of Eq. 13 on a checkpoint that has Z (A.1: 0 by default)"""
-    z_target: Literal["paper", "code", "consistent"] = "paper"
-    """Z target when fitting here: paper (Eq. 14), code (also subtracts alpha log pi0(a'|s')), consistent (r + g(1-d) min Z(s'), Eq. 31 at t=0)"""
     z_lr: float = 3e-4
     """Z learning rate when fitting here"""
     batch_size: int = 256
@@ -69,10 +64,20 @@ class Args(cli.RunFlags):
     """beta for the diagnostics (unset: the level's beta of Table 8)"""
     carry_optimizers: bool = False
     """carry the offline Adam states (actor, critic, temperature) into the online phase, as the authors' code did (off: fresh states)"""
+    # the data and the protocol
+    env: Optional[str] = None
+    """override the checkpoint's env"""
+    level: Optional[str] = None
+    """override the checkpoint's dataset level"""
+    dataset: Optional[str] = None
+    """override the checkpoint's dataset (a .hdf5 path, d4rl:..., minari:..., builtin:...)"""
+    seed: int = 1
+    """random seed"""
     diag_samples: int = 10_000
     """dataset transitions used for the report's statistics"""
     ood_dataset: Optional[str] = None
     """dataset whose high-norm states are the out-of-distribution ones (unset: this dataset)"""
+    # run flags (--help lists them under run options)
     figure: bool = True
     """write align_figure1.png"""
     ckpt_every: int = 10_000

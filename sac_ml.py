@@ -40,24 +40,18 @@ import torch.nn.functional as F
 
 @dataclass
 class Args(cli.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
+    """This script's flags. --help lists the method's (below) apart from the run flags: cli.RunFlags's
+    (--resume, --overwrite, --device, --threads, --track, ...) and those named in cli.RUN_FLAG_NAMES."""
 
-    env: str = "hopper"
-    """environment: hopper, halfcheetah or walker2d"""
-    level: Optional[str] = None
-    """dataset level: random, medium, medium-replay, medium-expert, expert (unset: the data's own; medium with --env alone)"""
-    dataset: Optional[str] = None
-    """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
-    download: bool = False
-    """let minari download a minari: dataset (needs a network)"""
-    seed: int = 1
-    """random seed"""
-    total_steps: int = 500_000
-    """offline iterations (one minibatch each)"""
-    eval_every: int = 1000
-    """evaluate every N iterations (0 = only at the end)"""
-    eval_episodes: int = 10
-    """evaluation episodes"""
+    # the paper's hyper-parameters
+    omega: float = 30.0
+    """omega of Eq. 8 (Table 7)"""
+    lambda_form: Literal["code", "paper"] = "code"
+    """code: omega/mean|min Q(s,b)|, b~pi (authors); paper: omega/mean min Q(s,a_data) (Eq. 8)"""
+    z_target: Literal["paper", "code", "consistent"] = "paper"
+    """paper: Eq. 14; code: also subtracts alpha log pi(a'|s') (authors); consistent: r + g(1-d) min Z(s') (Eq. 31 at t=0)"""
+    update_order: Literal["authors", "paper", "joint"] = "authors"
+    """authors: alpha, Q, Z, actor; paper: alpha, Q, actor, Z (Alg. 1); joint: one snapshot, one step"""
     batch_size: int = 256
     """minibatch size"""
     gamma: float = 0.99
@@ -74,16 +68,26 @@ class Args(cli.RunFlags):
     """temperature learning rate"""
     init_alpha: float = 1.0
     """initial temperature"""
-    omega: float = 30.0
-    """omega of Eq. 8 (Table 7)"""
-    lambda_form: Literal["code", "paper"] = "code"
-    """code: omega/mean|min Q(s,b)|, b~pi (authors); paper: omega/mean min Q(s,a_data) (Eq. 8)"""
-    z_target: Literal["paper", "code", "consistent"] = "paper"
-    """paper: Eq. 14; code: also subtracts alpha log pi(a'|s') (authors); consistent: r + g(1-d) min Z(s') (Eq. 31 at t=0)"""
-    update_order: Literal["authors", "paper", "joint"] = "authors"
-    """authors: alpha, Q, Z, actor; paper: alpha, Q, actor, Z (Alg. 1); joint: one snapshot, one step"""
     log_std_min: float = -20.0
     """policy log_std lower clamp (authors: -20; CleanRL: -5)"""
+    # the data and the protocol
+    env: str = "hopper"
+    """environment: hopper, halfcheetah or walker2d"""
+    level: Optional[str] = None
+    """dataset level: random, medium, medium-replay, medium-expert, expert (unset: the data's own; medium with --env alone)"""
+    dataset: Optional[str] = None
+    """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
+    seed: int = 1
+    """random seed"""
+    total_steps: int = 500_000
+    """offline iterations (one minibatch each)"""
+    eval_every: int = 1000
+    """evaluate every N iterations (0 = only at the end)"""
+    eval_episodes: int = 10
+    """evaluation episodes"""
+    # run flags (--help lists them under run options)
+    download: bool = False
+    """let minari download a minari: dataset (needs a network)"""
     ckpt_every: int = 50_000
     """iterations between resumable checkpoints (0 = only at the end)"""
     check_every: int = 1000

@@ -4,7 +4,8 @@ torch's set-up (seeds, threads, device)."""
 from __future__ import annotations
 
 import sys
-from dataclasses import dataclass, fields
+import textwrap
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass, make_dataclass
 from typing import Callable, Optional
 
 import numpy as np
@@ -97,11 +98,24 @@ def check_flags(args) -> None:
             raise UserError(f"{flag} must be {bad}, got {v}")
 
 
+# The run flags a training script's --help lists apart from the method's settings: where and how it
+# runs (device, precision, compile), its run directory, checkpoints and logging. RunFlags's own, and
+# these where a script declares them (with its own default).
+RUN_FLAG_NAMES = {"run_dir", "ckpt_every", "check_every", "compile", "bf16", "force_bf16", "download", "allow_partial",
+                  "figure"}
+
+
 def cli(args_cls, description: Optional[str] = None):
-    """Parse `args_cls` (a dataclass) with tyro, then check every numeric flag's range."""
+    """Parse `args_cls` (a dataclass) with tyro, then check every numeric flag's range. A training
+    script's Args (a RunFlags) shows its flags in two groups, the method's and the run's."""
     import tyro
 
-    args = tyro.cli(args_cls, description=description)
+    if issubclass(args_cls, RunFlags):
+        two = two_groups(args_cls)
+        parsed = tyro.cli(two, description=description)
+        args = args_cls(**vars(parsed.method), **vars(parsed.run))
+    else:
+        args = tyro.cli(args_cls, description=description)
     check_flags(args)
     check_bf16(args)
     import os
@@ -114,6 +128,47 @@ def cli(args_cls, description: Optional[str] = None):
 
         os.environ.setdefault("MUJOCO_GL", "egl")
     return args
+
+
+def field_docs(cls) -> dict:
+    """Each dataclass field's docstring (the string literal under it), over the class and its bases."""
+    import ast
+    import inspect
+
+    docs = {}
+    for klass in reversed(cls.__mro__):
+        if klass is object or not is_dataclass(klass):
+            continue
+        body = ast.parse(textwrap.dedent(inspect.getsource(klass))).body[0].body
+        for a, b in zip(body, body[1:]):
+            if isinstance(a, ast.AnnAssign) and isinstance(b, ast.Expr) and isinstance(b.value, ast.Constant):
+                docs[a.target.id] = inspect.cleandoc(b.value.value)
+    return docs
+
+
+def two_groups(args_cls):
+    """`args_cls`'s fields as two nested dataclasses without flag prefixes, so that tyro's --help shows
+    them apart: the method's settings (the paper's hyper-parameters first, in the script's order) and
+    the run flags. The flags, their defaults and their docstrings stay the same."""
+    import typing
+
+    import tyro
+
+    hints, docs = typing.get_type_hints(args_cls, include_extras=True), field_docs(args_cls)
+    parts = dict(method=[], run=[])
+    run_names = {f.name for f in fields(RunFlags)} | RUN_FLAG_NAMES
+    for f in fields(args_cls):
+        spec = (field(default=f.default) if f.default is not MISSING else
+                field(default_factory=f.default_factory) if f.default_factory is not MISSING else field())
+        typ = typing.Annotated[hints[f.name], tyro.conf.arg(help=docs.get(f.name, ""))]
+        parts["run" if f.name in run_names else "method"].append((f.name, typ, spec))
+    method = make_dataclass("method", parts["method"], kw_only=True)
+    method.__doc__ = "the method: its input, the paper's hyper-parameters, the data and the protocol"
+    run = make_dataclass("run", parts["run"], kw_only=True)
+    run.__doc__ = "the run: where and how it runs (device, threads, precision, compile), its directory, checkpoints, logging"
+    omit = tyro.conf.OmitArgPrefixes
+    return make_dataclass(args_cls.__name__, [("method", typing.Annotated[method, omit]),
+                                              ("run", typing.Annotated[run, omit], field(default_factory=run))])
 
 
 def _cpuinfo(field: str) -> Optional[str]:

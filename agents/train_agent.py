@@ -33,7 +33,8 @@ import torch.nn.functional as F  # noqa: E402
 
 @dataclass
 class Args(cli.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
+    """This script's flags. --help lists the method's (below) apart from the run flags: cli.RunFlags's
+    (--resume, --overwrite, --device, --threads, --track, ...) and those named in cli.RUN_FLAG_NAMES."""
 
     snapshot_dir: str
     """where the policy snapshots, their evaluations (manifest.json) and agent_state.pt go (agents/<env> to commit)"""

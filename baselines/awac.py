@@ -34,28 +34,12 @@ import torch.nn.functional as F  # noqa: E402
 
 @dataclass
 class Args(cli.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
+    """This script's flags. --help lists the method's (below) apart from the run flags: cli.RunFlags's
+    (--resume, --overwrite, --device, --threads, --track, ...) and those named in cli.RUN_FLAG_NAMES."""
 
-    env: str = "hopper"
-    """environment: hopper, halfcheetah or walker2d"""
-    level: Optional[str] = None
-    """dataset level: random, medium, medium-replay, medium-expert, expert (unset: the data's own; medium with --env alone)"""
-    dataset: Optional[str] = None
-    """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
-    download: bool = False
-    """let minari download a minari: dataset (needs a network)"""
-    seed: int = 1
-    """random seed"""
-    offline_steps: int = 500_000
-    """offline iterations"""
-    total_steps: int = 100_000
-    """online environment steps (one update each)"""
-    eval_every: int = 1000
-    """evaluate every N online steps (0 = only at the end of the phase); offline too unless --offline-eval-every"""
-    offline_eval_every: Optional[int] = None
-    """evaluate every N offline iterations (0 = only at the end of the phase; unset: --eval-every)"""
-    eval_episodes: int = 10
-    """evaluation episodes"""
+    # the paper's hyper-parameters
+    lam: float = 1.0
+    """lambda of the advantage weights (Table 7)"""
     batch_size: int = 256
     """minibatch size"""
     gamma: float = 0.99
@@ -68,10 +52,30 @@ class Args(cli.RunFlags):
     """Q learning rate"""
     actor_weight_decay: float = 0.0
     """the policy's Adam weight decay (L2; the paper's Table 9: 0; d3rlpy 1.1's own default: 1e-4)"""
-    lam: float = 1.0
-    """lambda of the advantage weights (Table 7)"""
     buffer_size: int = 1_000_000
     """online replay capacity (at least the dataset size)"""
+    # the data and the protocol
+    env: str = "hopper"
+    """environment: hopper, halfcheetah or walker2d"""
+    level: Optional[str] = None
+    """dataset level: random, medium, medium-replay, medium-expert, expert (unset: the data's own; medium with --env alone)"""
+    dataset: Optional[str] = None
+    """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
+    seed: int = 1
+    """random seed"""
+    offline_steps: int = 500_000
+    """offline iterations"""
+    total_steps: int = 100_000
+    """online environment steps (one update each)"""
+    eval_every: int = 1000
+    """evaluate every N online steps (0 = only at the end of the phase); offline too unless --offline-eval-every"""
+    offline_eval_every: Optional[int] = None
+    """evaluate every N offline iterations (0 = only at the end of the phase; unset: --eval-every)"""
+    eval_episodes: int = 10
+    """evaluation episodes"""
+    # run flags (--help lists them under run options)
+    download: bool = False
+    """let minari download a minari: dataset (needs a network)"""
     ckpt_every: int = 50_000
     """iterations / steps between resumable checkpoints (0 = only at the end of each phase)"""
     check_every: int = 1000

@@ -48,28 +48,25 @@ import tyro  # noqa: E402
 
 @dataclass
 class Args(cli.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
+    """This script's flags. --help lists the method's (below) apart from the run flags: cli.RunFlags's
+    (--resume, --overwrite, --device, --threads, --track, ...) and those named in cli.RUN_FLAG_NAMES."""
 
+    # the input
     ckpt: str
     """offline checkpoint (baselines/cql.py's offline.pt; sac_ml.py's for the paper's Figure 3)"""
-    allow_partial: bool = False
-    """start from an unfinished offline checkpoint as it is (its method and record then say so)"""
-    env: Optional[str] = None
-    """override the checkpoint's env"""
-    level: Optional[str] = None
-    """override the checkpoint's level"""
-    dataset: Optional[str] = None
-    """override the checkpoint's dataset"""
-    no_offline_data: tyro.conf.FlagCreatePairsOff[bool] = False
-    """refused: balanced replay is defined by its mix of offline and online data"""
-    seed: int = 1
-    """random seed"""
-    total_steps: int = 100_000
-    """environment steps (one update each)"""
-    eval_every: int = 1000
-    """evaluate every N steps (0 = only at the end)"""
-    eval_episodes: int = 10
-    """evaluation episodes"""
+    # the paper's hyper-parameters
+    temperature: float = 5.0
+    """T of the priority w^(1/T)"""
+    f: float = 0.5
+    """target online fraction for the initial max priority M f / ((1-f) N)"""
+    n_prior: int = 1000
+    """N of the initial max priority"""
+    offline_cap: int = 2_500_000
+    """offline FIFO capacity (density net)"""
+    online_cap: int = 250_000
+    """online FIFO capacity (density net)"""
+    density_lr: float = 3e-4
+    """density-ratio net learning rate"""
     batch_size: int = 256
     """RL minibatch size (and each half of the density-ratio batch)"""
     gamma: float = 0.99
@@ -82,22 +79,30 @@ class Args(cli.RunFlags):
     """Q learning rate"""
     alpha_lr: float = 3e-4
     """temperature learning rate"""
-    carry_optimizers: bool = False
-    """carry the offline Adam states (actor, critic, temperature) as the authors' code did (off: fresh states)"""
     init_alpha: Optional[float] = None
     """start the temperature at this value (Off2OnRL's balanced replay: 1; unset: the checkpoint's)"""
-    density_lr: float = 3e-4
-    """density-ratio net learning rate"""
-    temperature: float = 5.0
-    """T of the priority w^(1/T)"""
-    offline_cap: int = 2_500_000
-    """offline FIFO capacity (density net)"""
-    online_cap: int = 250_000
-    """online FIFO capacity (density net)"""
-    f: float = 0.5
-    """target online fraction for the initial max priority M f / ((1-f) N)"""
-    n_prior: int = 1000
-    """N of the initial max priority"""
+    carry_optimizers: bool = False
+    """carry the offline Adam states (actor, critic, temperature) as the authors' code did (off: fresh states)"""
+    no_offline_data: tyro.conf.FlagCreatePairsOff[bool] = False
+    """refused: balanced replay is defined by its mix of offline and online data"""
+    # the data and the protocol
+    env: Optional[str] = None
+    """override the checkpoint's env"""
+    level: Optional[str] = None
+    """override the checkpoint's level"""
+    dataset: Optional[str] = None
+    """override the checkpoint's dataset"""
+    seed: int = 1
+    """random seed"""
+    total_steps: int = 100_000
+    """environment steps (one update each)"""
+    eval_every: int = 1000
+    """evaluate every N steps (0 = only at the end)"""
+    eval_episodes: int = 10
+    """evaluation episodes"""
+    # run flags (--help lists them under run options)
+    allow_partial: bool = False
+    """start from an unfinished offline checkpoint as it is (its method and record then say so)"""
     ckpt_every: int = 10_000
     """steps between resumable checkpoints (0 = only at the end)"""
     check_every: int = 1000

@@ -41,24 +41,20 @@ import torch.nn.functional as F  # noqa: E402
 
 @dataclass
 class Args(cli.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
+    """This script's flags. --help lists the method's (below) apart from the run flags: cli.RunFlags's
+    (--resume, --overwrite, --device, --threads, --track, ...) and those named in cli.RUN_FLAG_NAMES."""
 
-    env: str = "hopper"
-    """environment: hopper, halfcheetah or walker2d"""
-    level: Optional[str] = None
-    """dataset level: random, medium, medium-replay, medium-expert, expert (unset: the data's own; medium with --env alone)"""
-    dataset: Optional[str] = None
-    """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
-    download: bool = False
-    """let minari download a minari: dataset (needs a network)"""
-    seed: int = 1
-    """random seed"""
-    total_steps: int = 500_000
-    """offline iterations (one minibatch each)"""
-    eval_every: int = 1000
-    """evaluate every N iterations (0 = only at the end)"""
-    eval_episodes: int = 10
-    """evaluation episodes"""
+    # the paper's hyper-parameters
+    conservative_weight: float = 10.0
+    """weight of the CQL penalty (Table 7)"""
+    n_action_samples: int = 10
+    """sampled actions per set (uniform, pi(s), pi(s'))"""
+    lagrange_threshold: float = 10.0
+    """Lagrange threshold on the penalty"""
+    lagrange_lr: float = 1e-4
+    """Lagrange multiplier learning rate (0 = fixed at its initial value)"""
+    init_lagrange: float = 1.0
+    """initial Lagrange multiplier"""
     batch_size: int = 256
     """minibatch size"""
     gamma: float = 0.99
@@ -73,16 +69,24 @@ class Args(cli.RunFlags):
     """SAC temperature learning rate"""
     init_temperature: float = 1.0
     """initial SAC temperature"""
-    conservative_weight: float = 10.0
-    """weight of the CQL penalty (Table 7)"""
-    n_action_samples: int = 10
-    """sampled actions per set (uniform, pi(s), pi(s'))"""
-    lagrange_threshold: float = 10.0
-    """Lagrange threshold on the penalty"""
-    lagrange_lr: float = 1e-4
-    """Lagrange multiplier learning rate (0 = fixed at its initial value)"""
-    init_lagrange: float = 1.0
-    """initial Lagrange multiplier"""
+    # the data and the protocol
+    env: str = "hopper"
+    """environment: hopper, halfcheetah or walker2d"""
+    level: Optional[str] = None
+    """dataset level: random, medium, medium-replay, medium-expert, expert (unset: the data's own; medium with --env alone)"""
+    dataset: Optional[str] = None
+    """explicit dataset: a .hdf5 path, d4rl:<env>-<level>-v2, minari:<id> or builtin:<env>-<level>"""
+    seed: int = 1
+    """random seed"""
+    total_steps: int = 500_000
+    """offline iterations (one minibatch each)"""
+    eval_every: int = 1000
+    """evaluate every N iterations (0 = only at the end)"""
+    eval_episodes: int = 10
+    """evaluation episodes"""
+    # run flags (--help lists them under run options)
+    download: bool = False
+    """let minari download a minari: dataset (needs a network)"""
     ckpt_every: int = 50_000
     """iterations between resumable checkpoints (0 = only at the end)"""
     check_every: int = 1000

@@ -36,26 +36,13 @@ import torch.nn.functional as F  # noqa: E402
 
 @dataclass
 class Args(cli.RunFlags):
-    """This script's flags; the run flags (--resume, --overwrite, --device, --threads, --track, ...) are cli.RunFlags's."""
+    """This script's flags. --help lists the method's (below) apart from the run flags: cli.RunFlags's
+    (--resume, --overwrite, --device, --threads, --track, ...) and those named in cli.RUN_FLAG_NAMES."""
 
-    env: Optional[str] = None
-    """environment: hopper, halfcheetah or walker2d (from scratch: default hopper; with --ckpt: the checkpoint's, which --env must agree with)"""
-    level: Optional[str] = None
-    """dataset level (with --ckpt: the checkpoint's; without: only a label, default medium)"""
-    dataset: Optional[str] = None
-    """explicit dataset (.hdf5 path, d4rl:..., minari:..., builtin:...); default from the checkpoint"""
+    # the input
     ckpt: Optional[str] = None
     """offline checkpoint to start from (SAC->SAC / CQL->SAC); none = SAC from scratch"""
-    allow_partial: bool = False
-    """start from an unfinished offline checkpoint as it is (its method and record then say so)"""
-    seed: int = 1
-    """random seed"""
-    total_steps: int = 100_000
-    """environment steps (one update each)"""
-    eval_every: int = 1000
-    """evaluate every N steps (0 = only at the end)"""
-    eval_episodes: int = 10
-    """evaluation episodes"""
+    # the paper's hyper-parameters
     batch_size: int = 256
     """minibatch size"""
     buffer_size: int = 1_000_000
@@ -74,6 +61,24 @@ class Args(cli.RunFlags):
     """initial temperature (unset: 1 from scratch, the checkpoint's with --ckpt; SAC+ML's can fall to ~0 offline)"""
     carry_optimizers: bool = False
     """with --ckpt: carry the offline Adam states (actor, critic, temperature) as the authors' code did (off: fresh states)"""
+    # the data and the protocol
+    env: Optional[str] = None
+    """environment: hopper, halfcheetah or walker2d (from scratch: default hopper; with --ckpt: the checkpoint's, which --env must agree with)"""
+    level: Optional[str] = None
+    """dataset level (with --ckpt: the checkpoint's; without: only a label, default medium)"""
+    dataset: Optional[str] = None
+    """explicit dataset (.hdf5 path, d4rl:..., minari:..., builtin:...); default from the checkpoint"""
+    seed: int = 1
+    """random seed"""
+    total_steps: int = 100_000
+    """environment steps (one update each)"""
+    eval_every: int = 1000
+    """evaluate every N steps (0 = only at the end)"""
+    eval_episodes: int = 10
+    """evaluation episodes"""
+    # run flags (--help lists them under run options)
+    allow_partial: bool = False
+    """start from an unfinished offline checkpoint as it is (its method and record then say so)"""
     ckpt_every: int = 10_000
     """steps between resumable checkpoints (0 = only at the end)"""
     check_every: int = 1000

@@ -53,6 +53,9 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 #   python sac_ml.py ... --compile   (the same command as below, with --compile)
 #   SAC->SAC on both was stopped with its machine (at 70k on hopper, 30k on walker2d) and continued exactly with
 #   python baselines/sac.py --ckpt $OFF/offline.pt --seed 1 --run-dir $R/${ENV}-medium-expert__sac_from_sac_ml__1 --threads 1 --compile --resume
+# halfcheetah-medium-expert and hopper-random seed 1: the same, at commit 772a760 with --compile, fp32,
+#   --threads 1, AVX512; the data built on first use (halfcheetah-medium-expert-b5b30b3022.hdf5, 60.5;
+#   hopper-random-532a7fec33.hdf5, 1.2); each continues from its committed checkpoint with --resume, as above
 python sac_ml.py --env $ENV --level $LEVEL --seed $SEED --total-steps 500000 --eval-every 5000 \
     --eval-episodes 10 --ckpt-every 25000 --run-dir $OFF --threads 1
 # hopper-medium seed 1: the offline phase ran eagerly at commit 355d233; alignment and both online

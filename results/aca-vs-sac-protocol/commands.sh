@@ -165,6 +165,8 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 #    python checks/frozen_critic_ascent.py $P/aca-vs-sac-protocol/runs/hopper-medium-expert__sac_ml__1/offline.pt \
 #        $P/aca-vs-sac-protocol/runs/walker2d-medium-expert__sac_ml__1/offline.pt | grep '^| [hw]' \
 #        >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # medium-expert (AVX512)
+#    python checks/frozen_critic_ascent.py $P/aca-vs-sac-protocol/runs/halfcheetah-medium-expert__sac_ml__1/offline.pt \
+#        | grep '^| half' >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # (AVX512)
 # the committed copy (no replay buffers, no tensorboard events) and the report
 #    for d in $R/*__*; do mkdir -p results/aca-vs-sac-protocol/runs/$(basename $d); \
 #      cp $d/{evals.csv,diagnostics.csv,summary.json,run.json,offline.pt,aligned.pt,align_report.json,align.json,align_figure1.png} \

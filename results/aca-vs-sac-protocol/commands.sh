@@ -56,6 +56,8 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 # halfcheetah-medium-expert and hopper-random seed 1: the same, at commit 772a760 with --compile, fp32,
 #   --threads 1, AVX512; the data built on first use (halfcheetah-medium-expert-b5b30b3022.hdf5, 60.5;
 #   hopper-random-532a7fec33.hdf5, 1.2); each continues from its committed checkpoint with --resume, as above
+# walker2d-random and halfcheetah-random seed 1: the same, at commit 772a760 with --compile, fp32, --threads 1,
+#   AVX512; the data built on first use (walker2d-random-be2f66db4a.hdf5, 0.0; halfcheetah-random-670b023967.hdf5, -0.0)
 python sac_ml.py --env $ENV --level $LEVEL --seed $SEED --total-steps 500000 --eval-every 5000 \
     --eval-episodes 10 --ckpt-every 25000 --run-dir $OFF --threads 1
 # hopper-medium seed 1: the offline phase ran eagerly at commit 355d233; alignment and both online

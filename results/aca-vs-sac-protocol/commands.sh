@@ -58,6 +58,12 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 #   hopper-random-532a7fec33.hdf5, 1.2); each continues from its committed checkpoint with --resume, as above
 # walker2d-random and halfcheetah-random seed 1: the same, at commit 772a760 with --compile, fp32, --threads 1,
 #   AVX512; the data built on first use (walker2d-random-be2f66db4a.hdf5, 0.0; halfcheetah-random-670b023967.hdf5, -0.0)
+#   walker2d-random, the two variants (ACA's gain six times the paper's), same commit, V=results/aca-vs-sac-protocol/variants:
+#   python aca_online.py --ckpt $OFF/aligned.pt --seed 2 --run-dir $V/walker2d-random__aca_online_seed2__2 --threads 1 --compile
+#   python baselines/sac.py --env walker2d --level random --seed 1 --total-steps 100000 --eval-every 1000 \
+#       --run-dir $V/walker2d-random__sac__1 --threads 1 --compile
+#   python checks/eval_spans.py results/aca-vs-sac-protocol/runs/walker2d-random__aca_online__1 \
+#       $V/walker2d-random__aca_online_seed2__2 $V/walker2d-random__sac__1 --spans 1000:50000 51000:90000 91000:100000
 python sac_ml.py --env $ENV --level $LEVEL --seed $SEED --total-steps 500000 --eval-every 5000 \
     --eval-episodes 10 --ckpt-every 25000 --run-dir $OFF --threads 1
 # hopper-medium seed 1: the offline phase ran eagerly at commit 355d233; alignment and both online

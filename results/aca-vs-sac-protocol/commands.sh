@@ -61,7 +61,8 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 # hopper-medium-replay and walker2d-medium-replay seed 1: the same, commit 772a760, --compile, fp32, --threads 1, AVX512;
 #   the data built on first use (hopper-medium-replay-87f3a1f76f.hdf5, 11.0; walker2d-medium-replay-73b5f9b66f.hdf5,
 #   13.0); the offline runs' committed checkpoints (150k of 500k) continue with --resume, as above
-#   walker2d-random, the two variants (ACA's gain six times the paper's), same commit, V=results/aca-vs-sac-protocol/variants:
+# walker2d-random seed 1, two one-change variants (ACA's gain six times the paper's), at commit 772a760 with
+#   --compile, fp32, --threads 1, AVX512; ENV=walker2d LEVEL=random SEED=1, V=results/aca-vs-sac-protocol/variants:
 #   python aca_online.py --ckpt $OFF/aligned.pt --seed 2 --run-dir $V/walker2d-random__aca_online_seed2__2 --threads 1 --compile
 #   python baselines/sac.py --env walker2d --level random --seed 1 --total-steps 100000 --eval-every 1000 \
 #       --run-dir $V/walker2d-random__sac__1 --threads 1 --compile

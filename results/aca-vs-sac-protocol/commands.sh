@@ -60,7 +60,10 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 #   AVX512; the data built on first use (walker2d-random-be2f66db4a.hdf5, 0.0; halfcheetah-random-670b023967.hdf5, -0.0)
 # hopper-medium-replay and walker2d-medium-replay seed 1: the same, commit 772a760, --compile, fp32, --threads 1, AVX512;
 #   the data built on first use (hopper-medium-replay-87f3a1f76f.hdf5, 11.0; walker2d-medium-replay-73b5f9b66f.hdf5,
-#   13.0); the offline runs' committed checkpoints (150k of 500k) continue with --resume, as above
+#   13.0); each offline run stopped once at 150k of 500k and continued from that checkpoint with --resume
+# halfcheetah-medium-replay seed 1: the same, commit 772a760, --compile, fp32, --threads 1, AVX512; the data
+#   built on first use (halfcheetah-medium-replay-25bb565c00.hdf5, 202k transitions, 25.8); its offline run's
+#   committed checkpoint continues with --resume, as above
 # walker2d-random seed 1, two one-change variants (ACA's gain six times the paper's), at commit 772a760 with
 #   --compile, fp32, --threads 1, AVX512; ENV=walker2d LEVEL=random SEED=1, V=results/aca-vs-sac-protocol/variants:
 #   python aca_online.py --ckpt $OFF/aligned.pt --seed 2 --run-dir $V/walker2d-random__aca_online_seed2__2 --threads 1 --compile
@@ -179,6 +182,8 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 #        >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # medium-expert (AVX512)
 #    python checks/frozen_critic_ascent.py $P/aca-vs-sac-protocol/runs/halfcheetah-medium-expert__sac_ml__1/offline.pt \
 #        | grep '^| half' >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # (AVX512)
+#    python checks/frozen_critic_ascent.py $P/aca-vs-sac-protocol/runs/walker2d-medium-replay__sac_ml__1/offline.pt \
+#        | grep '^| walker' >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # medium-replay (AVX512)
 # the committed copy (no replay buffers, no tensorboard events) and the report
 #    for d in $R/*__*; do mkdir -p results/aca-vs-sac-protocol/runs/$(basename $d); \
 #      cp $d/{evals.csv,diagnostics.csv,summary.json,run.json,offline.pt,aligned.pt,align_report.json,align.json,align_figure1.png} \

@@ -63,7 +63,7 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 #   13.0); each offline run stopped once at 150k of 500k and continued from that checkpoint with --resume
 # halfcheetah-medium-replay seed 1: the same, commit 772a760, --compile, fp32, --threads 1, AVX512; the data
 #   built on first use (halfcheetah-medium-replay-25bb565c00.hdf5, 202k transitions, 25.8); its offline run's
-#   committed checkpoint continues with --resume, as above
+#   committed checkpoint (172,844 of 500k, written on SIGTERM) continues with --resume, as above
 # walker2d-random seed 1, two one-change variants (ACA's gain six times the paper's), at commit 772a760 with
 #   --compile, fp32, --threads 1, AVX512; ENV=walker2d LEVEL=random SEED=1, V=results/aca-vs-sac-protocol/variants:
 #   python aca_online.py --ckpt $OFF/aligned.pt --seed 2 --run-dir $V/walker2d-random__aca_online_seed2__2 --threads 1 --compile

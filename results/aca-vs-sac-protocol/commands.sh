@@ -184,7 +184,7 @@ python checks/policy_fragility.py $OFF/offline.pt results/hopper-protocol/runs/h
 #        | grep '^| half' >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # (AVX512)
 #    python checks/frozen_critic_ascent.py $P/aca-vs-sac-protocol/runs/walker2d-medium-replay__sac_ml__1/offline.pt \
 #        | grep '^| walker' >> $P/aca-vs-sac-protocol/frozen_critic_ascent.md   # medium-replay (AVX512)
-# the committed copy (no replay buffers, no tensorboard events) and the report
+# the committed copy (no replay buffers; the offline SAC+ML runs' tensorboard events too, .gitignore lets them in) and the report
 #    for d in $R/*__*; do mkdir -p results/aca-vs-sac-protocol/runs/$(basename $d); \
 #      cp $d/{evals.csv,diagnostics.csv,summary.json,run.json,offline.pt,aligned.pt,align_report.json,align.json,align_figure1.png} \
 #         results/aca-vs-sac-protocol/runs/$(basename $d)/ 2>/dev/null || true; done

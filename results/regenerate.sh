@@ -16,6 +16,7 @@ r results/hopper-expert-table2/runs results/hopper-protocol/runs/hopper-expert__
     --table-methods 'CQL->SAC' 'CQL->BR' AWAC --into results/hopper-expert-table2/README.md
 r results/hopper-expert-table2/variants/hopper-expert__*cql* --offline-dirs results/hopper-expert-table2/runs \
     --out results/hopper-expert-table2/variants/report_cql
+r results/awac-medium/runs --out results/awac-medium/report --table-methods AWAC --into results/awac-medium/README.md
 r results/hopper-study/runs --out results/hopper-study/report
 # the short study's report predates its two 20k-step runs (beta 15, SAC->SAC 20k), which it leaves out
 r $(ls -d results/hopper-medium-short/hopper-medium__* | grep -v -e beta15 -e _20k) --out results/hopper-medium-short/report

@@ -10,11 +10,11 @@ R=${R:-runs/awac-medium}
 SEED=${SEED:-1}
 for ENV in hopper walker2d halfcheetah; do
   # a run stopped by a signal writes a checkpoint; copy a committed one back to continue it
-  # (hopper-medium seed 1 stopped at 219,386 of 500k offline updates):
+  # (hopper-medium seed 1 stopped once, at 219,386 of 500k offline updates, and was resumed):
   #   mkdir -p $R && cp -r results/awac-medium/runs/${ENV}-medium__awac__${SEED} $R/   (then add --resume)
   python baselines/awac.py --env $ENV --level medium --seed $SEED --offline-steps 500000 --total-steps 100000 \
       --offline-eval-every 5000 --eval-every 1000 --ckpt-every 5000 --threads 1 \
       --run-dir $R/${ENV}-medium__awac__${SEED} --compile
 done
-# the report, once the runs finish:
+# the report (results/regenerate.sh):
 #   python report.py results/awac-medium/runs --out results/awac-medium/report --table-methods AWAC --into results/awac-medium/README.md

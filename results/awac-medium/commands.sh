@@ -10,7 +10,8 @@ R=${R:-runs/awac-medium}
 SEED=${SEED:-1}
 for ENV in hopper walker2d halfcheetah; do
   # a run stopped by a signal writes a checkpoint; copy a committed one back to continue it
-  # (hopper-medium seed 1 stopped once, at 219,386 of 500k offline updates, and was resumed):
+  # (hopper-medium seed 1 stopped once, at 219,386 of 500k offline updates, and was resumed;
+  # walker2d- and halfcheetah-medium seed 1 stopped at 98,928 and 75,106):
   #   mkdir -p $R && cp -r results/awac-medium/runs/${ENV}-medium__awac__${SEED} $R/   (then add --resume)
   python baselines/awac.py --env $ENV --level medium --seed $SEED --offline-steps 500000 --total-steps 100000 \
       --offline-eval-every 5000 --eval-every 1000 --ckpt-every 5000 --threads 1 \

@@ -7,7 +7,7 @@ cd "$(dirname "$0")/.."
 r() { python report.py "$@" > /dev/null; }
 # the front page's table and one Table 2 over every protocol dataset
 r results/hopper-protocol/runs/hopper-expert__* results/aca-vs-sac-protocol/runs results/hopper-expert-table2/runs \
-    --out results/report --into README.md
+    results/awac-medium/runs --out results/report --into README.md
 r results/aca-vs-sac-protocol/runs --out results/aca-vs-sac-protocol/report --into results/aca-vs-sac-protocol/README.md
 r results/aca-vs-sac-protocol/variants --offline-dirs results/aca-vs-sac-protocol/runs --out results/aca-vs-sac-protocol/variants/report
 r results/hopper-protocol/runs --out results/hopper-protocol/report --into results/hopper-protocol/README.md

@@ -657,7 +657,8 @@ def test_the_readmes_results_table_is_the_one_report_py_makes_from_the_committed
     """The front page's table is generated: regenerating it from the committed run directories (as
     results/regenerate.sh does) gives the README's block and results/report/results_table.md byte for byte."""
     dirs = [*sorted((ROOT / "results/hopper-protocol/runs").glob("hopper-expert__*")),
-            ROOT / "results/aca-vs-sac-protocol/runs", ROOT / "results/hopper-expert-table2/runs"]
+            ROOT / "results/aca-vs-sac-protocol/runs", ROOT / "results/hopper-expert-table2/runs",
+            ROOT / "results/awac-medium/runs"]
     readme = tmp_path / "README.md"
     readme.write_text("<!-- report.py results_table: begin -->\n<!-- report.py results_table: end -->\n")
     p = run_script("report.py", *dirs, "--out", tmp_path / "rep", "--into", readme)

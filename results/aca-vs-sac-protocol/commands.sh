@@ -64,11 +64,13 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 # halfcheetah-medium-replay seed 1: the same, commit 772a760, --compile, fp32, --threads 1, AVX512; the data
 #   built on first use (halfcheetah-medium-replay-25bb565c00.hdf5, 202k transitions, 25.8); its offline run's
 #   committed checkpoint (172,844 of 500k, written on SIGTERM) continued once with --resume, as above
-# hopper-medium-replay seed 1, a one-change variant (ACA's final 1.26), at commit 772a760 with --compile, fp32,
+# hopper-medium-replay seed 1, two one-change variants (ACA's final 1.26), at commit 772a760 with --compile, fp32,
 #   --threads 1, AVX512; ENV=hopper LEVEL=medium-replay SEED=1, V=results/aca-vs-sac-protocol/variants:
 #   python aca_online.py --ckpt $OFF/aligned.pt --seed 2 --run-dir $V/hopper-medium-replay__aca_online_seed2__2 --threads 1 --compile
+#   python aca_online.py --ckpt $OFF/aligned.pt --seed 1 --k-min 0 --run-dir $V/hopper-medium-replay__aca_online_k_min0__1 --threads 1 --compile
 #   python checks/eval_spans.py results/aca-vs-sac-protocol/runs/hopper-medium-replay__aca_online__1 \
-#       $V/hopper-medium-replay__aca_online_seed2__2 results/aca-vs-sac-protocol/runs/hopper-medium-replay__sac_from_sac_ml__1 \
+#       $V/hopper-medium-replay__aca_online_seed2__2 $V/hopper-medium-replay__aca_online_k_min0__1 \
+#       results/aca-vs-sac-protocol/runs/hopper-medium-replay__sac_from_sac_ml__1 \
 #       --spans 1000:20000 51000:90000 91000:100000 --below 10
 # walker2d-random seed 1, two one-change variants (ACA's gain six times the paper's), at commit 772a760 with
 #   --compile, fp32, --threads 1, AVX512; ENV=walker2d LEVEL=random SEED=1, V=results/aca-vs-sac-protocol/variants:

@@ -64,6 +64,9 @@ OFF=$R/${ENV}-${LEVEL}__sac_ml__${SEED}
 # halfcheetah-medium-replay seed 1: the same, commit 772a760, --compile, fp32, --threads 1, AVX512; the data
 #   built on first use (halfcheetah-medium-replay-25bb565c00.hdf5, 202k transitions, 25.8); its offline run's
 #   committed checkpoint (172,844 of 500k, written on SIGTERM) continued once with --resume, as above
+# seed 2 of the nine, medium-expert first, then random and medium-replay, at the same commit and flags:
+#   hopper-medium-expert's SAC+ML stopped at 47,079 of 500k (its committed checkpoint, runs/hopper-medium-expert__sac_ml__2,
+#   continues with --resume after copying it to $R)
 # hopper-medium-replay seed 1, two one-change variants (ACA's final 1.26), at commit 772a760 with --compile, fp32,
 #   --threads 1, AVX512; ENV=hopper LEVEL=medium-replay SEED=1, V=results/aca-vs-sac-protocol/variants:
 #   python aca_online.py --ckpt $OFF/aligned.pt --seed 2 --run-dir $V/hopper-medium-replay__aca_online_seed2__2 --threads 1 --compile

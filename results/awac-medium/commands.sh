@@ -21,10 +21,10 @@ done
 # longest on hopper-expert), on hopper-medium, beside its hopper-expert run; seed 1 at
 # commit 772a760 with --compile, fp32, --threads 1, AVX512; its run directory goes to variants/
 V=${V:-runs/awac-medium-variants}
-# (stopped at 181,910 of 500k offline updates; to continue:)
-#   mkdir -p $V && cp -r results/awac-medium/variants/hopper-medium__awac_wd1e-4__1 $V/   (then add --resume)
-python baselines/awac.py --env hopper --level medium --seed 1 --offline-steps 500000 --total-steps 100000 \
+# (seed 1 stopped at 181,910 of 500k offline updates; to continue:)
+#   mkdir -p $V && cp -r results/awac-medium/variants/hopper-medium__awac_wd1e-4__${SEED} $V/   (then add --resume)
+python baselines/awac.py --env hopper --level medium --seed $SEED --offline-steps 500000 --total-steps 100000 \
     --offline-eval-every 5000 --eval-every 1000 --ckpt-every 5000 --threads 1 --actor-weight-decay 1e-4 \
-    --run-dir $V/hopper-medium__awac_wd1e-4__1 --compile
+    --run-dir $V/hopper-medium__awac_wd1e-4__${SEED} --compile
 # the report (results/regenerate.sh):
 #   python report.py results/awac-medium/runs --out results/awac-medium/report --table-methods AWAC --into results/awac-medium/README.md
